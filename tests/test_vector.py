@@ -1,0 +1,105 @@
+import numpy as np
+import pytest
+
+import marl_lookahead as ml
+
+
+def _random_actions(vec, rng):
+    actions = {}
+    for agent in vec.possible_agents:
+        space = vec.action_space(agent)
+        if hasattr(space, "n"):
+            actions[agent] = rng.integers(0, space.n, size=vec.num_envs)
+        else:
+            actions[agent] = rng.uniform(space.low, space.high, size=(vec.num_envs, *space.shape)).astype(space.dtype)
+    return actions
+
+
+def _step_by_hand(env_id, n_envs, seed, actions_seq, **kwargs):
+    """Reference: n single envs stepped in a Python loop with the same semantics as make_vec."""
+    envs = [ml.make(env_id, **kwargs) for _ in range(n_envs)]
+    obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]
+    records = []
+    for actions in actions_seq:
+        step = []
+        for i, env in enumerate(envs):
+            o, r, te, tr, _ = env.step({a: actions[a][i] for a in env.possible_agents})
+            agent = env.possible_agents[0]
+            final_obs, final_state = o, env.state()
+            done = te[agent] or tr[agent]
+            if done:
+                o, _ = env.reset()
+            step.append((o, env.state(), r[agent], te[agent], tr[agent], final_obs, final_state))
+        records.append(step)
+    return records
+
+
+@pytest.mark.parametrize("backend", ["sync", "async"])
+@pytest.mark.parametrize(
+    "env_id, kwargs",
+    [("toy/TwoVariable-v0", {}), ("mamujoco/Hopper-3x1-v0", {"max_episode_steps": 7})],
+)
+def test_vector_env_matches_single_envs(backend, env_id, kwargs):
+    n_envs, seed, steps = 3, 11, 20
+    rng = np.random.default_rng(0)
+    with ml.make_vec(env_id, n_envs, backend=backend, seed=seed, **kwargs) as vec:
+        obs, info = vec.reset()
+        assert info["state"].shape == (n_envs, *vec.state_space.shape)
+        actions_seq = [_random_actions(vec, rng) for _ in range(steps)]
+        expected = _step_by_hand(env_id, n_envs, seed, actions_seq, **kwargs)
+        ended = 0
+        for actions, reference in zip(actions_seq, expected):
+            obs, rewards, terminated, truncated, info = vec.step(actions)
+            assert rewards.shape == terminated.shape == truncated.shape == (n_envs,)
+            np.testing.assert_array_equal(info["done"], terminated | truncated)
+            for i, (o, state, r, te, tr, final_obs, final_state) in enumerate(reference):
+                assert rewards[i] == r and terminated[i] == te and truncated[i] == tr
+                np.testing.assert_array_equal(info["state"][i], state)
+                np.testing.assert_array_equal(info["final_state"][i], final_state)
+                for agent in vec.possible_agents:
+                    np.testing.assert_array_equal(obs[agent][i], o[agent])
+                    np.testing.assert_array_equal(info["final_obs"][agent][i], final_obs[agent])
+                ended += te or tr
+        assert ended > 0  # the auto-reset path was exercised
+
+
+def test_vector_env_is_deterministic_for_a_seed():
+    def run(seed):
+        with ml.make_vec("mamujoco/HalfCheetah-2x3-v0", 2, seed=seed) as vec:
+            obs, _ = vec.reset()
+            return obs["agent_0"].copy()
+
+    np.testing.assert_array_equal(run(3), run(3))
+    assert not np.array_equal(run(3), run(4))
+
+
+def test_truncated_episode_reports_its_final_state():
+    with ml.make_vec("mamujoco/HalfCheetah-2x3-v0", 2, seed=0, max_episode_steps=3) as vec:
+        vec.reset()
+        zeros = {a: np.zeros((2, *vec.action_space(a).shape), np.float32) for a in vec.possible_agents}
+        for _ in range(2):
+            _, _, _, truncated, _ = vec.step(zeros)
+            assert not truncated.any()
+        _, _, terminated, truncated, info = vec.step(zeros)
+        assert truncated.all() and not terminated.any()
+        assert not np.array_equal(info["final_state"], info["state"])
+
+
+@pytest.mark.parametrize("n_envs", [0, -2, 1.5, True])
+def test_bad_n_envs(n_envs):
+    with pytest.raises(ValueError, match="n_envs must be a positive integer"):
+        ml.make_vec("toy/TwoVariable-v0", n_envs)
+
+
+def test_bad_backend_and_id():
+    with pytest.raises(ValueError, match=r"backend must be one of \('sync', 'async'\)"):
+        ml.make_vec("toy/TwoVariable-v0", 2, backend="threads")
+    with pytest.raises(ValueError, match="Did you mean"):
+        ml.make_vec("toy/TwoVariabl-v0", 2)
+
+
+def test_missing_agent_in_vector_step():
+    with ml.make_vec("toy/CookPurchaser-v0", 2) as vec:
+        vec.reset()
+        with pytest.raises(ValueError, match=r"missing agents \['agent_1'\]"):
+            vec.step({"agent_0": np.array([0, 1])})
