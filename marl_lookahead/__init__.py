@@ -2,10 +2,48 @@
 
 >>> import marl_lookahead as ml
 >>> env = ml.make("mamujoco/HalfCheetah-2x3-v0")
+>>> models = ml.agent_models("mamujoco/HalfCheetah-2x3-v0")
+>>> trainer = ml.Trainer("mamujoco/HalfCheetah-2x3-v0", models, algo="happo", n_envs=8, seed=0)
+
+The env functions import nothing heavy; the training names (which import torch and
+Stable-Baselines3) and the ``model`` subpackage load on first use.
 """
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 from marl_lookahead.envs import EnvSpec, VecParallelEnv, list_envs, make, make_vec, register, spec
 
 __version__ = "0.1.0"
 
-__all__ = ["EnvSpec", "VecParallelEnv", "__version__", "list_envs", "make", "make_vec", "register", "spec"]
+_LAZY = {
+    "Trainer": "marl_lookahead.algos",
+    "agent_models": "marl_lookahead.algos",
+    "presets": "marl_lookahead.algos",
+    "preset_envs": "marl_lookahead.algos",
+    "NonFiniteError": "marl_lookahead.algos",
+    "UpdateConfig": "marl_lookahead.algos",
+    "update": "marl_lookahead.algos",
+    "clone_models": "marl_lookahead.algos",
+    "model": "marl_lookahead.model",
+}
+
+__all__ = [
+    "EnvSpec", "VecParallelEnv", "__version__", "list_envs", "make", "make_vec", "register", "spec",
+    *_LAZY,
+]
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module 'marl_lookahead' has no attribute {name!r}")
+    module = importlib.import_module(_LAZY[name])
+    value = module if name == "model" else getattr(module, name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -103,3 +103,15 @@ def test_missing_agent_in_vector_step():
         vec.reset()
         with pytest.raises(ValueError, match=r"missing agents \['agent_1'\]"):
             vec.step({"agent_0": np.array([0, 1])})
+
+
+def test_env_infos_are_batched():
+    with ml.make_vec("mamujoco/HalfCheetah-2x3-v0", 2, seed=0) as vec:
+        vec.reset()
+        zeros = {a: np.zeros((2, *vec.action_space(a).shape), np.float32) for a in vec.possible_agents}
+        *_, info = vec.step(zeros)
+        assert info["team"]["x_velocity"].shape == (2,)  # MA-MuJoCo shares one info dict
+    with ml.make_vec("toy/CookPurchaser-v0", 2, seed=0) as vec:
+        vec.reset()
+        *_, info = vec.step({"agent_0": np.array([0, 1]), "agent_1": np.array([0, 1])})
+        assert "final_info" in info

@@ -22,7 +22,10 @@ BACKENDS = ("sync", "async")
 class JointEnv(gym.Env):
     """One ``ParallelEnv`` seen as a ``gym.Env`` with Dict observation and action spaces.
 
-    The reward is the shared team reward. All agents must end their episode together.
+    The reward is the shared team reward. All agents must end their episode together. The info is
+    ``{"team": info}`` when every agent got the very same info dict (cooperative envs such as MA-MuJoCo
+    share one), else ``{"agents": {agent: info}}``; batching one shared dict instead of one per agent
+    keeps the vectorized step cheap.
     """
 
     def __init__(self, env: ParallelEnv) -> None:
@@ -40,7 +43,7 @@ class JointEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
-        return {"obs": obs, "state": self.env.state()}, {"agents": infos}
+        return {"obs": obs, "state": self.env.state()}, self._joint_info(infos)
 
     def step(self, action: dict[str, Any]):
         obs, rewards, terminations, truncations, infos = self.env.step(action)
@@ -56,8 +59,14 @@ class JointEnv(gym.Env):
             float(rewards[first]),
             bool(terminated),
             bool(truncated),
-            {"agents": infos},
+            self._joint_info(infos),
         )
+
+    def _joint_info(self, infos: dict[str, dict]) -> dict[str, dict]:
+        shared = infos[self.agents[0]]
+        if all(infos[agent] is shared for agent in self.agents):
+            return {"team": shared}
+        return {"agents": infos}
 
     def render(self):
         return self.env.render()
@@ -73,7 +82,9 @@ class VecParallelEnv:
     ``(n,)`` ints), rewards/terminated/truncated ``(n,)``, states ``(n, S)``. Episodes auto-reset in the
     step that ends them: the returned obs/state are the new episode's, and ``info["final_obs"]`` /
     ``info["final_state"]`` hold the last obs/state of the episode that just ended (equal to the
-    returned ones where nothing ended). ``info["done"]`` is ``terminated | truncated``.
+    returned ones where nothing ended). ``info["done"]`` is ``terminated | truncated``. The envs' own
+    infos arrive batched by gymnasium under ``info["team"]`` (one info dict shared by all agents) or
+    ``info["agents"][agent]`` (see :class:`JointEnv`).
     """
 
     def __init__(self, env_fns: list[Callable[[], ParallelEnv]], backend: str = "sync", seed: int | None = None):

@@ -1,0 +1,151 @@
+"""Steps per second of MA-MuJoCo envs, measured side by side in one run (random actions).
+
+For HalfCheetah 2x3, Ant 2x4, Walker2d 2x3 and Humanoid 9|8 it times
+  raw      ``gymnasium.make("<Robot>-v5")`` (with its standard wrappers), stepped with the joint action,
+  unwr.    the same env unwrapped (what our env steps internally),
+  ours     ``marl_lookahead.envs.mamujoco.parallel_env(robot, conf)``,
+  g-r      Gymnasium-Robotics ``mamujoco_v1.parallel_env(robot, conf)`` (when installed),
+in interleaved rounds, reporting each column's best round (the least disturbed by other load),
+then the throughput of ``make_vec`` with 2 workers, sync vs async. Actions are drawn up front from
+one seeded generator; episodes that end are reset. Targets (issue 2): Ant 2x4 ours >= 0.92x raw and
+>= 1.3x g-r; HalfCheetah 2x3 ours >= 0.85x raw and >= 1.2x g-r.
+
+    python benchmarks/env_throughput.py            # ~2 minutes
+    python benchmarks/env_throughput.py --quick    # a smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+import warnings
+from typing import Callable
+
+import gymnasium
+import numpy as np
+
+from marl_lookahead.envs.mamujoco import parallel_env
+
+CASES = [("HalfCheetah", "2x3", 20000), ("Ant", "2x4", 5000), ("Walker2d", "2x3", 20000), ("Humanoid", "9|8", 3000)]
+TARGETS = {("Ant", "2x4"): (0.92, 1.3), ("HalfCheetah", "2x3"): (0.85, 1.2)}
+POOL = 1000  # distinct random actions, cycled
+
+
+def _gymnasium_robotics() -> Callable | None:
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            from gymnasium_robotics import mamujoco_v1
+    except ImportError:
+        return None
+    return mamujoco_v1.parallel_env
+
+
+def _time_single(env: gymnasium.Env, actions: np.ndarray, steps: int) -> float:
+    env.reset(seed=0)
+    start = time.perf_counter()
+    for i in range(steps):
+        _, _, terminated, truncated, _ = env.step(actions[i % POOL])
+        if terminated or truncated:
+            env.reset()
+    return steps / (time.perf_counter() - start)
+
+
+def _time_parallel(env, actions: list[dict], steps: int) -> float:
+    env.reset(seed=0)
+    start = time.perf_counter()
+    for i in range(steps):
+        _, _, terminated, truncated, _ = env.step(actions[i % POOL])
+        if any(terminated.values()) or any(truncated.values()):
+            env.reset()
+    return steps / (time.perf_counter() - start)
+
+
+def measure(scenario: str, agent_conf: str, steps: int, rounds: int, upstream: Callable | None) -> dict[str, float]:
+    """Best steps/s per column over interleaved rounds."""
+    ours = parallel_env(scenario, agent_conf)
+    raw = gymnasium.make(f"{scenario}-v5")
+    unwrapped = gymnasium.make(f"{scenario}-v5").unwrapped
+    rng = np.random.default_rng(0)
+    per_agent = [{a: rng.uniform(ours.action_space(a).low, ours.action_space(a).high).astype(np.float32)
+                  for a in ours.possible_agents} for _ in range(POOL)]
+    joint = np.zeros((POOL, raw.action_space.shape[0]), np.float32)
+    for row, actions in zip(joint, per_agent):
+        for agent, action in actions.items():
+            row[ours.act_indices(agent)] = action
+    columns: dict[str, Callable[[], float]] = {
+        "raw": lambda: _time_single(raw, joint, steps),
+        "unwr.": lambda: _time_single(unwrapped, joint, steps),
+        "ours": lambda: _time_parallel(ours, per_agent, steps),
+    }
+    if upstream is not None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            theirs = upstream(scenario, agent_conf)
+        columns["g-r"] = lambda: _time_parallel(theirs, per_agent, steps)
+    samples: dict[str, list[float]] = {name: [] for name in columns}
+    for _ in range(rounds):
+        for name, run in columns.items():
+            samples[name].append(run())
+    return {name: max(values) for name, values in samples.items()}
+
+
+def measure_vector(env_id: str, steps: int, rounds: int) -> dict[str, float]:
+    """Env steps/s (2 envs x vector steps / s) of make_vec with 2 workers, per backend."""
+    from marl_lookahead.envs.vector import make_vec
+
+    result = {}
+    for backend in ("sync", "async"):
+        with make_vec(env_id, 2, backend=backend, seed=0) as vec:
+            rng = np.random.default_rng(0)
+            actions = [{a: rng.uniform(-1, 1, (2,) + vec.action_space(a).shape).astype(np.float32)
+                        for a in vec.possible_agents} for _ in range(100)]
+            vec.reset()
+            rates = []
+            for _ in range(rounds):
+                start = time.perf_counter()
+                for i in range(steps):
+                    vec.step(actions[i % 100])
+                rates.append(2 * steps / (time.perf_counter() - start))
+            result[backend] = max(rates)
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds per env (best reported)")
+    parser.add_argument("--scale", type=float, default=1.0, help="multiplies the steps per round")
+    parser.add_argument("--quick", action="store_true", help="1 round at 1/20 of the steps")
+    args = parser.parse_args()
+    rounds, scale = (1, 0.05) if args.quick else (args.rounds, args.scale)
+    upstream = _gymnasium_robotics()
+
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, python "
+          f"{platform.python_version()}, gymnasium {gymnasium.__version__}, mujoco {__import__('mujoco').__version__}")
+    print(f"{rounds} interleaved rounds per env, best round; steps/s (higher is better)\n")
+    header = f"{'env':22s}{'raw':>9s}{'unwr.':>9s}{'ours':>9s}{'g-r':>9s}{'ours/raw':>10s}{'ours/g-r':>10s}  target"
+    print(header)
+    print("-" * len(header))
+    for scenario, agent_conf, steps in CASES:
+        rates = measure(scenario, agent_conf, max(50, int(steps * scale)), rounds, upstream)
+        to_raw = rates["ours"] / rates["raw"]
+        to_upstream = rates["ours"] / rates["g-r"] if "g-r" in rates else float("nan")
+        target = TARGETS.get((scenario, agent_conf))
+        verdict = ""
+        if target:
+            met = to_raw >= target[0] and (np.isnan(to_upstream) or to_upstream >= target[1])
+            verdict = f">={target[0]}x raw, >={target[1]}x g-r: {'met' if met else 'NOT met'}"
+        print(f"{scenario + ' ' + agent_conf:22s}{rates['raw']:9.0f}{rates['unwr.']:9.0f}{rates['ours']:9.0f}"
+              f"{rates.get('g-r', float('nan')):9.0f}{to_raw:10.2f}{to_upstream:10.2f}  {verdict}")
+
+    print("\nvectorized, 2 workers: env steps/s (2 x vector steps/s)")
+    for env_id, steps in [("mamujoco/HalfCheetah-2x3-v0", 4000), ("mamujoco/Ant-2x4-v0", 1500)]:
+        rates = measure_vector(env_id, max(20, int(steps * scale)), rounds)
+        print(f"{env_id:30s} sync {rates['sync']:8.0f}   async {rates['async']:8.0f}   "
+              f"async/sync {rates['async'] / rates['sync']:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,30 @@
+"""Training: SB3 PPO agents as IPPO / MAPPO / HAPPO with a centralized critic (paper Algorithm 1)."""
+
+from marl_lookahead.algos.critic import CentralCritic, ValueNorm
+from marl_lookahead.algos.policies import agent_models, check_models, clone_models
+from marl_lookahead.algos.presets import preset_envs, presets
+from marl_lookahead.algos.returns import gae, vtrace
+from marl_lookahead.algos.rollout import AgentBatch, RolloutBatch, RolloutCollector, evaluate_policies
+from marl_lookahead.algos.trainer import Trainer
+from marl_lookahead.algos.update import NonFiniteError, UpdateConfig, UpdateStats, update
+
+__all__ = [
+    "AgentBatch",
+    "CentralCritic",
+    "NonFiniteError",
+    "RolloutBatch",
+    "RolloutCollector",
+    "Trainer",
+    "UpdateConfig",
+    "UpdateStats",
+    "ValueNorm",
+    "agent_models",
+    "check_models",
+    "clone_models",
+    "evaluate_policies",
+    "gae",
+    "preset_envs",
+    "presets",
+    "update",
+    "vtrace",
+]

@@ -1,0 +1,198 @@
+"""Centralized critic V(state): an MLP on the env's global state with its own optimizer."""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.utils import explained_variance
+from torch import nn
+
+from marl_lookahead.algos.utils import check_positive, minibatches
+
+ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
+
+
+class ValueNorm(nn.Module):
+    """Running mean and variance of the value targets (exact over all targets seen so far).
+
+    The critic regresses normalized targets ``(v - mean) / std``; ``std`` is at least ``min_std``.
+    """
+
+    def __init__(self, min_std: float = 0.1) -> None:
+        super().__init__()
+        self.min_std = min_std
+        self.register_buffer("mean", th.zeros((), dtype=th.float64))
+        self.register_buffer("var", th.ones((), dtype=th.float64))
+        self.register_buffer("count", th.zeros((), dtype=th.float64))
+
+    def update(self, x: th.Tensor) -> None:
+        """Fold a batch of targets ``x`` (any shape) into the statistics (parallel Welford)."""
+        x = x.detach().to(th.float64).flatten()
+        n, mean, var = x.numel(), x.mean(), x.var(unbiased=False)
+        total = self.count + n
+        delta = mean - self.mean
+        m2 = self.var * self.count + var * n + delta**2 * self.count * n / total
+        self.mean.copy_(self.mean + delta * n / total)
+        self.var.copy_(m2 / total)
+        self.count.copy_(total)
+
+    @property
+    def std(self) -> th.Tensor:
+        return self.var.sqrt().clamp(min=self.min_std)
+
+    def normalize(self, x: th.Tensor) -> th.Tensor:
+        return ((x - self.mean) / self.std).to(x.dtype)
+
+    def denormalize(self, x: th.Tensor) -> th.Tensor:
+        return (x * self.std + self.mean).to(x.dtype)
+
+
+class CentralCritic(nn.Module):
+    """V(s) on the global state, trained on value targets by minibatch Adam.
+
+    :param state_dim: size of the flat global state.
+    :param net_arch: hidden layer sizes.
+    :param activation: ``"tanh"`` or ``"relu"``.
+    :param learning_rate: Adam step size (constant).
+    :param n_epochs: passes over the batch per update.
+    :param batch_size: minibatch size (the last minibatch of an epoch may be smaller).
+    :param max_grad_norm: gradient-norm clip per step.
+    :param value_norm: regress targets normalized by their running mean and std.
+    :param clip_range_vf: if set, clipped value loss: the prediction may move at most this far (in
+        normalized units) from the pre-update prediction, PPO style (max of clipped and unclipped loss).
+    :param huber_delta: if set, Huber loss with this delta; else squared error ``0.5 x^2``.
+    :param adam_eps: Adam epsilon.
+    """
+
+    def __init__(
+        self,
+        state_dim: int,
+        net_arch: tuple[int, ...] | list[int] = (64, 64),
+        activation: str = "tanh",
+        learning_rate: float = 3e-4,
+        n_epochs: int = 10,
+        batch_size: int = 64,
+        max_grad_norm: float = 0.5,
+        value_norm: bool = True,
+        clip_range_vf: float | None = None,
+        huber_delta: float | None = None,
+        adam_eps: float = 1e-5,
+        device: str | th.device = "cpu",
+    ) -> None:
+        super().__init__()
+        check_positive("state_dim", state_dim, integer=True)
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"activation={activation!r} is not allowed; use one of {sorted(ACTIVATIONS)}")
+        for size in net_arch:
+            check_positive("net_arch entry", size, integer=True)
+        for name, value in (
+            ("learning_rate", learning_rate),
+            ("max_grad_norm", max_grad_norm),
+            ("adam_eps", adam_eps),
+        ):
+            check_positive(name, value)
+        check_positive("n_epochs", n_epochs, integer=True)
+        check_positive("batch_size", batch_size, integer=True)
+        for name, value in (("clip_range_vf", clip_range_vf), ("huber_delta", huber_delta)):
+            if value is not None:
+                check_positive(name, value)
+        self.config: dict[str, Any] = dict(
+            state_dim=int(state_dim),
+            net_arch=list(net_arch),
+            activation=activation,
+            learning_rate=learning_rate,
+            n_epochs=n_epochs,
+            batch_size=batch_size,
+            max_grad_norm=max_grad_norm,
+            value_norm=value_norm,
+            clip_range_vf=clip_range_vf,
+            huber_delta=huber_delta,
+            adam_eps=adam_eps,
+        )
+        layers: list[nn.Module] = []
+        sizes = [int(state_dim), *net_arch]
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            layers += [_orthogonal(nn.Linear(fan_in, fan_out), np.sqrt(2)), ACTIVATIONS[activation]()]
+        layers.append(_orthogonal(nn.Linear(sizes[-1], 1), 1.0))
+        self.net = nn.Sequential(*layers)
+        self.value_norm = ValueNorm() if value_norm else None
+        self.to(device)
+        self.optimizer = th.optim.Adam(self.net.parameters(), lr=learning_rate, eps=adam_eps)
+
+    @property
+    def device(self) -> th.device:
+        return next(self.net.parameters()).device
+
+    def forward(self, states: th.Tensor) -> th.Tensor:
+        """Normalized value, ``(B, state_dim) -> (B,)``."""
+        return self.net(states).squeeze(-1)
+
+    @th.no_grad()
+    def predict(self, states: np.ndarray) -> np.ndarray:
+        """Denormalized V(s), ``(..., state_dim) -> (...)`` float64."""
+        x = th.as_tensor(states, dtype=th.float32, device=self.device)
+        v = self(x.reshape(-1, x.shape[-1]))
+        if self.value_norm is not None:
+            v = self.value_norm.denormalize(v)
+        return v.double().cpu().numpy().reshape(x.shape[:-1])
+
+    def fit(self, states: np.ndarray, targets: np.ndarray, rng: np.random.Generator) -> dict[str, float]:
+        """Regress V(states) on ``targets`` for ``n_epochs``; ``states (N, S)``, ``targets (N,)``.
+
+        :return: ``{"loss", "explained_variance"}`` (the latter of the pre-update prediction).
+        """
+        cfg = self.config
+        x = th.as_tensor(states, dtype=th.float32, device=self.device)
+        y = th.as_tensor(targets, dtype=th.float32, device=self.device)
+        with th.no_grad():
+            old = self(x)
+            old_values = old if self.value_norm is None else self.value_norm.denormalize(old)
+            if self.value_norm is not None:
+                self.value_norm.update(y)
+                old = self.value_norm.normalize(old_values)  # in the updated statistics' units
+                y = self.value_norm.normalize(y)
+        losses = []
+        for _ in range(cfg["n_epochs"]):
+            for idx in minibatches(len(y), cfg["batch_size"], rng):
+                pred = self(x[idx])
+                loss = self._loss(pred - y[idx])
+                if cfg["clip_range_vf"] is not None:
+                    eps = cfg["clip_range_vf"]
+                    clipped = old[idx] + (pred - old[idx]).clamp(-eps, eps)
+                    loss = th.maximum(loss, self._loss(clipped - y[idx]))
+                loss = loss.mean()
+                self.optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.net.parameters(), cfg["max_grad_norm"])
+                self.optimizer.step()
+                losses.append(loss.item())
+        ev = explained_variance(old_values.cpu().numpy(), np.asarray(targets, dtype=np.float32))
+        return {"loss": float(np.mean(losses)), "explained_variance": float(ev)}
+
+    def _loss(self, error: th.Tensor) -> th.Tensor:
+        delta = self.config["huber_delta"]
+        if delta is None:
+            return 0.5 * error**2
+        return nn.functional.huber_loss(error, th.zeros_like(error), reduction="none", delta=delta)
+
+    def checkpoint(self) -> dict[str, Any]:
+        """A copy of all that restores this critic exactly: config, weights, value norm, optimizer."""
+        return copy.deepcopy(
+            {"config": self.config, "state_dict": self.state_dict(), "optimizer": self.optimizer.state_dict()}
+        )
+
+    def restore(self, checkpoint: dict[str, Any]) -> None:
+        """Load a :meth:`checkpoint` of a critic with the same shape and config."""
+        if checkpoint["config"] != self.config:
+            raise ValueError(f"critic checkpoint config {checkpoint['config']} differs from {self.config}")
+        self.load_state_dict(checkpoint["state_dict"])
+        self.optimizer.load_state_dict(checkpoint["optimizer"])
+
+
+def _orthogonal(layer: nn.Linear, gain: float) -> nn.Linear:
+    nn.init.orthogonal_(layer.weight, gain=gain)
+    nn.init.zeros_(layer.bias)
+    return layer

@@ -1,0 +1,222 @@
+"""SB3 adapter: one stock ``PPO("MlpPolicy")`` per agent, and the checks a user's models must pass.
+
+Agents stay ordinary SB3 models (``PPO.load(zip).predict(obs)`` needs SB3 only). The trainer uses their
+``policy`` (``get_distribution``, ``evaluate_actions``, ``optimizer``) and their per-agent
+hyperparameters; the centralized critic lives outside them.
+"""
+
+from __future__ import annotations
+
+import copy
+import warnings
+from collections.abc import Mapping
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3 import PPO
+from stable_baselines3.common.policies import ActorCriticPolicy
+
+SUPPORTED_ACTION_SPACES = (spaces.Box, spaces.Discrete)
+SHARED_HYPERPARAMETERS = ("gamma", "gae_lambda", "n_steps")
+
+
+class SpaceSource(Protocol):
+    """Anything with PettingZoo-style per-agent spaces (a ``ParallelEnv`` or a ``VecParallelEnv``)."""
+
+    possible_agents: list[str]
+
+    def observation_space(self, agent: str) -> spaces.Space: ...
+
+    def action_space(self, agent: str) -> spaces.Space: ...
+
+
+class _SpaceStub(gym.Env):
+    """A ``gym.Env`` that only carries one agent's spaces, so SB3 can build a model for that agent."""
+
+    def __init__(self, observation_space: spaces.Space, action_space: spaces.Space) -> None:
+        self.observation_space = observation_space
+        self.action_space = action_space
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        raise RuntimeError("this PPO model belongs to a multi-agent Trainer; train it with Trainer.learn")
+
+    def step(self, action):
+        raise RuntimeError("this PPO model belongs to a multi-agent Trainer; train it with Trainer.learn")
+
+
+def agent_models(
+    env: str | SpaceSource, *, seed: int | None = None, device: str = "cpu", **ppo_kwargs: Any
+) -> dict[str, PPO]:
+    """One stock ``PPO("MlpPolicy")`` per agent of ``env``, built on that agent's spaces.
+
+    :param env: a registered env id (``"mamujoco/HalfCheetah-2x3-v0"``) or an env with per-agent spaces.
+    :param seed: agent ``i`` (in ``possible_agents`` order) gets ``seed + i``, so the agents differ.
+    :param device: torch device of every model.
+    :param ppo_kwargs: any ``PPO`` argument (``learning_rate``, ``n_epochs``, ``policy_kwargs``, ...),
+        the same for every agent.
+    :return: ``{agent: PPO}``.
+    """
+    for name in ("env", "policy"):
+        if name in ppo_kwargs:
+            raise ValueError(f"agent_models builds {name!r} itself; do not pass {name}=")
+    source = _as_space_source(env)
+    if source is not env:
+        source.close()  # only its spaces are needed
+    check_env_spaces(source)
+    n_steps = ppo_kwargs.get("n_steps", 2048)
+    models = {}
+    for i, agent in enumerate(source.possible_agents):
+        stub = _SpaceStub(source.observation_space(agent), source.action_space(agent))
+        with warnings.catch_warnings():  # SB3 sizes its own (unused) buffer by the stub: silence its hints
+            warnings.filterwarnings("ignore", message=".*mini-batch size.*")
+            # SB3 insists on n_steps * n_envs > 1 for its own buffer; the trainer's batch is n_steps * n_envs
+            kwargs = {**ppo_kwargs, "n_steps": max(2, n_steps)}
+            model = PPO("MlpPolicy", stub, seed=None if seed is None else seed + i, device=device, **kwargs)
+        model.n_steps = n_steps
+        models[agent] = model
+    return models
+
+
+def check_env_spaces(env: SpaceSource) -> None:
+    """Raise ``ValueError`` if some agent's spaces cannot be trained (the agent and space are named)."""
+    for agent in env.possible_agents:
+        obs_space, act_space = env.observation_space(agent), env.action_space(agent)
+        if isinstance(obs_space, (spaces.Dict, spaces.Tuple)):
+            raise ValueError(f"{agent}: observation space {obs_space} is not supported; use a flat (Box) one")
+        if not isinstance(act_space, SUPPORTED_ACTION_SPACES):
+            raise ValueError(
+                f"{agent}: action space {act_space} is not supported; allowed: Box (finite bounds), Discrete"
+            )
+        if isinstance(act_space, spaces.Box) and not (
+            np.all(np.isfinite(act_space.low)) and np.all(np.isfinite(act_space.high))
+        ):
+            raise ValueError(
+                f"{agent}: Box action space {act_space} has infinite bounds (low={act_space.low}, "
+                f"high={act_space.high}); Gaussian actions are clipped to the bounds, so they must be finite"
+            )
+
+
+def check_models(models: Mapping[str, PPO], env: SpaceSource) -> None:
+    """Check that ``models`` has one supported PPO per agent of ``env`` with matching spaces.
+
+    Raises ``TypeError``/``ValueError`` naming the agent and the problem.
+    """
+    if not isinstance(models, Mapping):
+        raise TypeError(f"models must be a dict {{agent: PPO}}, got {type(models).__name__}")
+    agents = list(env.possible_agents)
+    missing = [a for a in agents if a not in models]
+    extra = [a for a in models if a not in agents]
+    if missing or extra:
+        raise ValueError(
+            f"models must have exactly the agents {agents}; missing: {missing}, unknown: {extra}"
+        )
+    for agent in agents:
+        _check_model(agent, models[agent], env.observation_space(agent), env.action_space(agent))
+
+
+def _check_model(agent: str, model: Any, obs_space: spaces.Space, act_space: spaces.Space) -> None:
+    names = f"{type(model).__name__} {type(getattr(model, 'policy', None)).__name__}"
+    if "Recurrent" in names or hasattr(getattr(model, "policy", None), "lstm_actor"):
+        raise ValueError(
+            f"{agent}: recurrent policies ({names}) are not supported; use stable_baselines3.PPO"
+        )
+    if "Maskable" in names:
+        raise ValueError(f"{agent}: maskable policies ({names}) are not supported; use stable_baselines3.PPO")
+    if not isinstance(model, PPO):
+        raise TypeError(f"{agent}: expected a stable_baselines3.PPO model, got {type(model).__name__}")
+    if not isinstance(model.policy, ActorCriticPolicy):
+        raise TypeError(f"{agent}: expected an ActorCriticPolicy, got {type(model.policy).__name__}")
+    if model.use_sde:
+        raise ValueError(f"{agent}: use_sde=True (gSDE) is not supported; build the PPO with use_sde=False")
+    problem = _obs_mismatch(model.observation_space, obs_space)
+    if problem:
+        raise ValueError(
+            f"{agent}: model observation space {model.observation_space} does not match the env's "
+            f"{obs_space}: {problem}"
+        )
+    problem = _action_mismatch(model.action_space, act_space)
+    if problem:
+        raise ValueError(
+            f"{agent}: model action space {model.action_space} does not match the env's {act_space}: "
+            f"{problem}"
+        )
+
+
+def _obs_mismatch(model_space: spaces.Space, env_space: spaces.Space) -> str:
+    """Why an observation space cannot serve the env's (dtype and bounds may differ), or ``""``."""
+    if type(model_space) is not type(env_space):
+        return f"type {type(model_space).__name__} vs {type(env_space).__name__}"
+    if model_space.shape != env_space.shape:
+        return f"shape {model_space.shape} vs {env_space.shape}"
+    if isinstance(env_space, spaces.Discrete) and model_space.n != env_space.n:
+        return f"n {model_space.n} vs {env_space.n}"
+    return ""
+
+
+def _action_mismatch(model_space: spaces.Space, env_space: spaces.Space) -> str:
+    """Why an action space differs from the env's (type, shape, n, start or bounds), or ``""``."""
+    problem = _obs_mismatch(model_space, env_space)
+    if problem:
+        return problem
+    if isinstance(env_space, spaces.Discrete) and model_space.start != env_space.start:
+        return f"start {model_space.start} vs {env_space.start}"
+    if isinstance(env_space, spaces.Box) and not (
+        np.array_equal(model_space.low, env_space.low) and np.array_equal(model_space.high, env_space.high)
+    ):
+        return f"bounds [{model_space.low}, {model_space.high}] vs [{env_space.low}, {env_space.high}]"
+    return ""
+
+
+def shared_hyperparameters(models: Mapping[str, PPO], **overrides: float | int | None) -> dict[str, Any]:
+    """Resolve the hyperparameters all agents must share (``gamma``, ``gae_lambda``, ``n_steps``).
+
+    A non-None override wins and is written into every model (so saved zips agree); otherwise the
+    models must agree, else ``ValueError`` names the parameter and each agent's value.
+    """
+    resolved = {}
+    for name in SHARED_HYPERPARAMETERS:
+        value = overrides.get(name)
+        if value is None:
+            values = {agent: getattr(model, name) for agent, model in models.items()}
+            if len(set(values.values())) > 1:
+                raise ValueError(
+                    f"{name} differs between agents ({values}); set the same {name} on every model or "
+                    f"pass {name}= to the Trainer"
+                )
+            value = next(iter(values.values()))
+        for model in models.values():
+            setattr(model, name, value)
+        resolved[name] = value
+    return resolved
+
+
+def clone_models(models: Mapping[str, PPO]) -> dict[str, PPO]:
+    """Independent copies of the agents' policies and optimizer states (hyperparameters included).
+
+    The env, logger and SB3's own rollout buffer are shared with the originals, never copied.
+    """
+    clones = {}
+    for agent, model in models.items():
+        shared = (
+            "env",
+            "_logger",
+            "rollout_buffer",
+            "_vec_normalize_env",
+            "ep_info_buffer",
+            "ep_success_buffer",
+        )
+        memo = {id(getattr(model, name)): getattr(model, name) for name in shared if hasattr(model, name)}
+        clones[agent] = copy.deepcopy(model, memo)
+    return clones
+
+
+def _as_space_source(env: str | SpaceSource) -> SpaceSource:
+    if isinstance(env, str):
+        from marl_lookahead.envs.registry import make
+
+        return make(env)
+    if not all(hasattr(env, name) for name in ("possible_agents", "observation_space", "action_space")):
+        raise TypeError(f"env must be an env id or a PettingZoo ParallelEnv, got {type(env).__name__}")
+    return env

@@ -1,0 +1,61 @@
+"""Reference hyperparameters per task, kept as YAML under ``marl_lookahead/configs/``."""
+
+from __future__ import annotations
+
+import copy
+from functools import cache
+from importlib import resources
+from typing import Any
+
+import yaml
+from torch import nn
+
+from marl_lookahead.algos.update import ALGOS
+
+CONFIG_FILES = ("mamujoco.yaml", "toy.yaml")
+_ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
+
+
+def presets(env_id: str, algo: str = "happo") -> dict[str, dict[str, Any]]:
+    """The preset for ``env_id``: ``{"ppo": agent_models kwargs, "trainer": Trainer kwargs}``.
+
+    >>> cfg = presets("mamujoco/HalfCheetah-2x3-v0", algo="happo")
+    >>> models = agent_models("mamujoco/HalfCheetah-2x3-v0", **cfg["ppo"])
+    >>> trainer = Trainer("mamujoco/HalfCheetah-2x3-v0", models, **cfg["trainer"])
+    """
+    if algo not in ALGOS:
+        raise ValueError(f"algo={algo!r} is not allowed; use one of {ALGOS}")
+    tables = _tables()
+    if env_id not in tables:
+        raise ValueError(f"no preset for env {env_id!r}; presets exist for {sorted(tables)}")
+    preset = copy.deepcopy(tables[env_id])
+    preset["trainer"]["algo"] = algo
+    policy_kwargs = preset["ppo"].get("policy_kwargs", {})
+    if "activation_fn" in policy_kwargs:
+        policy_kwargs["activation_fn"] = _ACTIVATIONS[policy_kwargs["activation_fn"]]
+    return preset
+
+
+def preset_envs() -> list[str]:
+    """The env ids that have a preset."""
+    return sorted(_tables())
+
+
+@cache
+def _tables() -> dict[str, dict[str, Any]]:
+    tables = {}
+    for name in CONFIG_FILES:
+        data = yaml.safe_load((resources.files("marl_lookahead") / "configs" / name).read_text())
+        for env_id, overrides in data["tasks"].items():
+            tables[env_id] = _merge(data["defaults"], overrides or {})
+    return tables
+
+
+def _merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``overrides`` applied recursively (neither is modified)."""
+    out = copy.deepcopy(base)
+    for key, value in overrides.items():
+        out[key] = (
+            _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+        )
+    return out

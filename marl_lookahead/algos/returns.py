@@ -1,0 +1,99 @@
+"""Return and advantage estimators: GAE and V-trace on time-major rollouts.
+
+All arrays are ``(T, n)``: T steps of n parallel envs. ``next_values[t]`` is V of the state reached by
+step t (the final state where an episode ended at t), so both estimators cut the recursion where an
+episode ended, bootstrap truncated episodes from their final state and give terminal states value 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+ADVANTAGE_MODES = ("lambda", "q")
+
+
+def gae(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    next_values: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+    gamma: float,
+    gae_lambda: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Generalized advantage estimation.
+
+    ``delta_t = r_t + gamma (1 - term_t) V(s'_t) - V(s_t)`` and
+    ``A_t = delta_t + gamma lambda (1 - done_t) A_{t+1}``.
+
+    :return: ``(returns, advantages)``, both ``(T, n)`` float64, with ``returns = A + V``.
+    """
+    r, v, nv, term, done = _as_arrays(rewards, values, next_values, terminated, truncated)
+    delta = r + gamma * (1.0 - term) * nv - v
+    adv = np.zeros_like(delta)
+    running = np.zeros(delta.shape[1])
+    for t in reversed(range(delta.shape[0])):
+        running = delta[t] + gamma * gae_lambda * (1.0 - done[t]) * running
+        adv[t] = running
+    return adv + v, adv
+
+
+def vtrace(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    next_values: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+    log_rho: np.ndarray,
+    gamma: float,
+    gae_lambda: float,
+    rho_bar: float = 1.0,
+    c_bar: float = 1.0,
+    advantage: str = "lambda",
+) -> tuple[np.ndarray, np.ndarray]:
+    """V-trace targets of the target policy from data of a behaviour policy (IMPALA, with lambda).
+
+    ``rho_t = exp(log_rho_t)`` (target / behaviour probability of the sampled action),
+    ``rhobar_t = min(rho_bar, rho_t)``, ``c_t = lambda min(c_bar, rho_t)``,
+    ``v_t - V(s_t) = rhobar_t delta_t + gamma c_t (1 - done_t) (v_{t+1} - V(s_{t+1}))``.
+
+    :param advantage: ``"lambda"``: ``A_t = v_t - V(s_t)`` (equals GAE when rho = 1);
+        ``"q"``: ``A_t = r_t + gamma v'_{t+1} - V(s_t)`` with ``v'_{t+1}`` the V-trace target of the next
+        state (``V(s'_t)`` at a truncation or the end of the batch, 0 at a termination): the advantage of
+        the sampled joint action itself, with no importance weight (equals GAE only when lambda = 1).
+    :return: ``(targets v, advantages)``, both ``(T, n)`` float64.
+    """
+    if advantage not in ADVANTAGE_MODES:
+        raise ValueError(f"advantage={advantage!r} is not allowed; use one of {ADVANTAGE_MODES}")
+    if not (rho_bar > 0 and c_bar > 0):
+        raise ValueError(f"rho_bar={rho_bar} and c_bar={c_bar} must both be > 0")
+    r, v, nv, term, done = _as_arrays(rewards, values, next_values, terminated, truncated)
+    rho = np.exp(np.asarray(log_rho, dtype=np.float64))
+    if rho.shape != r.shape:
+        raise ValueError(f"log_rho has shape {rho.shape}; expected {r.shape} like rewards")
+    rho_clipped = np.minimum(rho_bar, rho)
+    c = gae_lambda * np.minimum(c_bar, rho)
+    delta = r + gamma * (1.0 - term) * nv - v
+    correction = np.zeros_like(delta)  # v_t - V(s_t)
+    running = np.zeros(delta.shape[1])
+    for t in reversed(range(delta.shape[0])):
+        running = rho_clipped[t] * delta[t] + gamma * c[t] * (1.0 - done[t]) * running
+        correction[t] = running
+    targets = v + correction
+    if advantage == "lambda":
+        return targets, correction
+    next_targets = nv.copy()  # bootstrap value where the trajectory leaves the batch
+    next_targets[:-1] = np.where(done[:-1] > 0, nv[:-1], targets[1:])
+    return targets, r + gamma * (1.0 - term) * next_targets - v
+
+
+def _as_arrays(rewards, values, next_values, terminated, truncated):
+    r = np.asarray(rewards, dtype=np.float64)
+    if r.ndim != 2:
+        raise ValueError(f"rewards must be 2-D (T, n_envs); got shape {r.shape}")
+    arrays = [np.asarray(x, dtype=np.float64) for x in (values, next_values, terminated, truncated)]
+    for name, x in zip(("values", "next_values", "terminated", "truncated"), arrays):
+        if x.shape != r.shape:
+            raise ValueError(f"{name} has shape {x.shape}; expected {r.shape} like rewards")
+    v, nv, term, trunc = arrays
+    return r, v, nv, term, np.maximum(term, trunc)

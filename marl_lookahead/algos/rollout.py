@@ -1,0 +1,201 @@
+"""Rollout data: the per-agent :class:`RolloutBatch` record and its collection on a vectorized env."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import PPO
+
+from marl_lookahead.envs.vector import VecParallelEnv, make_vec
+
+
+@dataclass
+class AgentBatch:
+    """One agent's part of a rollout; leading axes ``(T, n)`` = (steps, envs).
+
+    :param obs: ``(T, n, *obs_shape)`` observation the action was chosen on.
+    :param next_obs: ``(T, n, *obs_shape)`` observation after the step (the ended episode's last one).
+    :param actions: ``(T, n, *act_shape)`` raw sampled actions (Box: unclipped float32, Discrete: int64).
+    :param log_prob: ``(T, n)`` log-probability of ``actions`` under the behaviour policy mu.
+    :param action_mask: reserved for per-agent action masks (discrete tasks); None here.
+    """
+
+    obs: np.ndarray
+    next_obs: np.ndarray
+    actions: np.ndarray
+    log_prob: np.ndarray
+    action_mask: np.ndarray | None = None
+
+
+@dataclass
+class RolloutBatch:
+    """Data sampled by a behaviour policy mu; shared arrays have leading axes ``(T, n)``.
+
+    :param agents: ``{agent: AgentBatch}``.
+    :param state: ``(T, n, S)`` global state before each step.
+    :param next_state: ``(T, n, S)`` global state after each step (the final state where an episode
+        ended, so truncated episodes can bootstrap from it).
+    :param reward: ``(T, n)`` shared team reward.
+    :param terminated: ``(T, n)`` bool, the episode reached a terminal state (no bootstrap).
+    :param truncated: ``(T, n)`` bool, the episode was cut by a time limit (bootstrap from next_state).
+    """
+
+    agents: dict[str, AgentBatch]
+    state: np.ndarray
+    next_state: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+
+    @property
+    def n_steps(self) -> int:
+        return self.reward.shape[0]
+
+    @property
+    def n_envs(self) -> int:
+        return self.reward.shape[1]
+
+    @property
+    def size(self) -> int:
+        return self.reward.size
+
+
+@th.no_grad()
+def sample_actions(
+    models: Mapping[str, PPO], obs: Mapping[str, np.ndarray], deterministic: bool = False
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Each agent's raw action and its log-probability on a batch of observations ``{agent: (n, ...)}``.
+
+    :return: ``(actions {agent: (n, *act_shape)}, log_probs {agent: (n,)})``.
+    """
+    actions, log_probs = {}, {}
+    for agent, model in models.items():
+        policy = model.policy
+        dist = policy.get_distribution(th.as_tensor(obs[agent], device=policy.device))
+        action = dist.get_actions(deterministic=deterministic)
+        log_probs[agent] = dist.log_prob(action).cpu().numpy()
+        actions[agent] = action.cpu().numpy().reshape(len(log_probs[agent]), *model.action_space.shape)
+    return actions, log_probs
+
+
+def env_actions(models: Mapping[str, PPO], actions: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The actions the env receives: Box actions clipped to the agent's bounds, Discrete as is."""
+    out = {}
+    for agent, action in actions.items():
+        space = models[agent].action_space
+        out[agent] = np.clip(action, space.low, space.high) if isinstance(space, spaces.Box) else action
+    return out
+
+
+class RolloutCollector:
+    """Steps a :class:`VecParallelEnv` with the agents' policies and records :class:`RolloutBatch` es.
+
+    Keeps the envs' current observations between calls (episodes continue across rollouts) and
+    the returns and lengths of the episodes in progress.
+    """
+
+    def __init__(self, vec_env: VecParallelEnv, seed: int | None = None) -> None:
+        self.vec_env = vec_env
+        self.reset(seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Reset every env (copy ``i`` seeded with ``seed + i``) and the episode counters."""
+        self.obs, info = self.vec_env.reset(seed=seed)
+        self.state = info["state"]
+        self.episode_return = np.zeros(self.vec_env.num_envs)
+        self.episode_length = np.zeros(self.vec_env.num_envs, dtype=np.int64)
+
+    def collect(
+        self, behaviour: Mapping[str, PPO], n_steps: int
+    ) -> tuple[RolloutBatch, list[tuple[float, int]]]:
+        """Run ``n_steps`` steps of every env with the behaviour policies mu.
+
+        :return: the batch and the ``(return, length)`` of every episode that ended in it.
+        """
+        for model in behaviour.values():
+            model.policy.set_training_mode(False)
+        steps, episodes = [], []
+        for _ in range(n_steps):
+            actions, log_prob = sample_actions(behaviour, self.obs)
+            obs, reward, terminated, truncated, info = self.vec_env.step(env_actions(behaviour, actions))
+            steps.append(
+                dict(
+                    obs=self.obs,
+                    next_obs=info["final_obs"],
+                    actions=actions,
+                    log_prob=log_prob,
+                    state=self.state,
+                    next_state=info["final_state"],
+                    reward=reward,
+                    terminated=terminated,
+                    truncated=truncated,
+                )
+            )
+            self.episode_return += reward
+            self.episode_length += 1
+            for i in np.flatnonzero(info["done"]):
+                episodes.append((float(self.episode_return[i]), int(self.episode_length[i])))
+                self.episode_return[i], self.episode_length[i] = 0.0, 0
+            self.obs, self.state = obs, info["state"]
+
+        def stack(key: str, agent: str | None = None) -> np.ndarray:
+            return np.stack([step[key] if agent is None else step[key][agent] for step in steps])
+
+        batch = RolloutBatch(
+            agents={
+                a: AgentBatch(*(stack(k, a) for k in ("obs", "next_obs", "actions", "log_prob")))
+                for a in behaviour
+            },
+            state=stack("state"),
+            next_state=stack("next_state"),
+            reward=stack("reward").astype(np.float64),
+            terminated=stack("terminated").astype(bool),
+            truncated=stack("truncated").astype(bool),
+        )
+        return batch, episodes
+
+
+def evaluate_policies(
+    models: Mapping[str, PPO],
+    env_id: str,
+    n_episodes: int,
+    deterministic: bool = True,
+    seed: int | None = None,
+    max_envs: int = 16,
+    **env_kwargs,
+) -> dict[str, object]:
+    """Play ``n_episodes`` full episodes (at most ``max_envs`` at once) and report their returns.
+
+    Episode ``k`` runs in an env seeded with ``seed + k``. Global torch RNG state is left untouched.
+
+    :return: ``{"mean_return", "std_return", "returns", "mean_length", "lengths"}``.
+    """
+    returns: list[float] = []
+    lengths: list[int] = []
+    with th.random.fork_rng(devices=[]):
+        while len(returns) < n_episodes:
+            n = min(max_envs, n_episodes - len(returns))
+            first = None if seed is None else seed + len(returns)
+            with make_vec(env_id, n, seed=first, **env_kwargs) as vec_env:
+                obs, _ = vec_env.reset(seed=first)
+                total, length = np.zeros(n), np.zeros(n, dtype=np.int64)
+                running = np.ones(n, dtype=bool)  # only each env's first episode counts
+                while running.any():
+                    actions, _ = sample_actions(models, obs, deterministic=deterministic)
+                    obs, reward, _, _, info = vec_env.step(env_actions(models, actions))
+                    total += np.where(running, reward, 0.0)
+                    length += running
+                    running &= ~info["done"]
+            returns += total.tolist()
+            lengths += length.tolist()
+    return {
+        "mean_return": float(np.mean(returns)),
+        "std_return": float(np.std(returns)),
+        "returns": returns,
+        "mean_length": float(np.mean(lengths)),
+        "lengths": lengths,
+    }

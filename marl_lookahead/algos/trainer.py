@@ -1,0 +1,440 @@
+"""The Trainer: SB3 PPO agents trained jointly as IPPO / MAPPO / HAPPO (paper Algorithm 1, plain form).
+
+Each iteration k collects a real rollout with the behaviour policy mu = pi^k and applies the update
+operator once: ``pi^{k+1} = psi(pi^k, pi^k)``.
+"""
+
+from __future__ import annotations
+
+import copy
+import importlib.util
+import json
+import os
+import re
+import shutil
+import sys
+import tempfile
+import time
+from collections import deque
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
+from stable_baselines3.common.logger import HumanOutputFormat, Logger, make_output_format
+from tqdm.auto import tqdm
+
+from marl_lookahead.algos.critic import CentralCritic
+from marl_lookahead.algos.policies import agent_models, check_env_spaces, check_models, shared_hyperparameters
+from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
+from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update
+from marl_lookahead.algos.utils import check_positive
+from marl_lookahead.envs.vector import BACKENDS, VecParallelEnv, make_vec
+
+CHECKPOINT_VERSION = 1
+CONFIG_FILE, RNG_FILE, CRITIC_FILE = "trainer.json", "rng.pt", "critic.pt"
+LOG_FORMATS = ("stdout", "csv", "tensorboard", "json", "log")
+_LOADABLE_OVERRIDES = ("vec_backend", "log_dir", "log_formats", "verbose", "nan_checkpoint")
+
+
+class Trainer:
+    """Train one SB3 ``PPO`` per agent of a cooperative env as IPPO, MAPPO or HAPPO.
+
+    :param env: a registered env id, e.g. ``"mamujoco/HalfCheetah-2x3-v0"``.
+    :param models: ``{agent: PPO}`` (any per-agent spaces, Box or Discrete actions); default:
+        :func:`agent_models` with SB3's defaults.
+    :param algo: ``"ippo"`` (each agent's SB3 value head on its local obs), ``"mappo"`` (simultaneous
+        update, centralized critic) or ``"happo"`` (sequential update with the factor M).
+    :param n_envs: parallel envs; one iteration collects ``n_steps * n_envs`` env steps.
+    :param n_steps: steps per env per iteration; ``gamma`` and ``gae_lambda`` likewise. None: the value
+        all models share (a conflict raises); a value here is written into every model.
+    :param fixed_order: HAPPO updates the agents in ``possible_agents`` order instead of a fresh random
+        order each iteration.
+    :param critic_kwargs: arguments of :class:`CentralCritic` (``net_arch``, ``learning_rate``, ...).
+    :param env_kwargs: passed to :func:`marl_lookahead.make` for every env copy (JSON-serializable).
+    :param vec_backend: ``"sync"`` or ``"async"`` (subprocesses).
+    :param seed: seeds the envs, the torch global RNG (action sampling) and the trainer's RNG (HAPPO
+        order, minibatches).
+    :param log_dir: folder of the csv / tensorboard logs.
+    :param log_formats: SB3 logger formats, from ``("stdout", "csv", "tensorboard", "json", "log")``.
+    :param verbose: 0 silences stdout logging.
+    :param stats_window_size: episodes averaged in ``rollout/ep_rew_mean`` and ``ep_len_mean``.
+    :param nan_checkpoint: where the last good state is saved when a loss or parameter becomes
+        non-finite (default: ``<log_dir or cwd>/nan_checkpoint``).
+    :param device: torch device of the centralized critic (and of the default models).
+    """
+
+    def __init__(
+        self,
+        env: str,
+        models: Mapping[str, PPO] | None = None,
+        algo: str = "mappo",
+        *,
+        n_envs: int = 1,
+        n_steps: int | None = None,
+        gamma: float | None = None,
+        gae_lambda: float | None = None,
+        fixed_order: bool = False,
+        critic_kwargs: dict[str, Any] | None = None,
+        env_kwargs: dict[str, Any] | None = None,
+        vec_backend: str = "sync",
+        seed: int | None = None,
+        log_dir: str | None = None,
+        log_formats: Sequence[str] = ("stdout",),
+        verbose: int = 1,
+        stats_window_size: int = 100,
+        nan_checkpoint: str | None = None,
+        device: str = "cpu",
+    ) -> None:
+        if not isinstance(env, str):
+            raise TypeError(f"env must be a registered env id (str), got {type(env).__name__}")
+        if algo not in ALGOS:
+            raise ValueError(f"algo={algo!r} is not allowed; use one of {ALGOS}")
+        if vec_backend not in BACKENDS:
+            raise ValueError(f"vec_backend={vec_backend!r} is not allowed; use one of {BACKENDS}")
+        check_positive("n_envs", n_envs, integer=True)
+        check_positive("stats_window_size", stats_window_size, integer=True)
+        if n_steps is not None:
+            check_positive("n_steps", n_steps, integer=True)
+        self.env_id, self.algo, self.n_envs, self.seed = env, algo, int(n_envs), seed
+        self.env_kwargs = dict(env_kwargs or {})
+        self.vec_backend, self.fixed_order = vec_backend, bool(fixed_order)
+        self.stats_window_size = stats_window_size
+        if seed is not None:
+            th.manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.vec_env: VecParallelEnv = make_vec(
+            env, self.n_envs, backend=vec_backend, seed=seed, **self.env_kwargs
+        )
+        try:
+            check_env_spaces(self.vec_env)
+            self.models: dict[str, PPO] = (
+                dict(models) if models is not None else agent_models(env, seed=seed, device=device)
+            )
+            check_models(self.models, self.vec_env)
+            shared = shared_hyperparameters(self.models, gamma=gamma, gae_lambda=gae_lambda, n_steps=n_steps)
+            check_positive("n_steps", shared["n_steps"], integer=True)
+            self.n_steps = int(shared["n_steps"])
+            self.update_config = UpdateConfig(algo, shared["gamma"], shared["gae_lambda"], self.fixed_order)
+            self.critic = None if algo == "ippo" else self._build_critic(critic_kwargs or {}, device)
+            self.log_dir, self.log_formats, self.verbose = log_dir, tuple(log_formats), verbose
+            self.logger = self._make_logger()
+        except Exception:
+            self.vec_env.close()
+            raise
+        self.collector = RolloutCollector(self.vec_env, seed=seed)
+        self.num_timesteps, self.iteration = 0, 0
+        self.episodes: deque[tuple[float, int]] = deque(maxlen=stats_window_size)
+        self.nan_checkpoint = nan_checkpoint
+
+    def _build_critic(self, critic_kwargs: dict[str, Any], device: str) -> CentralCritic:
+        shape = self.vec_env.state_space.shape
+        if len(shape) != 1:
+            raise ValueError(f"the env's state_space must be flat (S,) for the critic, got shape {shape}")
+        return CentralCritic(shape[0], device=device, **critic_kwargs)
+
+    def _make_logger(self) -> Logger:
+        formats = [f for f in self.log_formats if f != "stdout" or self.verbose > 0]
+        unknown = [f for f in formats if f not in LOG_FORMATS]
+        if unknown:
+            raise ValueError(f"log_formats has unknown entries {unknown}; allowed: {LOG_FORMATS}")
+        if self.log_dir is None and any(f != "stdout" for f in formats):
+            raise ValueError(f"log_formats={list(self.log_formats)} write files; pass log_dir= as well")
+        if "tensorboard" in formats and importlib.util.find_spec("tensorboard") is None:
+            raise ImportError(
+                "log_formats 'tensorboard' needs the tensorboard package: pip install tensorboard"
+            )
+        writers = [
+            HumanOutputFormat(sys.stdout) if f == "stdout" else make_output_format(f, self.log_dir)
+            for f in formats
+        ]
+        return Logger(self.log_dir, writers)
+
+    # ------------------------------------------------------------------ training
+    def learn(
+        self,
+        total_timesteps: int,
+        callback: BaseCallback | Sequence[BaseCallback] | Any = None,
+        progress_bar: bool = False,
+        log_interval: int = 1,
+    ) -> "Trainer":
+        """Train for ``total_timesteps`` more env steps (whole iterations, so it may run a little over).
+
+        :param callback: an SB3 ``BaseCallback`` (or list, or ``fn(locals, globals) -> bool``); its
+            ``on_step`` runs once per iteration, after the update; returning False stops training.
+        :param progress_bar: show a bar with steps/s and the latest mean episode return.
+        :param log_interval: dump the logger every this many iterations.
+        """
+        check_positive("total_timesteps", total_timesteps, integer=True)
+        check_positive("log_interval", log_interval, integer=True)
+        end = self.num_timesteps + int(total_timesteps)
+        start_steps, start_time = self.num_timesteps, time.perf_counter()
+        callback = self._init_callback(callback)
+        callback.on_training_start(locals(), globals())
+        bar = tqdm(total=int(total_timesteps), unit="steps", disable=not progress_bar)
+        try:
+            while self.num_timesteps < end:
+                self._set_progress(end)
+                last_good = self._snapshot()
+                try:
+                    batch, stats = self._iteration(callback)
+                except NonFiniteError as error:
+                    self._stop_on_non_finite(error, last_good)
+                self._record(batch, stats, start_steps, start_time)
+                if self.iteration % log_interval == 0:
+                    self.logger.dump(step=self.num_timesteps)
+                bar.update(batch.size)
+                if self.episodes:
+                    bar.set_postfix(ep_rew_mean=f"{self._ep_rew_mean():.3g}")
+                callback.update_locals(locals())
+                if not callback.on_step():
+                    break
+        finally:
+            bar.close()
+        callback.on_training_end()
+        for model in self.models.values():
+            model.num_timesteps = self.num_timesteps
+        return self
+
+    def _iteration(self, callback: BaseCallback) -> tuple[RolloutBatch, UpdateStats]:
+        """Iteration k of the paper's Algorithm 1 in its plain form (no lookahead): mu = pi^k."""
+        behaviour = self.models
+        callback.on_rollout_start()
+        batch, episodes = self.collector.collect(behaviour, self.n_steps)  # sample trajectories with mu
+        self.num_timesteps += batch.size
+        self.episodes.extend(episodes)
+        callback.update_locals(locals())
+        callback.on_rollout_end()
+        # pi^{k+1} = psi(mu, pi^k), here with mu = pi^k
+        self.models, stats = update(self.models, self.critic, batch, self.update_config, self.rng)
+        self.iteration += 1
+        return batch, stats
+
+    def _set_progress(self, end: int) -> None:
+        """SB3's schedule clock: progress remaining goes 1 -> 0 over the current ``learn`` call's end."""
+        for model in self.models.values():
+            model.num_timesteps = self.num_timesteps
+            model._current_progress_remaining = 1.0 - self.num_timesteps / end
+
+    def _init_callback(self, callback: Any) -> BaseCallback:
+        if isinstance(callback, list):
+            callback = CallbackList(callback)
+        elif callback is None or not isinstance(callback, BaseCallback):
+            if callback is not None and not callable(callback):
+                raise TypeError(
+                    f"callback must be a BaseCallback, a list of them or a callable, got {callback!r}"
+                )
+            callback = ConvertCallback(callback)
+        callback.init_callback(self)
+        return callback
+
+    def get_env(self) -> VecParallelEnv:
+        """The training envs (what SB3 callbacks see as ``training_env``)."""
+        return self.vec_env
+
+    def _ep_rew_mean(self) -> float:
+        return float(np.mean([r for r, _ in self.episodes]))
+
+    def _record(self, batch: RolloutBatch, stats: UpdateStats, start_steps: int, start_time: float) -> None:
+        log = self.logger.record
+        if self.episodes:
+            log("rollout/ep_rew_mean", self._ep_rew_mean())
+            log("rollout/ep_len_mean", float(np.mean([n for _, n in self.episodes])))
+        for agent, part in batch.agents.items():  # the env receives Box actions clipped to the bounds
+            space = self.models[agent].action_space
+            if isinstance(space, spaces.Box):
+                outside = (part.actions < space.low) | (part.actions > space.high)
+                log(f"rollout/{agent}/clipped_action_fraction", float(outside.mean()))
+        elapsed = max(time.perf_counter() - start_time, 1e-9)
+        log("time/fps", int((self.num_timesteps - start_steps) / elapsed))
+        log("time/iterations", self.iteration, exclude="tensorboard")
+        log("time/time_elapsed", int(elapsed), exclude="tensorboard")
+        log("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        for agent, values in stats.agents.items():
+            for key, value in values.items():
+                log(f"train/{agent}/{key}", value)
+        if stats.critic:
+            log("train/critic_loss", stats.critic["loss"])
+            log("train/explained_variance", stats.critic["explained_variance"])
+        if self.algo == "happo":
+            log("train/order", " ".join(stats.order), exclude=("tensorboard", "csv"))
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(
+        self, n_episodes: int = 10, deterministic: bool = True, seed: int | None = None
+    ) -> dict[str, Any]:
+        """Play ``n_episodes`` fresh episodes with the current policies (training is not disturbed).
+
+        :param seed: episode ``k`` is seeded ``seed + k`` (default: the trainer's seed).
+        :return: ``{"mean_return", "std_return", "returns", "mean_length", "lengths"}``.
+        """
+        check_positive("n_episodes", n_episodes, integer=True)
+        seed = self.seed if seed is None else seed
+        return evaluate_policies(self.models, self.env_id, n_episodes, deterministic, seed, **self.env_kwargs)
+
+    # ------------------------------------------------------------------ checkpoints
+    def _config(self) -> dict[str, Any]:
+        return dict(
+            env=self.env_id,
+            algo=self.algo,
+            n_envs=self.n_envs,
+            n_steps=self.n_steps,
+            gamma=self.update_config.gamma,
+            gae_lambda=self.update_config.gae_lambda,
+            fixed_order=self.fixed_order,
+            critic_kwargs=(
+                None
+                if self.critic is None
+                else {k: v for k, v in self.critic.config.items() if k != "state_dim"}
+            ),
+            env_kwargs=self.env_kwargs,
+            vec_backend=self.vec_backend,
+            seed=self.seed,
+            log_dir=self.log_dir,
+            log_formats=list(self.log_formats),
+            verbose=self.verbose,
+            stats_window_size=self.stats_window_size,
+            nan_checkpoint=self.nan_checkpoint,
+        )
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write a resumable checkpoint directory atomically (a temp dir renamed into place).
+
+        Contents: ``<agent>.zip`` per agent (plain SB3, ``num_timesteps`` set), ``critic.pt`` (weights,
+        optimizer, value-norm statistics; not for IPPO), ``rng.pt`` and ``trainer.json``.
+        """
+        path = Path(path)
+        for agent in self.models:
+            if not re.fullmatch(r"[A-Za-z0-9_.\-]+", agent):
+                raise ValueError(f"agent name {agent!r} cannot be a file name; use letters, digits, _ . -")
+        state = dict(
+            version=CHECKPOINT_VERSION,
+            config=self._config(),
+            agents=list(self.models),
+            num_timesteps=self.num_timesteps,
+            iteration=self.iteration,
+            episodes=list(self.episodes),
+        )
+        try:
+            text = json.dumps(state, indent=2)
+        except TypeError as error:
+            raise TypeError(
+                f"the trainer config must be JSON-serializable to save it (env_kwargs?): {error}"
+            ) from None
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+        try:
+            for agent, model in self.models.items():
+                model.num_timesteps = self.num_timesteps
+                model.save(tmp / f"{agent}.zip")
+            if self.critic is not None:
+                th.save(self.critic.checkpoint(), tmp / CRITIC_FILE)
+            th.save({"torch": th.get_rng_state(), "numpy": self.rng.bit_generator.state}, tmp / RNG_FILE)
+            (tmp / CONFIG_FILE).write_text(text)
+            old = path.with_name(f".{path.name}.old-{os.getpid()}")
+            if path.exists():
+                path.rename(old)
+            tmp.rename(path)
+            shutil.rmtree(old, ignore_errors=True)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, device: str = "cpu", **overrides: Any) -> "Trainer":
+        """Rebuild a trainer from :meth:`save` so that training continues as if never interrupted.
+
+        The envs are reset at load (episodes in progress at the save restart); everything else (weights,
+        optimizers, value norm, RNG streams, counters) resumes exactly.
+
+        :param overrides: any of ``vec_backend``, ``log_dir``, ``log_formats``, ``verbose``,
+            ``nan_checkpoint``.
+        """
+        path = Path(path)
+        bad = sorted(set(overrides) - set(_LOADABLE_OVERRIDES))
+        if bad:
+            raise ValueError(f"Trainer.load cannot override {bad}; allowed: {list(_LOADABLE_OVERRIDES)}")
+        if not (path / CONFIG_FILE).is_file():
+            raise FileNotFoundError(f"{path} is not a Trainer checkpoint: {CONFIG_FILE} is missing")
+        state = json.loads((path / CONFIG_FILE).read_text())
+        if state.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(f"{path}: checkpoint version {state.get('version')} is not {CHECKPOINT_VERSION}")
+        config = {**state["config"], **overrides}
+        needed = [f"{agent}.zip" for agent in state["agents"]] + [RNG_FILE]
+        if config["algo"] != "ippo":
+            needed.append(CRITIC_FILE)
+        missing = [name for name in needed if not (path / name).is_file()]
+        if missing:
+            raise FileNotFoundError(f"checkpoint {path} is incomplete: missing {missing}")
+        models = {agent: PPO.load(path / f"{agent}.zip", device=device) for agent in state["agents"]}
+        try:
+            trainer = cls(config.pop("env"), models, device=device, **config)
+        except (ValueError, TypeError) as error:
+            raise ValueError(
+                f"checkpoint {path} does not fit env {state['config']['env']!r}: {error}"
+            ) from error
+        if trainer.critic is not None:
+            trainer.critic.restore(th.load(path / CRITIC_FILE, weights_only=False))
+        trainer.num_timesteps, trainer.iteration = state["num_timesteps"], state["iteration"]
+        trainer.episodes.extend(tuple(e) for e in state["episodes"])
+        seed = None if trainer.seed is None else trainer.seed + trainer.num_timesteps
+        trainer.collector.reset(seed)
+        rng_state = th.load(path / RNG_FILE, weights_only=False)
+        trainer.rng.bit_generator.state = rng_state["numpy"]
+        th.set_rng_state(rng_state["torch"])  # last: PPO.load reseeds the global RNG
+        return trainer
+
+    # ------------------------------------------------------------------ non-finite values
+    def _snapshot(self) -> dict[str, Any]:
+        """An in-memory copy of everything :meth:`save` writes, taken before an iteration."""
+        return copy.deepcopy(
+            dict(
+                policies={
+                    a: (m.policy.state_dict(), m.policy.optimizer.state_dict())
+                    for a, m in self.models.items()
+                },
+                critic=None if self.critic is None else self.critic.checkpoint(),
+                torch=th.get_rng_state(),
+                numpy=self.rng.bit_generator.state,
+                num_timesteps=self.num_timesteps,
+                iteration=self.iteration,
+                episodes=list(self.episodes),
+            )
+        )
+
+    def _stop_on_non_finite(self, error: NonFiniteError, last_good: dict[str, Any]) -> None:
+        for agent, (weights, optimizer) in last_good["policies"].items():
+            self.models[agent].policy.load_state_dict(weights)
+            self.models[agent].policy.optimizer.load_state_dict(optimizer)
+        if self.critic is not None:
+            self.critic.restore(last_good["critic"])
+        th.set_rng_state(last_good["torch"])
+        self.rng.bit_generator.state = last_good["numpy"]
+        self.num_timesteps, self.iteration = last_good["num_timesteps"], last_good["iteration"]
+        self.episodes.clear()
+        self.episodes.extend(last_good["episodes"])
+        target = self.nan_checkpoint or os.path.join(self.log_dir or os.getcwd(), "nan_checkpoint")
+        self.save(target)
+        failed = self.iteration + 1  # 1-based, like time/iterations
+        raise NonFiniteError(
+            f"training stopped in iteration {failed} (after {self.num_timesteps} good steps): {error}; "
+            f"the last good state is saved in {target}",
+            error.agent,
+            failed,
+            target,
+        ) from error
+
+    def close(self) -> None:
+        """Close the envs."""
+        self.vec_env.close()
+
+    def __enter__(self) -> "Trainer":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

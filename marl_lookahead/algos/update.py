@@ -1,0 +1,347 @@
+"""The update operator psi(mu, pi^k): one trust-region round from the start policies pi^k on data of mu.
+
+Plain IPPO / MAPPO / HAPPO is ``psi(pi^k, pi^k)``; the lookahead calls the same function twice. For each
+agent i, in the update order:
+
+    r_i   = pi_i(a_i|o_i) / start_i(a_i|o_i)             ratio inside the trust region around pi^k
+    w_i   = min(is_clip, start_i(a_i|o_i) / mu_i(a_i|o_i))   behaviour correction (1 when mu = start)
+    M     = prod_{j updated before i} new_j(a_j|o_j) / mu_j(a_j|o_j)   HAPPO factor (1 for MAPPO / IPPO)
+    L_i   = -mean(M w_i min(r_i A, clip(r_i, 1 - eps, 1 + eps) A)) - c_ent H(pi_i)
+
+with A the V-trace advantage of pi^k (GAE when mu = start), computed once for the batch from the joint
+ratio rho = prod_i start_i / mu_i. ``clip_around="behaviour"`` instead uses r_i = pi_i / mu_i and w_i = 1.
+The centralized critic (MAPPO / HAPPO) is then fitted on the V-trace targets; IPPO trains each agent's own
+SB3 value head on its local observations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import PPO
+from stable_baselines3.common.utils import explained_variance, update_learning_rate
+
+from marl_lookahead.algos.critic import CentralCritic
+from marl_lookahead.algos.returns import ADVANTAGE_MODES, vtrace
+from marl_lookahead.algos.rollout import RolloutBatch
+from marl_lookahead.algos.utils import check_fraction, check_positive, minibatches
+
+ALGOS = ("ippo", "mappo", "happo")
+CLIP_AROUND = ("start", "behaviour")
+
+
+class NonFiniteError(FloatingPointError):
+    """A loss or parameter became NaN/inf.
+
+    :param agent: where (``"critic"`` for the centralized critic).
+    :param iteration: the trainer iteration, when raised by the trainer.
+    :param checkpoint: the directory holding the last good state, when the trainer saved one.
+    """
+
+    def __init__(
+        self, message: str, agent: str, iteration: int | None = None, checkpoint: str | None = None
+    ) -> None:
+        super().__init__(message)
+        self.agent, self.iteration, self.checkpoint = agent, iteration, checkpoint
+
+
+@dataclass(frozen=True)
+class UpdateConfig:
+    """Settings of psi shared by all agents (per-agent PPO hyperparameters live on the models).
+
+    :param algo: ``"ippo"``, ``"mappo"`` or ``"happo"``.
+    :param gamma: discount.
+    :param gae_lambda: lambda of GAE / V-trace.
+    :param fixed_order: HAPPO updates agents in ``possible_agents`` order instead of a fresh random one.
+    :param rho_bar: V-trace truncation of the joint ratio in the TD term.
+    :param c_bar: V-trace truncation of the joint ratio in the trace.
+    :param advantage: ``"lambda"`` (v_t - V(s_t), GAE when mu = start) or ``"q"`` (see ``returns.vtrace``).
+    :param is_clip: upper bound of the behaviour weight w_i.
+    :param clip_around: trust region around the start policy (``"start"``) or the behaviour (``"behaviour"``).
+    :param factor_clip: if set, HAPPO's factor M is clipped to ``[1 / factor_clip, factor_clip]``.
+    """
+
+    algo: str = "mappo"
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    fixed_order: bool = False
+    rho_bar: float = 1.0
+    c_bar: float = 1.0
+    advantage: str = "lambda"
+    is_clip: float = 1.0
+    clip_around: str = "start"
+    factor_clip: float | None = None
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("algo", ALGOS), ("advantage", ADVANTAGE_MODES), ("clip_around", CLIP_AROUND)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}={getattr(self, name)!r} is not allowed; use one of {allowed}")
+        check_fraction("gamma", self.gamma)
+        check_fraction("gae_lambda", self.gae_lambda)
+        for name in ("rho_bar", "c_bar", "is_clip"):
+            check_positive(name, getattr(self, name))
+        if self.factor_clip is not None and not (
+            isinstance(self.factor_clip, (int, float)) and self.factor_clip > 1
+        ):
+            raise ValueError(f"factor_clip={self.factor_clip!r} is not allowed; use None or a number > 1")
+
+
+@dataclass
+class UpdateStats:
+    """What one psi call did: per-agent actor stats, critic stats, the order and the joint ratio."""
+
+    agents: dict[str, dict[str, float]] = field(default_factory=dict)
+    critic: dict[str, float] = field(default_factory=dict)
+    order: list[str] = field(default_factory=list)
+    rho: dict[str, float] = field(default_factory=dict)
+
+
+def update(
+    start_policies: Mapping[str, PPO],
+    critic: CentralCritic | None,
+    batch: RolloutBatch,
+    config: UpdateConfig,
+    rng: np.random.Generator,
+    train_critic: bool = True,
+) -> tuple[dict[str, PPO], UpdateStats]:
+    """psi(mu, pi^k): update ``start_policies`` (pi^k, changed in place) on ``batch`` sampled by mu.
+
+    mu enters only through ``batch.agents[i].log_prob``. Each agent's SB3 hyperparameters are honoured
+    (``learning_rate`` and ``clip_range`` schedules at the model's ``_current_progress_remaining``,
+    ``ent_coef``, ``n_epochs``, ``batch_size``, ``max_grad_norm``, ``normalize_advantage``, ``target_kl``;
+    for IPPO also ``vf_coef`` and ``clip_range_vf``).
+
+    :param critic: the centralized critic (MAPPO / HAPPO); None for IPPO.
+    :param rng: draws the HAPPO order and the minibatches.
+    :param train_critic: fit the critic (IPPO: the value heads) on the V-trace targets.
+    :return: ``(new_policies, stats)``; ``new_policies`` are the ``start_policies`` objects, updated.
+    """
+    agents = list(start_policies)
+    _check_inputs(start_policies, critic, batch, config)
+    data = {agent: _agent_tensors(start_policies[agent], batch, agent) for agent in agents}
+    mu_logp = {agent: data[agent][2] for agent in agents}
+    start_logp = {agent: _log_prob(start_policies[agent], *data[agent][:2]) for agent in agents}
+
+    # V-trace of pi^k from data of mu, with the joint ratio rho = prod_i start_i / mu_i
+    log_rho = sum((start_logp[a] - mu_logp[a]).double().cpu().numpy() for a in agents)
+    log_rho = log_rho.reshape(batch.reward.shape)
+    values, estimates = _value_estimates(start_policies, critic, batch, log_rho, config)
+    rho = np.exp(log_rho)
+    stats = UpdateStats(rho={"mean": float(rho.mean()), "max": float(rho.max())})
+    stats.rho["truncated_fraction"] = float(np.mean(rho > config.rho_bar))
+
+    order = agents
+    if config.algo == "happo" and not config.fixed_order:
+        order = [agents[i] for i in rng.permutation(len(agents))]
+    stats.order = list(order)
+    factor = th.ones(batch.size, dtype=th.float64)  # M: prod over agents updated so far of new_j / mu_j
+    for agent in order:
+        model = start_policies[agent]
+        obs, actions, logp_mu = data[agent]
+        if config.clip_around == "start":  # r_i = pi_i / start_i,  w_i = min(is_clip, start_i / mu_i)
+            ref_logp = start_logp[agent]
+            weight = th.exp(start_logp[agent] - logp_mu).clamp(max=config.is_clip)
+        else:  # r_i = pi_i / mu_i,  w_i = 1
+            ref_logp, weight = logp_mu, th.ones_like(logp_mu)
+        m = factor if config.factor_clip is None else factor.clamp(1 / config.factor_clip, config.factor_clip)
+        targets, advantages = estimates[agent]
+        value_head = None  # IPPO trains the agent's own value head on its targets alongside the actor
+        if config.algo == "ippo" and train_critic:
+            value_head = (_flat(targets, model), _flat(values[agent], model))
+        adv = _flat(advantages, model)
+        stats.agents[agent] = _train_actor(
+            agent, model, obs, actions, ref_logp, weight, m.to(ref_logp), adv, rng, value_head
+        )
+        new_logp = _log_prob(model, obs, actions)
+        d = (new_logp - start_logp[agent]).double()
+        stats.agents[agent].update(
+            approx_kl=float(((th.exp(d) - 1) - d).mean()),  # KL(start || new), estimated on the batch
+            factor_mean=float(m.mean()),
+            factor_max=float(m.max()),
+            weight_mean=float(weight.mean()),
+            weight_max=float(weight.max()),
+        )
+        if config.algo == "happo":
+            factor = factor * th.exp(new_logp - logp_mu).double().cpu()
+
+    if train_critic:
+        stats.critic = _fit_values(critic, batch, values, estimates, stats, config, rng)
+    return dict(start_policies), stats
+
+
+def _check_inputs(
+    start_policies: Mapping[str, PPO], critic: CentralCritic | None, batch: RolloutBatch, config: UpdateConfig
+) -> None:
+    if (critic is None) != (config.algo == "ippo"):
+        raise ValueError(f"algo={config.algo!r} needs {'no critic' if config.algo == 'ippo' else 'a critic'}")
+    if set(batch.agents) != set(start_policies):
+        raise ValueError(
+            f"batch agents {sorted(batch.agents)} differ from the policies' {sorted(start_policies)}"
+        )
+    for agent, part in batch.agents.items():
+        if part.action_mask is not None:
+            raise ValueError(f"{agent}: action masks are not supported by this update yet")
+
+
+def _value_estimates(
+    start_policies: Mapping[str, PPO],
+    critic: CentralCritic | None,
+    batch: RolloutBatch,
+    log_rho: np.ndarray,
+    config: UpdateConfig,
+) -> tuple[dict[str, np.ndarray], dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """Per agent: V(s_t) and the V-trace ``(targets, advantages)``, all ``(T, n)``.
+
+    MAPPO / HAPPO: one centralized V(state) shared by every agent; IPPO: each agent's own SB3 value head
+    on its local observations.
+    """
+
+    def vtrace_of(v: np.ndarray, next_v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        data = (batch.reward, v, next_v, batch.terminated, batch.truncated, log_rho)
+        return vtrace(*data, config.gamma, config.gae_lambda, config.rho_bar, config.c_bar, config.advantage)
+
+    if config.algo == "ippo":
+        values = {a: _predict_values(m, batch.agents[a].obs) for a, m in start_policies.items()}
+        return values, {
+            a: vtrace_of(values[a], _predict_values(m, batch.agents[a].next_obs))
+            for a, m in start_policies.items()
+        }
+    v = critic.predict(batch.state)
+    shared = vtrace_of(v, critic.predict(batch.next_state))
+    return {a: v for a in start_policies}, {a: shared for a in start_policies}
+
+
+def _fit_values(
+    critic: CentralCritic | None,
+    batch: RolloutBatch,
+    values: dict[str, np.ndarray],
+    estimates: dict[str, tuple[np.ndarray, np.ndarray]],
+    stats: UpdateStats,
+    config: UpdateConfig,
+    rng: np.random.Generator,
+) -> dict[str, float]:
+    """Fit the centralized critic on the V-trace targets (IPPO: report what the value heads did)."""
+    if config.algo == "ippo":
+        agents = list(values)
+        predicted = np.concatenate([values[a].ravel() for a in agents])
+        targets = np.concatenate([estimates[a][0].ravel() for a in agents])
+        loss = np.mean([stats.agents[a]["value_loss"] for a in agents])
+        return {"loss": float(loss), "explained_variance": float(explained_variance(predicted, targets))}
+    targets = next(iter(estimates.values()))[0]
+    result = critic.fit(batch.state.reshape(batch.size, -1), targets.ravel(), rng)
+    _check_finite("critic", critic.parameters(), "parameters")
+    return result
+
+
+def _train_actor(
+    agent: str,
+    model: PPO,
+    obs: th.Tensor,
+    actions: th.Tensor,
+    ref_logp: th.Tensor,
+    weight: th.Tensor,
+    factor: th.Tensor,
+    advantages: th.Tensor,
+    rng: np.random.Generator,
+    value_targets: tuple[th.Tensor, th.Tensor] | None,
+) -> dict[str, float]:
+    """Minibatch epochs of one agent's clipped surrogate (plus its value head for IPPO)."""
+    policy = model.policy
+    policy.set_training_mode(True)
+    progress = model._current_progress_remaining
+    update_learning_rate(policy.optimizer, model.lr_schedule(progress))
+    eps = model.clip_range(progress)
+    eps_vf = model.clip_range_vf(progress) if model.clip_range_vf is not None else None
+    if model.normalize_advantage and len(advantages) > 1:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    policy_losses, value_losses, entropies, clip_fractions = [], [], [], []
+    stop = False
+    for _ in range(model.n_epochs):
+        for idx in minibatches(len(advantages), model.batch_size, rng):
+            idx = th.as_tensor(idx, device=advantages.device)
+            if value_targets is None:
+                dist = policy.get_distribution(obs[idx])
+                logp, entropy = dist.log_prob(actions[idx]), dist.entropy()
+            else:
+                values, logp, entropy = policy.evaluate_actions(obs[idx], actions[idx])
+            log_ratio = logp - ref_logp[idx]
+            ratio = th.exp(log_ratio)
+            adv = advantages[idx]
+            surrogate = th.min(ratio * adv, th.clamp(ratio, 1 - eps, 1 + eps) * adv)
+            policy_loss = -(factor[idx] * weight[idx] * surrogate).mean()
+            entropy_mean = entropy.mean() if entropy is not None else -logp.mean()
+            loss = policy_loss - model.ent_coef * entropy_mean
+            if value_targets is not None:
+                target, old = value_targets[0][idx], value_targets[1][idx]
+                values = values.flatten()
+                if eps_vf is not None:
+                    values = old + th.clamp(values - old, -eps_vf, eps_vf)
+                value_loss = th.nn.functional.mse_loss(target, values)
+                loss = loss + model.vf_coef * value_loss
+                value_losses.append(value_loss.item())
+            if not th.isfinite(loss):
+                raise NonFiniteError(f"{agent}: the actor loss is {loss.item()}", agent)
+            policy_losses.append(policy_loss.item())
+            entropies.append(entropy_mean.item())
+            clip_fractions.append(((ratio - 1).abs() > eps).float().mean().item())
+            if model.target_kl is not None:  # SB3's early stop, checked before the step
+                with th.no_grad():
+                    stop = ((ratio - 1) - log_ratio).mean().item() > 1.5 * model.target_kl
+                if stop:
+                    break
+            policy.optimizer.zero_grad()
+            loss.backward()
+            th.nn.utils.clip_grad_norm_(policy.parameters(), model.max_grad_norm)
+            policy.optimizer.step()
+        if stop:
+            break
+    _check_finite(agent, policy.parameters(), "policy parameters")
+    policy.set_training_mode(False)
+    stats = {
+        "policy_loss": float(np.mean(policy_losses)),
+        "entropy": float(np.mean(entropies)),
+        "clip_fraction": float(np.mean(clip_fractions)),
+        "learning_rate": float(model.lr_schedule(progress)),
+        "clip_range": float(eps),
+    }
+    if value_losses:
+        stats["value_loss"] = float(np.mean(value_losses))
+    return stats
+
+
+def _agent_tensors(model: PPO, batch: RolloutBatch, agent: str) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+    """Flat ``(N, ...)`` tensors of one agent's observations, actions and behaviour log-probs."""
+    part, n, device = batch.agents[agent], batch.size, model.policy.device
+    obs = th.as_tensor(part.obs.reshape(n, *part.obs.shape[2:]), device=device)
+    actions = th.as_tensor(part.actions.reshape(n, *part.actions.shape[2:]), device=device)
+    if isinstance(model.action_space, spaces.Discrete):
+        actions = actions.long()
+    logp = th.as_tensor(part.log_prob.reshape(n), device=device, dtype=th.float32)
+    return obs, actions, logp
+
+
+@th.no_grad()
+def _log_prob(model: PPO, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    return model.policy.get_distribution(obs).log_prob(actions)
+
+
+@th.no_grad()
+def _predict_values(model: PPO, obs: np.ndarray) -> np.ndarray:
+    """The agent's own SB3 value head on ``(T, n, *obs_shape)`` -> ``(T, n)`` float64."""
+    t, n = obs.shape[:2]
+    flat = th.as_tensor(obs.reshape(t * n, *obs.shape[2:]), device=model.policy.device)
+    return model.policy.predict_values(flat).double().cpu().numpy().reshape(t, n)
+
+
+def _flat(array: np.ndarray, model: PPO) -> th.Tensor:
+    return th.as_tensor(array.ravel(), dtype=th.float32, device=model.policy.device)
+
+
+def _check_finite(agent: str, parameters: Any, what: str) -> None:
+    if not all(th.isfinite(p).all() for p in parameters):
+        raise NonFiniteError(f"{agent}: non-finite {what} after the update", agent)

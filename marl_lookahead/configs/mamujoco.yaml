@@ -1,0 +1,48 @@
+# HAPPO reference hyperparameters for the paper's MA-MuJoCo tasks (HARL's tuned MA-MuJoCo configs).
+# MAPPO and IPPO use the same values. `ppo` goes to agent_models / PPO, `trainer` to Trainer.
+# One iteration = n_envs * n_steps = 4000 steps; batch_size 4000 is "1 minibatch".
+# HARL's actors also use LayerNorm and a sigmoid-parametrised std, which stock SB3 MlpPolicy lacks:
+# log_std_init -1.0 gives their initial std of about 0.37.
+defaults:
+  ppo:
+    learning_rate: 5.0e-4
+    n_steps: 200
+    batch_size: 4000
+    n_epochs: 5
+    clip_range: 0.2
+    ent_coef: 0.01
+    max_grad_norm: 10.0
+    gamma: 0.99
+    gae_lambda: 0.95
+    policy_kwargs:
+      net_arch: [128, 128, 128]
+      activation_fn: relu
+      log_std_init: -1.0
+  trainer:
+    n_envs: 20
+    critic_kwargs:
+      net_arch: [128, 128, 128]
+      activation: relu
+      learning_rate: 5.0e-4
+      n_epochs: 5
+      batch_size: 4000
+      max_grad_norm: 10.0
+      value_norm: true
+      clip_range_vf: 0.2
+      huber_delta: 10.0
+
+tasks:
+  mamujoco/HalfCheetah-2x3-v0:
+    ppo: {clip_range: 0.05, n_epochs: 15}
+    trainer: {critic_kwargs: {clip_range_vf: 0.05, n_epochs: 15}}
+  mamujoco/HalfCheetah-6x1-v0: {}
+  mamujoco/Ant-2x4-v0: {}
+  mamujoco/Ant-4x2-v0:
+    ppo: {clip_range: 0.1, ent_coef: 0.0}
+    trainer: {critic_kwargs: {clip_range_vf: 0.1}}
+  mamujoco/Walker2d-2x3-v0:
+    ppo: {clip_range: 0.05, learning_rate: 1.0e-3, batch_size: 2000, ent_coef: 0.0}
+    trainer: {critic_kwargs: {clip_range_vf: 0.05, learning_rate: 1.0e-3, batch_size: 2000}}
+  mamujoco/Hopper-3x1-v0:
+    ppo: {clip_range: 0.05, n_epochs: 10}
+    trainer: {critic_kwargs: {clip_range_vf: 0.05, n_epochs: 10}}

@@ -1,0 +1,26 @@
+# Small, fast settings for the one-step toy games: each learns its optimum in seconds on one CPU core.
+# One iteration = n_envs one-step episodes.
+defaults:
+  ppo:
+    learning_rate: 3.0e-3
+    n_steps: 1
+    batch_size: 64
+    n_epochs: 5
+    clip_range: 0.2
+    ent_coef: 0.0
+    max_grad_norm: 0.5
+    gamma: 0.99
+    gae_lambda: 0.95
+    policy_kwargs:
+      net_arch: [32]
+  trainer:
+    n_envs: 64
+    critic_kwargs:
+      net_arch: [32]
+      learning_rate: 3.0e-3
+      n_epochs: 5
+      batch_size: 64
+
+tasks:
+  toy/TwoVariable-v0: {}
+  toy/CookPurchaser-v0: {}

@@ -1,0 +1,350 @@
+"""A probabilistic ensemble dynamics model (paper section 3.3, eq. 15-17).
+
+``E`` Gaussian MLPs map the normalized ``(s, a)`` to the mean and log-variance of the normalized
+``(Delta s, r)``; all members run in one batched forward. Training minimizes the Gaussian NLL of
+eq. 16 + 17 per member (plus a small penalty on the learned log-variance bounds), each member on its
+own shuffle, with a holdout split, early stopping on the holdout NLL and per-member best snapshots.
+``nll_beta`` (default 0.5; 0 is the paper's plain NLL) weights each dim's NLL term by its predicted
+variance to the power beta, held constant in the gradient: same minimizers, but near-deterministic
+dims (e.g. Ant's mostly-zero contact forces) no longer starve the rest (on Ant 2x4 after 10 epochs
+the 27 body dims reach a normalized MSE of 0.38 instead of 0.91, the reward R^2 0.63 instead of 0.06).
+The ``elites`` members with the lowest holdout MSE are used for prediction. For envs without
+``is_terminal`` an ensemble of termination classifiers on the next state is fitted with it (binary
+cross-entropy on the terminated flag), and for envs without ``obs_indices`` a :class:`ProjectionNet`
+(eq. 18).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from marl_lookahead.model.buffer import ReplayBuffer
+from marl_lookahead.model.layers import EnsembleMLP, GaussianEnsemble, Normalizer, gaussian_nll
+from marl_lookahead.model.projection import ProjectionNet, ProjectionReport
+from marl_lookahead.model.signature import EnvSignature, env_method
+from marl_lookahead.model.training import Trainable, split_indices, train_members
+
+
+@dataclass
+class FitReport:
+    """What :meth:`DynamicsEnsemble.fit` did and how good the result is on the holdout rows.
+
+    ``holdout_loss[0]`` is before training, then one value per epoch (mean over members of the plain
+    NLL); ``train_loss`` is the per-epoch mean training objective (beta-weighted NLL + bound penalty).
+    ``holdout_mse`` (per member) and ``state_mse`` are in
+    normalized target units (``state_mse``: the elite-mean prediction of Delta s, averaged over state
+    dims; 1.0 means no better than predicting the mean); ``reward_r2`` is on raw rewards;
+    ``termination_accuracy`` is the holdout accuracy of the termination classifiers, when learned.
+    """
+
+    epochs: int
+    steps: int
+    seconds: float
+    train_loss: list[float]
+    holdout_loss: list[float]
+    holdout_mse: list[float]
+    elites: list[int]
+    state_mse: float
+    reward_r2: float
+    termination_accuracy: float | None
+    projection: ProjectionReport | None
+    stopped_early: bool
+
+
+@dataclass
+class ModelStep:
+    """One predicted step for B rows: next states (B, S) in the input dtype, rewards (B,) and the
+    ensemble disagreement (B,)."""
+
+    next_states: torch.Tensor
+    rewards: torch.Tensor
+    disagreement: torch.Tensor
+
+
+class _DynamicsModule(nn.Module):
+    def __init__(
+        self,
+        signature: EnvSignature,
+        members: int,
+        elites: int,
+        hidden: Sequence[int],
+        termination_hidden: Sequence[int] | None,
+        generator: torch.Generator,
+    ) -> None:
+        super().__init__()
+        s = signature.state_dim
+        in_dim = s + signature.action_input_dim
+        self.gaussian = GaussianEnsemble(members, in_dim, s + 1, hidden, generator)
+        self.termination = (
+            None if termination_hidden is None else EnsembleMLP(members, s, 1, termination_hidden, generator)
+        )
+        self.input_norm = Normalizer((in_dim,))
+        self.state_norm = Normalizer((s,))
+        self.target_norm = Normalizer((s + 1,), constant_scale=1e-6)
+        for name in ("state_low", "state_high"):
+            self.register_buffer(name, torch.zeros(s))
+        self.register_buffer("elites", torch.arange(elites))
+        self.register_buffer("fitted", torch.tensor(False))
+
+
+class DynamicsEnsemble(Trainable):
+    """``members`` Gaussian MLPs (s, a) -> (Delta s, r); predictions use the ``elites`` best members.
+
+    Disagreement is the root mean over target dims of the elite means' variance, in normalized units.
+    """
+
+    def __init__(
+        self,
+        signature: EnvSignature,
+        members: int = 7,
+        elites: int = 5,
+        hidden: Sequence[int] = (200, 200, 200, 200),
+        termination_hidden: Sequence[int] | None = None,
+        projection_hidden: Sequence[int] | None = None,
+        lr: float = 1e-3,
+        weight_decay: float = 1e-5,
+        bound_reg: float = 0.01,
+        nll_beta: float = 0.5,
+        seed: int = 0,
+    ) -> None:
+        if not isinstance(members, int) or members < 1:
+            raise ValueError(f"members must be a positive integer, got {members!r}")
+        if not isinstance(elites, int) or not 1 <= elites <= members:
+            raise ValueError(f"elites must be an integer in [1, members={members}], got {elites!r}")
+        self.config = {
+            "signature": signature.to_dict(),
+            "members": members,
+            "elites": elites,
+            "hidden": list(hidden),
+            "termination_hidden": None if termination_hidden is None else list(termination_hidden),
+            "projection_hidden": None if projection_hidden is None else list(projection_hidden),
+            "lr": lr,
+            "weight_decay": weight_decay,
+            "bound_reg": bound_reg,
+            "nll_beta": nll_beta,
+            "seed": seed,
+        }
+        self.signature = signature
+        self.generator = torch.Generator().manual_seed(seed)
+        self.net = _DynamicsModule(signature, members, elites, hidden, termination_hidden, self.generator)
+        self.optimizer = torch.optim.AdamW(self.net.parameters(), lr=lr, weight_decay=weight_decay)
+        self.projection = (
+            None
+            if projection_hidden is None
+            else ProjectionNet(signature, projection_hidden, lr, weight_decay, bound_reg, nll_beta, seed + 1)
+        )
+
+    @classmethod
+    def for_env(
+        cls,
+        env: Any,
+        members: int = 7,
+        elites: int = 5,
+        hidden: Sequence[int] = (200, 200, 200, 200),
+        termination_hidden: Sequence[int] = (64, 64),
+        projection_hidden: Sequence[int] = (128, 128),
+        **kwargs: Any,
+    ) -> "DynamicsEnsemble":
+        """An unfitted ensemble for ``env``: with termination classifiers if the env has no
+        ``is_terminal`` and a projection net if it has no ``obs_indices``."""
+        return cls(
+            EnvSignature.from_env(env),
+            members,
+            elites,
+            hidden,
+            termination_hidden=termination_hidden if env_method(env, "is_terminal") is None else None,
+            projection_hidden=projection_hidden if env_method(env, "obs_indices") is None else None,
+            **kwargs,
+        )
+
+    @property
+    def learns_termination(self) -> bool:
+        return self.net.termination is not None
+
+    def fit(
+        self,
+        buffer: ReplayBuffer,
+        max_epochs: int | None = None,
+        max_steps: int | None = None,
+        holdout: float = 0.1,
+        max_holdout: int = 5000,
+        batch_size: int = 256,
+        patience: int = 5,
+    ) -> FitReport:
+        """Fit on every transition in ``buffer``, then the termination classifiers and the projection
+        net, if any, likewise.
+
+        Without limits training runs until early stopping; ``max_epochs`` / ``max_steps`` bound each
+        part (use them for the incremental refits between trainer iterations: later calls continue
+        from the current weights and optimizer state; normalizers and state ranges are refitted on
+        the current buffer). Holdout: a random ``holdout`` fraction, at most ``max_holdout`` rows.
+        """
+        self.signature.require_same(buffer.signature, "the buffer", "the dynamics ensemble")
+        started = time.perf_counter()
+        data = buffer.all()
+        states, next_states = torch.as_tensor(data.state), torch.as_tensor(data.next_state)
+        inputs = torch.cat([states, self.signature.encode_actions(data.actions, len(data))], dim=1)
+        targets = torch.cat([next_states - states, torch.as_tensor(data.reward)[:, None]], dim=1)
+        net = self.net
+        net.input_norm.fit(inputs)
+        net.target_norm.fit(targets)
+        seen = torch.cat([states, next_states])
+        net.state_norm.fit(seen)
+        net.state_low.copy_(seen.min(0).values)
+        net.state_high.copy_(seen.max(0).values)
+        x, y = net.input_norm(inputs), net.target_norm(targets)
+        train, hold = split_indices(len(x), holdout, max_holdout, self.generator)
+        budget = (len(train), batch_size, max_epochs, max_steps, patience, self.generator)
+        members, reg = net.gaussian.members, self.config["bound_reg"]
+
+        beta = self.config["nll_beta"]
+
+        def nll(rows: torch.Tensor, beta: float = 0.0) -> torch.Tensor:
+            batch = x[rows] if rows.dim() == 2 else x[rows].expand(members, -1, -1)
+            return gaussian_nll(*net.gaussian(batch), y[rows], beta=beta)
+
+        result = train_members(
+            list(net.gaussian.parameters()),
+            self.optimizer,
+            lambda idx: nll(train[idx], beta) + reg * net.gaussian.bound_penalty(),
+            lambda: nll(hold),
+            *budget,
+        )
+        with torch.no_grad():
+            mean, _ = net.gaussian(x[hold].expand(members, -1, -1))
+            member_mse = ((mean - y[hold]) ** 2).mean(dim=(1, 2))
+            elites = torch.argsort(member_mse)[: self.config["elites"]]
+            net.elites.copy_(elites)
+            prediction = mean[elites].mean(0)
+            s = self.signature.state_dim
+            state_mse = float(((prediction[:, :s] - y[hold, :s]) ** 2).mean())
+            rewards, true_rewards = net.target_norm.inverse(prediction)[:, s], targets[hold, s]
+            spread = ((true_rewards - true_rewards.mean()) ** 2).sum().clamp_min(1e-12)
+            reward_r2 = float(1 - ((rewards - true_rewards) ** 2).sum() / spread)
+        accuracy = None
+        if net.termination is not None:
+            accuracy = self._fit_termination(
+                net.state_norm(next_states), torch.as_tensor(data.terminated), train, hold, budget
+            )
+        net.fitted.fill_(True)
+        projection = None
+        if self.projection is not None:
+            projection = self.projection.fit(
+                buffer, max_epochs, max_steps, holdout, max_holdout, batch_size, patience
+            )
+        return FitReport(
+            result.epochs,
+            result.steps,
+            time.perf_counter() - started,
+            result.train_loss,
+            result.holdout_loss,
+            member_mse.tolist(),
+            sorted(elites.tolist()),
+            state_mse,
+            reward_r2,
+            accuracy,
+            projection,
+            result.stopped_early,
+        )
+
+    def _fit_termination(
+        self,
+        z: torch.Tensor,
+        terminated: torch.Tensor,
+        train: torch.Tensor,
+        hold: torch.Tensor,
+        budget: tuple,
+    ) -> float:
+        """Fit the termination classifiers on normalized next states ``z``; returns holdout accuracy."""
+        head, labels = self.net.termination, terminated.to(torch.float32)
+        members = self.net.gaussian.members
+
+        def bce(rows: torch.Tensor) -> torch.Tensor:
+            rows = rows if rows.dim() == 2 else rows.expand(members, -1)
+            logits = head(z[rows])[..., 0]
+            return F.binary_cross_entropy_with_logits(logits, labels[rows], reduction="none").mean(-1)
+
+        train_members(
+            list(head.parameters()), self.optimizer, lambda idx: bce(train[idx]), lambda: bce(hold), *budget
+        )
+        with torch.no_grad():
+            predicted = torch.sigmoid(head(z[hold].expand(members, -1, -1))[..., 0]).mean(0) > 0.5
+        return float((predicted == terminated[hold]).float().mean())
+
+    @torch.no_grad()
+    def step(
+        self,
+        states: torch.Tensor,
+        actions: torch.Tensor,
+        sample: bool = True,
+        generator: torch.Generator | None = None,
+    ) -> ModelStep:
+        """Predict one step from states (B, S) and encoded joint actions (B, A) (see
+        :meth:`EnvSignature.encode_actions`). ``sample=True``: each row uses one elite drawn at random
+        and a draw from its Gaussian; ``sample=False``: the mean of the elites' means. Outputs may be
+        non-finite if the network is; callers must check (the model envs do)."""
+        self.require_fitted()
+        net = self.net
+        elites = net.elites
+        x = net.input_norm(torch.cat([states.to(torch.float32), actions], dim=1))
+        mean, logvar = net.gaussian(x.expand(len(elites), -1, -1), elites)
+        if sample:
+            rows = torch.arange(len(x))
+            pick = torch.randint(len(elites), (len(x),), generator=generator)
+            noise = torch.randn(mean.shape[1:], generator=generator)
+            z = mean[pick, rows] + torch.exp(0.5 * logvar[pick, rows]) * noise
+        else:
+            z = mean.mean(0)
+        disagreement = ((mean - mean.mean(0)) ** 2).mean(dim=(0, 2)).sqrt()  # torch.var is slow on CPU here
+        delta = net.target_norm.inverse(z)
+        s = self.signature.state_dim
+        return ModelStep(states + delta[:, :s].to(states.dtype), delta[:, s], disagreement)
+
+    @torch.no_grad()
+    def is_terminal(self, states: torch.Tensor) -> torch.Tensor:
+        """Learned termination of states (B, S): the members' mean probability > 0.5, bool (B,)."""
+        self.require_fitted()
+        if self.net.termination is None:
+            raise RuntimeError("this ensemble has no termination classifiers (termination_hidden=None)")
+        z = self.net.state_norm(states.to(torch.float32))
+        logits = self.net.termination(z.expand(self.net.gaussian.members, -1, -1))[..., 0]
+        return torch.sigmoid(logits).mean(0) > 0.5
+
+    def predict(
+        self, states: Any, actions: Any, sample: bool = True, generator: torch.Generator | None = None
+    ) -> tuple[Any, Any, Any]:
+        """``(next_states (B, S), rewards (B,), disagreement (B,))`` for ``states`` (B, S) and
+        ``actions`` ``{agent: (B, act_dim)}`` (Discrete: ``(B,)``); numpy in gives numpy out."""
+        self.require_fitted()
+        as_numpy = isinstance(states, np.ndarray)
+        states = torch.as_tensor(states)
+        if states.dim() != 2 or states.shape[1] != self.signature.state_dim:
+            raise ValueError(
+                f"states must have shape (B, {self.signature.state_dim}), got {tuple(states.shape)}"
+            )
+        out = self.step(states, self.signature.encode_actions(actions, len(states)), sample, generator)
+        result = (out.next_states, out.rewards, out.disagreement)
+        return tuple(t.numpy() for t in result) if as_numpy else result
+
+    def state_range(self, margin: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """The range of states seen in the last fit, widened by ``margin`` times its width each side."""
+        self.require_fitted()
+        width = self.net.state_high - self.net.state_low
+        return self.net.state_low - margin * width, self.net.state_high + margin * width
+
+    def state_dict(self) -> dict[str, Any]:
+        state = super().state_dict()
+        state["projection"] = None if self.projection is None else self.projection.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        if self.projection is not None:
+            self.projection.load_state_dict(state["projection"])

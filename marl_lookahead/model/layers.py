@@ -1,0 +1,136 @@
+"""Building blocks of the learned models: ensemble layers, Gaussian heads, normalizers, the NLL.
+
+An ensemble of ``E`` MLPs is evaluated in one batched matrix product per layer: weights have shape
+``(E, in, out)`` and inputs ``(E, B, in)``. Every parameter has the member axis first, so per-member
+snapshots (early stopping) are plain indexing.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+class EnsembleLinear(nn.Module):
+    """``E`` independent affine maps: ``(E, B, in) -> (E, B, out)``."""
+
+    def __init__(self, members: int, in_features: int, out_features: int, generator: torch.Generator) -> None:
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_features)
+        self.weight = nn.Parameter(_uniform((members, in_features, out_features), bound, generator))
+        self.bias = nn.Parameter(_uniform((members, 1, out_features), bound, generator))
+
+    def forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
+        if members is None:
+            return torch.baddbmm(self.bias, x, self.weight)
+        return torch.baddbmm(self.bias[members], x, self.weight[members])
+
+
+class EnsembleMLP(nn.Module):
+    """``E`` MLPs with SiLU activations: ``(E', B, in) -> (E', B, out)`` for all members or a subset."""
+
+    def __init__(
+        self, members: int, in_dim: int, out_dim: int, hidden: Sequence[int], generator: torch.Generator
+    ) -> None:
+        super().__init__()
+        sizes = [in_dim, *hidden, out_dim]
+        self.layers = nn.ModuleList(
+            EnsembleLinear(members, a, b, generator) for a, b in zip(sizes[:-1], sizes[1:])
+        )
+
+    def forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
+        for layer in self.layers[:-1]:
+            x = F.silu(layer(x, members))
+        return self.layers[-1](x, members)
+
+
+class GaussianEnsemble(nn.Module):
+    """``E`` MLPs mapping ``(E, B, in)`` to a diagonal Gaussian over ``out_dim`` dims.
+
+    The log-variance is squashed softly into ``[min_logvar, max_logvar]``, two learned per-member,
+    per-dimension bounds (initialised to -10 and 0.5); :meth:`bound_penalty` is the regularizer that
+    keeps them tight.
+    """
+
+    def __init__(
+        self, members: int, in_dim: int, out_dim: int, hidden: Sequence[int], generator: torch.Generator
+    ) -> None:
+        super().__init__()
+        self.mlp = EnsembleMLP(members, in_dim, 2 * out_dim, hidden, generator)
+        self.max_logvar = nn.Parameter(torch.full((members, 1, out_dim), 0.5))
+        self.min_logvar = nn.Parameter(torch.full((members, 1, out_dim), -10.0))
+
+    @property
+    def members(self) -> int:
+        return self.max_logvar.shape[0]
+
+    def forward(
+        self, x: torch.Tensor, members: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x`` (E', B, in) for all members or the ``members`` subset -> mean, logvar (E', B, out)."""
+        mean, raw = self.mlp(x, members).chunk(2, dim=-1)
+        low = self.min_logvar if members is None else self.min_logvar[members]
+        high = self.max_logvar if members is None else self.max_logvar[members]
+        logvar = high - F.softplus(high - raw)
+        return mean, low + F.softplus(logvar - low)
+
+    def bound_penalty(self) -> torch.Tensor:
+        """Per-member ``sum(max_logvar) - sum(min_logvar)``: (E,)."""
+        return (self.max_logvar - self.min_logvar).sum(dim=(1, 2))
+
+
+def gaussian_nll(
+    mean: torch.Tensor,
+    logvar: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    beta: float = 0.0,
+) -> torch.Tensor:
+    """Per-member Gaussian negative log-likelihood (constant dropped): sum over dims, mean over the batch.
+
+    ``mean``, ``logvar`` (E, B, D); ``target`` broadcastable to them; ``mask`` (..., D) of 0/1 selects dims.
+    Returns (E,). With ``beta = 0`` this is ``1/2 [(y - mu)^T Sigma^-1 (y - mu) + log |Sigma|]`` for a
+    diagonal Sigma (paper eq. 16-17). ``beta > 0`` weights each term by ``sigma^(2 beta)``, held constant
+    in the gradient (the "beta-NLL" of Seitzer et al., 2022): the minimizers stay those of the NLL, but
+    dims the model can predict almost exactly no longer swamp the gradient of the others.
+    """
+    per_dim = 0.5 * ((target - mean) ** 2 * torch.exp(-logvar) + logvar)
+    if beta:
+        per_dim = per_dim * torch.exp(beta * logvar.detach())
+    if mask is not None:
+        per_dim = per_dim * mask
+    return per_dim.sum(-1).mean(-1)
+
+
+class Normalizer(nn.Module):
+    """Affine standardisation ``(x - mean) / std`` with statistics fitted on data.
+
+    Features whose std is below 1e-6 get ``std = constant_scale`` instead: 1 for inputs (a constant
+    input that later varies is not blown up), something tiny for targets (a constant target is
+    reproduced exactly by :meth:`inverse`).
+    """
+
+    def __init__(self, shape: Sequence[int], constant_scale: float = 1.0) -> None:
+        super().__init__()
+        self.constant_scale = constant_scale
+        self.register_buffer("mean", torch.zeros(*shape))
+        self.register_buffer("std", torch.ones(*shape))
+
+    def fit(self, data: torch.Tensor, dims: int | tuple[int, ...] = 0) -> None:
+        self.mean.copy_(data.mean(dims, keepdim=True).reshape(self.mean.shape))
+        std = data.std(dims, unbiased=False, keepdim=True).reshape(self.std.shape)
+        self.std.copy_(torch.where(std < 1e-6, torch.full_like(std, self.constant_scale), std))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+    def inverse(self, z: torch.Tensor) -> torch.Tensor:
+        return z * self.std + self.mean
+
+
+def _uniform(shape: tuple[int, ...], bound: float, generator: torch.Generator) -> torch.Tensor:
+    return (torch.rand(shape, generator=generator) * 2.0 - 1.0) * bound
