@@ -2,6 +2,9 @@
 
 Subcommands:
   envs   table of registered env ids with their agents, spaces and model-twin support
+  train  train one or several seeds into runs/NAME/seed-S/ (resumable)
+  eval   evaluate a run's newest checkpoint, optionally recording a video
+  plot   learning curves of run groups (mean and standard error over seeds)
   demo   the README's main job
 User errors (unknown ids, bad values) exit with status 2 and a one-line message, never a traceback.
 """
@@ -11,6 +14,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -89,12 +93,145 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _seeds(args: argparse.Namespace) -> list[int]:
+    if args.seeds is None:
+        return [args.seed]
+    try:
+        return [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        raise UserError(f"--seeds takes comma-separated integers like 0,1,2, got {args.seeds!r}") from None
+
+
+def _train_config(args: argparse.Namespace) -> dict:
+    import marl_lookahead as ml
+    from marl_lookahead import runs
+
+    ml.spec(args.env)  # unknown ids fail here with the close matches
+    config: dict = {}
+    if args.preset is not None:
+        if args.preset != "paper":
+            raise UserError(f"--preset must be 'paper', got {args.preset!r}")
+        config.update(runs.preset_config(args.env, args.algo or "happo"))
+    if args.config:
+        config = {**config, **runs.load_file(args.config)}
+    config["env"] = args.env
+    for key, value in (("algo", args.algo), ("steps", args.steps), ("n_envs", args.n_envs)):
+        if value is not None:
+            config[key] = value
+    if args.lookahead:
+        config["lookahead"] = True
+    config.setdefault("steps", 100_000)
+    config.setdefault("checkpoint_every", 0)
+    for assignment in args.set or []:
+        runs.apply_set(config, assignment)
+    return runs.validate(config)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from marl_lookahead import runs
+
+    if args.resume:
+        result = runs.train_run({}, args.resume, resume=True, progress_bar=not args.no_progress)
+        _print_result(result)
+        return 0
+    if not args.out:
+        raise UserError("train needs --out runs/NAME (or --resume runs/NAME/seed-S)")
+    base = _train_config(args)
+    jobs = [({**base, "seed": seed}, f"{args.out}/seed-{seed}") for seed in _seeds(args)]
+    if args.workers > 1 and len(jobs) > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(runs.train_run, cfg, out, progress_bar=False, echo=print) for cfg, out in jobs]
+            results = [f.result() for f in futures]
+    else:
+        results = [runs.train_run(cfg, out, progress_bar=not args.no_progress) for cfg, out in jobs]
+    for result in results:
+        _print_result(result)
+    return 0
+
+
+def _print_result(result: dict) -> None:
+    evaluation = result["evaluation"]
+    print(f"{result['run_dir']}: {result['steps']} steps, evaluation return "
+          f"{evaluation['mean_return']:.2f} +- {evaluation['std_return']:.2f} "
+          f"over {len(evaluation['returns'])} episodes")
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    import marl_lookahead as ml
+    from marl_lookahead import runs
+
+    if not Path(args.run_dir).exists():
+        raise UserError(f"run dir {args.run_dir} does not exist")
+    checkpoint = runs.latest_checkpoint(args.run_dir)
+    with ml.Trainer.load(checkpoint, verbose=0, log_formats=()) as trainer:
+        result = trainer.evaluate(n_episodes=args.episodes, deterministic=args.deterministic, seed=args.seed)
+        print(f"{checkpoint} ({trainer.env_id}, {trainer.algo}, {trainer.num_timesteps} steps)")
+        print(f"{'episode':>7}  {'return':>10}  {'length':>6}")
+        for k, (ret, length) in enumerate(zip(result["returns"], result["lengths"])):
+            print(f"{k:>7}  {ret:>10.2f}  {length:>6}")
+        print(f"mean return {result['mean_return']:.2f} +- {result['std_return']:.2f} (std)")
+        if args.video:
+            from marl_lookahead.video import record_episode
+
+            video = record_episode(trainer.models, trainer.env_id, args.video, deterministic=args.deterministic,
+                                   seed=args.seed, **trainer.env_kwargs)
+            print(f"video: {video['path']} ({video['frames']} frames, return {video['return']:.2f})")
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from marl_lookahead.plotting import plot_runs
+
+    for run in args.runs:
+        if not Path(run).exists():
+            raise UserError(f"run dir {run} does not exist")
+    out = plot_runs(args.runs, args.out, x=args.x)
+    print(f"wrote {out} and {out.with_suffix('.csv')}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="marl-lookahead", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     envs = sub.add_parser("envs", help="list registered env ids")
     envs.add_argument("--namespace", help="only ids under this namespace, e.g. mamujoco or toy")
     envs.set_defaults(func=cmd_envs)
+    from marl_lookahead.algos.update import ALGOS
+
+    train = sub.add_parser("train", help="train agents on an env (one dir per seed)")
+    train.add_argument("env", nargs="?", help="registered env id, e.g. mamujoco/HalfCheetah-2x3-v0")
+    train.add_argument("--algo", choices=ALGOS, help="default: happo with --preset, else the Trainer's")
+    train.add_argument("--lookahead", action="store_true", help="the paper's lookahead double-update")
+    train.add_argument("--steps", type=int, help="env steps in total (default 100000)")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--seeds", help="several seeds, comma-separated (overrides --seed)")
+    train.add_argument("--n-envs", type=int, dest="n_envs")
+    train.add_argument("--preset", help="'paper': the reference hyperparameters of the task")
+    train.add_argument("--config", help="YAML run config (see marl_lookahead/runs.py for the keys)")
+    train.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
+    train.add_argument("--out", help="run group directory; seeds go to OUT/seed-S")
+    train.add_argument("--resume", metavar="RUN_DIR", help="continue runs/NAME/seed-S from its newest checkpoint")
+    train.add_argument("--workers", type=int, default=1, help="seeds trained in parallel processes")
+    train.add_argument("--no-progress", action="store_true", help="SB3 stdout tables instead of a progress bar")
+    train.set_defaults(func=cmd_train)
+
+    evaluate = sub.add_parser("eval", help="evaluate a run directory or checkpoint")
+    evaluate.add_argument("run_dir")
+    evaluate.add_argument("--episodes", type=int, default=10)
+    evaluate.add_argument("--deterministic", action="store_true")
+    evaluate.add_argument("--seed", type=int, default=0)
+    evaluate.add_argument("--video", help="also record one episode to this .mp4/.gif")
+    evaluate.set_defaults(func=cmd_eval)
+
+    plot = sub.add_parser("plot", help="learning curves of run groups")
+    plot.add_argument("runs", nargs="+", help="run groups (runs/NAME with seed-*/) or single seed dirs")
+    plot.add_argument("--out", default="curves.png")
+    plot.add_argument("--x", choices=("steps", "time"), default="steps")
+    plot.set_defaults(func=cmd_plot)
+
     demo = sub.add_parser("demo", help="the README's main job")
     demo.add_argument("--quick", action="store_true", help="a short version (used by the tests)")
     demo.set_defaults(func=cmd_demo)
@@ -103,8 +240,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command == "train" and not args.resume and not args.env:
+        print("marl-lookahead train: error: give an ENV_ID (see `marl-lookahead envs`) or --resume RUN_DIR",
+              file=sys.stderr)
+        return 2
     try:
         return args.func(args)
-    except (UserError, ValueError) as error:
+    except (UserError, ValueError, FileNotFoundError) as error:
         print(f"marl-lookahead {args.command}: error: {error}", file=sys.stderr)
         return 2

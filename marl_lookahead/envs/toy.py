@@ -45,6 +45,14 @@ class OneStepGame(ParallelEnv):
         """Every agent observes the whole (constant) state."""
         return np.zeros(1, dtype=np.int64)
 
+    def get_env_state(self) -> dict[str, bool]:
+        """A snapshot for exact resume: only whether the episode has ended."""
+        return {"needs_reset": self._needs_reset}
+
+    def set_env_state(self, snapshot: dict[str, bool]) -> None:
+        self._needs_reset = bool(snapshot["needs_reset"])
+        self.agents = [] if self._needs_reset else list(self.possible_agents)
+
     def reset(self, seed: int | None = None, options: dict | None = None):
         self.agents = list(self.possible_agents)
         self._needs_reset = False

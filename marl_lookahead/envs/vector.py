@@ -68,11 +68,30 @@ class JointEnv(gym.Env):
             return {"team": shared}
         return {"agents": infos}
 
+    @property
+    def env_state(self) -> dict[str, Any]:
+        """The wrapped env's snapshot (see :meth:`VecParallelEnv.get_env_states`)."""
+        return _snapshot_method(self.env, "get_env_state")()
+
+    @env_state.setter
+    def env_state(self, snapshot: dict[str, Any]) -> None:
+        _snapshot_method(self.env, "set_env_state")(snapshot)
+
     def render(self):
         return self.env.render()
 
     def close(self) -> None:
         self.env.close()
+
+
+def _snapshot_method(env: ParallelEnv, name: str) -> Callable:
+    method = getattr(env, name, None)
+    if method is None:
+        raise ValueError(
+            f"{type(env).__name__} has no {name}(); exact mid-episode resume needs envs with "
+            "get_env_state()/set_env_state() (MA-MuJoCo and the toy games have them)"
+        )
+    return method
 
 
 class VecParallelEnv:
@@ -132,6 +151,17 @@ class VecParallelEnv:
                 final_obs[agent][i] = last["obs"][agent]
         info.update(state=state, final_obs=final_obs, final_state=final_state, done=done)
         return obs, rewards, terminated, truncated, info
+
+    def get_env_states(self) -> list[dict[str, Any]]:
+        """One snapshot per copy (physics, RNG and step counter), from which
+        :meth:`set_env_states` continues every episode exactly where it was."""
+        return list(self._vec.get_attr("env_state"))
+
+    def set_env_states(self, snapshots: list[dict[str, Any]]) -> None:
+        """Restore the copies from :meth:`get_env_states` (call after :meth:`reset`)."""
+        if len(snapshots) != self.num_envs:
+            raise ValueError(f"snapshots must hold one entry per env ({self.num_envs}), got {len(snapshots)}")
+        self._vec.set_attr("env_state", list(snapshots))
 
     def render(self):
         return self._vec.render()

@@ -1,0 +1,99 @@
+"""The console script through subprocesses, with tiny budgets."""
+
+import csv
+import subprocess
+import sys
+
+import pytest
+
+TINY = ["--set", "ppo.n_steps=16", "--set", "ppo.batch_size=16", "--no-progress"]
+
+
+def cli(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "marl_lookahead", *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_envs_table(tmp_path):
+    result = cli("envs", "--namespace", "toy", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "toy/TwoVariable-v0" in result.stdout and "Discrete(3)" in result.stdout
+
+
+def test_train_resume_eval_plot(tmp_path):
+    result = cli("train", "toy/TwoVariable-v0", "--algo", "happo", "--steps", "96", "--seeds", "0,1",
+                 "--set", "checkpoint_every=32", "--out", "runs/tv", *TINY, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    seed_dir = tmp_path / "runs/tv/seed-0"
+    assert (seed_dir / "config.yaml").is_file() and (seed_dir / "final/agent_0.zip").is_file()
+    assert sorted(p.name for p in (seed_dir / "checkpoints").iterdir()) == [
+        "step-0000000032", "step-0000000064", "step-0000000096"
+    ]
+    assert list(seed_dir.glob("events.out.tfevents.*"))
+
+    # resume from an intermediate checkpoint: rows past it are dropped, none are duplicated
+    import shutil
+
+    shutil.rmtree(seed_dir / "final")
+    for late in sorted((seed_dir / "checkpoints").iterdir())[1:]:
+        shutil.rmtree(late)
+    result = cli("train", "--resume", str(seed_dir), "--no-progress", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "resuming from" in result.stdout and "at step 32" in result.stdout
+    with (seed_dir / "progress.csv").open() as handle:
+        steps = [int(row["time/total_timesteps"]) for row in csv.DictReader(handle)]
+    assert steps == sorted(set(steps)) and steps[-1] == 96 and len(steps) == 6
+
+    result = cli("eval", str(seed_dir), "--episodes", "3", "--deterministic", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "mean return" in result.stdout and result.stdout.count("\n") >= 5
+
+    result = cli("plot", "runs/tv", "--out", "plots/curves.png", cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "plots/curves.png").stat().st_size > 1000
+    assert "runs/tv" in (tmp_path / "plots/curves.csv").read_text()
+
+
+def test_eval_video(tmp_path):
+    pytest.importorskip("imageio")
+    result = cli("train", "mamujoco/Swimmer-2x1-v0", "--algo", "mappo", "--steps", "16", "--out", "runs/sw",
+                 "--set", "env_kwargs={max_episode_steps: 5}", *TINY, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr
+    result = cli("eval", "runs/sw/seed-0", "--episodes", "1", "--video", "sw.gif", cwd=tmp_path)
+    if result.returncode != 0 and ("EGL" in result.stderr or "OpenGL" in result.stderr or "GL" in result.stderr):
+        pytest.skip(f"no headless GL backend works here: {result.stderr.strip().splitlines()[-1]}")
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "sw.gif").stat().st_size > 1000 and "frames" in result.stdout
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["train", "toy/TwoVariabl-v0", "--out", "x"], "Did you mean: toy/TwoVariable-v0"),
+        (["train", "toy/TwoVariable-v0", "--algo", "ppo", "--out", "x"], "invalid choice: 'ppo'"),
+        (["train", "toy/TwoVariable-v0", "--preset", "fast", "--out", "x"], "--preset must be 'paper'"),
+        (["train", "toy/TwoVariable-v0", "--set", "bogus=1", "--out", "x"], "known keys:"),
+        (["train", "toy/TwoVariable-v0", "--set", "ppo.bogus=1", "--out", "x"], "known ppo keys:"),
+        (["train", "toy/TwoVariable-v0", "--set", "novalue", "--out", "x"], "--set takes key=value"),
+        (["train", "toy/TwoVariable-v0", "--config", "missing.yaml", "--out", "x"], "cannot read config file"),
+        (["train", "toy/TwoVariable-v0", "--seeds", "0,a", "--out", "x"], "comma-separated integers"),
+        (["train", "--resume", "nowhere"], "holds no checkpoint"),
+        (["eval", "nowhere"], "does not exist"),
+        (["plot", "nowhere"], "does not exist"),
+        (["train"], "give an ENV_ID"),
+    ],
+)
+def test_bad_arguments_exit_with_one_line(tmp_path, args, message):
+    result = cli(*args, cwd=tmp_path)
+    assert result.returncode != 0
+    assert message in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_config_file_unknown_key(tmp_path):
+    (tmp_path / "run.yaml").write_text("algo: happo\nlearning_rat: 0.1\n")
+    result = cli("train", "toy/TwoVariable-v0", "--config", "run.yaml", "--out", "x", cwd=tmp_path)
+    assert result.returncode == 2 and "unknown config key(s) ['learning_rat']" in result.stderr
+    (tmp_path / "bad.yaml").write_text("algo: [unclosed\n")
+    result = cli("train", "toy/TwoVariable-v0", "--config", "bad.yaml", "--out", "x", cwd=tmp_path)
+    assert result.returncode == 2 and "cannot read config file" in result.stderr
