@@ -207,3 +207,40 @@ def test_rgb_array_render_headless():
     finally:
         env.close()
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0
+
+
+@pytest.mark.parametrize("env_id", ["mamujoco/HalfCheetah-2x3-v0", "mamujoco/Ant-2x4-v0", "mamujoco/Hopper-3x1-v0",
+                                    "mamujoco/Humanoid-9|8-v0", "mamujoco/Reacher-2x1-v0", "mamujoco/Pusher-3p-v0",
+                                    "mamujoco/CoupledHalfCheetah-1p1-v0", "mamujoco/ManySegmentAnt-2x3-v0"])
+def test_env_state_snapshot_continues_bit_for_bit(env_id):
+    import json
+
+    import marl_lookahead as ml
+
+    rng = np.random.default_rng(0)
+    env = ml.make(env_id, max_episode_steps=60)
+    env.reset(seed=3)
+
+    def act(e):
+        return {a: rng.uniform(-1, 1, e.action_space(a).shape).astype(np.float32) for a in e.possible_agents}
+
+    for _ in range(25):
+        if not env.agents:
+            env.reset()
+        env.step(act(env))
+    snapshot = json.loads(json.dumps(env.get_env_state()))  # survives a JSON round trip
+    actions = [act(env) for _ in range(40)]
+    copy = ml.make(env_id, max_episode_steps=60)
+    copy.reset(seed=99)
+    copy.set_env_state(snapshot)
+    for step_actions in actions:
+        for e in (env, copy):
+            if not e.agents:
+                e.reset()
+        first = env.step(step_actions)
+        second = copy.step(step_actions)
+        for a, b in zip(first[:4], second[:4]):
+            assert a.keys() == b.keys()
+            for agent in a:
+                np.testing.assert_array_equal(a[agent], b[agent])
+        np.testing.assert_array_equal(env.state(), copy.state())

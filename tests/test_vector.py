@@ -115,3 +115,34 @@ def test_env_infos_are_batched():
         vec.reset()
         *_, info = vec.step({"agent_0": np.array([0, 1]), "agent_1": np.array([0, 1])})
         assert "final_info" in info
+
+
+@pytest.mark.parametrize("backend", ["sync", "async"])
+def test_env_state_snapshots_restore_every_copy(backend):
+    rng = np.random.default_rng(1)
+    kwargs = dict(backend=backend, max_episode_steps=9)
+    with ml.make_vec("mamujoco/Hopper-3x1-v0", 2, seed=0, **kwargs) as vec, \
+            ml.make_vec("mamujoco/Hopper-3x1-v0", 2, seed=50, **kwargs) as other:
+        vec.reset()
+        for _ in range(5):
+            vec.step(_random_actions(vec, rng))
+        other.reset()
+        other.set_env_states(vec.get_env_states())
+        for _ in range(12):  # crosses the time limit, so auto-reset noise comes from the restored RNG
+            actions = _random_actions(vec, rng)
+            first, second = vec.step(actions), other.step(actions)
+            np.testing.assert_array_equal(first[1], second[1])
+            np.testing.assert_array_equal(first[4]["state"], second[4]["state"])
+        with pytest.raises(ValueError, match="one entry per env"):
+            other.set_env_states(vec.get_env_states()[:1])
+
+
+def test_env_without_snapshots_says_so():
+    from marl_lookahead.envs.toy import TwoVariable
+    from marl_lookahead.envs.vector import JointEnv
+
+    class Plain(TwoVariable):
+        get_env_state = None
+
+    with pytest.raises(ValueError, match="get_env_state"):
+        JointEnv(Plain()).env_state

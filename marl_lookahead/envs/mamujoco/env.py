@@ -252,6 +252,43 @@ class MaMuJoCoEnv(ParallelEnv):
         mujoco.mj_rnePostConstraint(self._model, self._data)
         self._state = self._current_state(self._base._get_obs())
 
+    def get_env_state(self) -> dict[str, Any]:
+        """A JSON-serializable snapshot from which :meth:`set_env_state` continues bit for bit: MuJoCo's
+        full integration state (``mj_getState`` with ``mjSTATE_INTEGRATION``: time, qpos, qvel,
+        activations, solver warm start, controls, ...), the global state, the reset-noise RNG, the
+        episode clock and whether an episode is running. It also keeps the derived kinematics as they
+        are (the v5 rewards read body positions left over from the previous step's forward pass, so
+        recomputing them from qpos would change the next reward)."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(mujoco.mj_stateSize(self._model, spec))
+        mujoco.mj_getState(self._model, self._data, physics, spec)
+        return {
+            "physics": physics.tolist(),
+            "derived": {name: getattr(self._data, name).tolist() for name in _DERIVED_FIELDS},
+            "state": self._state.tolist(),
+            "rng": self._base.np_random.bit_generator.state,
+            "t": self._t,
+            "running": bool(self.agents),
+        }
+
+    def set_env_state(self, snapshot: dict[str, Any]) -> None:
+        """Restore a :meth:`get_env_state` snapshot (of an env built with the same arguments)."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.asarray(snapshot["physics"], dtype=np.float64)
+        if physics.shape != (mujoco.mj_stateSize(self._model, spec),):
+            raise ValueError(
+                f"snapshot['physics'] has {physics.size} values; this {self.scenario} {self.agent_conf} "
+                f"model needs {mujoco.mj_stateSize(self._model, spec)}"
+            )
+        mujoco.mj_setState(self._model, self._data, physics, spec)
+        for name in _DERIVED_FIELDS:
+            field = getattr(self._data, name)
+            field[...] = np.asarray(snapshot["derived"][name], dtype=np.float64).reshape(field.shape)
+        self._state = np.asarray(snapshot["state"], dtype=self.state_space.dtype)
+        self._base.np_random.bit_generator.state = snapshot["rng"]
+        self._t = int(snapshot["t"])
+        self.agents = list(self.possible_agents) if snapshot["running"] else []
+
     # --- internals ------------------------------------------------------------------------------
 
     def _current_state(self, observation: np.ndarray) -> np.ndarray:
@@ -282,7 +319,7 @@ class MaMuJoCoEnv(ParallelEnv):
         square_norm = joint.dot(joint)  # NaN/inf iff an entry is non-finite (or huge)
         if not math.isfinite(square_norm) and not np.isfinite(joint).all():
             check_actions(actions, self.possible_agents, self.action_spaces)  # raises, naming the agent
-        np.clip(joint, self._low, self._high, out=joint)  # (measured: np.maximum/minimum slow the next MuJoCo step)
+        joint.clip(self._low, self._high, out=joint)  # measured: np.maximum/minimum slow the next MuJoCo step
         if joint.dot(joint) != square_norm:
             self.clipped_steps += 1
         return joint
@@ -295,6 +332,14 @@ class MaMuJoCoEnv(ParallelEnv):
 
 #: ``parallel_env(scenario, agent_conf, agent_obsk=1, ...)`` builds a :class:`MaMuJoCoEnv`.
 parallel_env = MaMuJoCoEnv
+
+
+# mjData fields computed by the forward pass that rewards and observations read between steps.
+_DERIVED_FIELDS = (
+    "xpos", "xquat", "xmat", "xipos", "ximat", "xanchor", "xaxis", "geom_xpos", "geom_xmat", "site_xpos",
+    "site_xmat", "subtree_com", "cinert", "cdof", "cvel", "cacc", "cfrc_int", "cfrc_ext", "qfrc_actuator",
+    "actuator_force", "actuator_length", "actuator_velocity", "ten_length", "sensordata",
+)
 
 
 def _check_choice(name: str, value: Any, allowed: tuple) -> None:

@@ -3,9 +3,20 @@
 Node labels are the MuJoCo joint names (or body names for Pusher's global nodes); everything is
 bound to ``MjData`` addresses by name when an env is built, so an agent always reads the joint it
 actuates. Within one observation depth, nodes appear in the scenario's ``order`` (alphabetical by
-default), which reproduces Gymnasium-Robotics ``mamujoco_v1`` observations value for value.
-The partitions shared with ``mamujoco_v1`` are its own; the extra splits of the HAPPO papers
-(HalfCheetah 3x2, Ant 8x1, Walker2d 3x2 / 6x1, Humanoid 17x1) use HARL's joint groups.
+default). The partitions shared with Gymnasium-Robotics ``mamujoco_v1`` are its own; the extra
+splits of the HAPPO papers (HalfCheetah 3x2, Ant 8x1, Walker2d 3x2 / 6x1, Humanoid 17x1) use
+HARL's joint groups.
+
+Against ``mamujoco_v1`` (default categories, any seed, in-range actions; out-of-range ones we clip):
+- identical observations, rewards, terminations and states (``state()[:base_state_size]``) for
+  HalfCheetah 2x3/6x1, Ant 2x4/2x4d/4x2, Hopper 3x1, Walker2d 2x3, Humanoid and HumanoidStandup 9|8
+  (upstream mislabels two abdomen nodes, see :func:`_humanoid`, yet reads the same values in the
+  same order), Swimmer 2x1, Reacher 2x1 and ManySegmentSwimmer NxK;
+- Pusher 3p: agent_0's shoulder pan and lift entries come in a fixed order; upstream labels both
+  joints "r_wrist_roll_joint" and sorts them out of a set, so its order varies between runs;
+- ManySegmentAnt and CoupledHalfCheetah are wrong upstream and fixed here (see their builders);
+- unknown category names raise here (upstream ignores them); ``agent_obsk=None`` is not supported
+  (use ``obs_mode="global"``).
 """
 
 from __future__ import annotations
