@@ -2,12 +2,18 @@
 
     python benchmarks/learning.py --env mamujoco/HalfCheetah-2x3-v0 --algo happo,mappo --steps 1000000 \
         --seeds 3 --sb3-reference HalfCheetah-v5 --out benchmarks/out/halfcheetah-2x3
+    python benchmarks/learning.py --env mamujoco/HalfCheetah-2x3-v0 --steps 1000000 --seeds 3 --workers 2 \
+        --algo happo,lookahead-happo,lookahead-happo+behaviour --variants '{"behaviour": {"clip_around": "behaviour"}}'
 
 Each run uses ``presets(env, algo)``, with ``--ppo`` / ``--trainer`` JSON replacing top-level keys of its
 two parts (the SB3 reference uses the same PPO settings and n_envs on the single-agent env), and is
-evaluated every ``--eval-every`` steps (rounded up to whole iterations). Writes
-``<out>/curves.csv`` (algo, seed, steps, eval_return, wall_s), ``<out>/summary.csv`` (algo, steps, mean,
-stderr, n_seeds) and ``<out>/curves.png``; prints the final returns and wall times.
+evaluated every ``--eval-every`` steps (rounded up to whole iterations). ``lookahead-<algo>`` runs the
+same algo and hyperparameters with the preset's ``LookaheadConfig`` (``--lookahead`` JSON overrides
+it); ``lookahead-<algo>+<name>`` further applies ``--variants[name]``. Writes ``<out>/curves.csv``
+(algo, seed, steps, eval_return, wall_s), ``<out>/summary.csv`` (algo, steps, mean, stderr, n_seeds),
+``<out>/curves.png`` and, for lookahead runs, ``<out>/lookahead.csv`` (every iteration's kl_gain, rho,
+model quality and wall-time split) and ``<out>/kl_gain.png``; prints the final returns, wall times, the wall time per real step
+of each lookahead kind relative to its plain algo, its time split and its mean kl_gain.
 """
 
 from __future__ import annotations
@@ -24,29 +30,73 @@ from pathlib import Path
 import numpy as np
 
 ALGOS = ("ippo", "mappo", "happo")
+LOOKAHEAD_LOGS = (
+    "active", "kl_gain", "rho_mean", "rho_max", "rho_truncated_fraction", "model_holdout_mse", "model_reward_r2",
+    "model_disagreement", "time_model_fit", "time_model_rollout", "time_lookahead_update", "time_real_rollout",
+    "time_real_update",
+)  # fmt: skip
+
+
+def parse_kind(kind: str) -> tuple[str, bool, str | None]:
+    """``"lookahead-happo+name"`` -> ``("happo", True, "name")``; ``"mappo"`` -> ``("mappo", False, None)``."""
+    base, _, variant = kind.partition("+")
+    lookahead = base.startswith("lookahead-")
+    return base.removeprefix("lookahead-"), lookahead, variant or None
+
+
+def lookahead_recorder(kind: str, seed: int, rows: list[dict]):
+    """An SB3 callback appending the trainer's ``lookahead/`` logs and phase times after every iteration."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Recorder(BaseCallback):
+        def _on_step(self) -> bool:
+            trainer = self.model
+            logs = {**trainer.lookahead.logs, **{f"time_{k}": v for k, v in trainer.times.items()}}
+            rows.append(
+                dict(
+                    algo=kind,
+                    seed=seed,
+                    steps=trainer.num_timesteps,
+                    **{k: logs.get(k, "") for k in LOOKAHEAD_LOGS},
+                )
+            )
+            return True
+
+    return Recorder()
 
 
 def run_one(
     kind: str, env: str, seed: int, steps: int, eval_every: int, eval_episodes: int, overrides: dict
-) -> list[dict]:
-    """One training run; ``kind`` is an algo or ``sb3:<gym id>``. Returns one row per evaluation."""
+) -> tuple[list[dict], list[dict]]:
+    """One training run; ``kind`` is an algo, ``lookahead-<algo>[+variant]`` or ``sb3:<gym id>``.
+    Returns one row per evaluation and, for lookahead runs, one row per iteration."""
     import torch as th
 
-    from marl_lookahead.algos import Trainer, agent_models, presets
+    from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, presets
 
     th.set_num_threads(1)
-    cfg = presets(env, "happo" if kind.startswith("sb3:") else kind)
-    for part in ("ppo", "trainer"):
+    algo, lookahead, variant = parse_kind(kind)
+    cfg = presets(env, "happo" if kind.startswith("sb3:") else algo)
+    for part in ("ppo", "trainer", "lookahead"):
         cfg[part].update(overrides[part])
+    if variant is not None:
+        cfg["lookahead"].update(overrides["variants"][variant])
     iteration = cfg["trainer"]["n_envs"] * cfg["ppo"]["n_steps"]
     eval_every = iteration * math.ceil(eval_every / iteration)
+    lookahead_rows: list[dict] = []
     if kind.startswith("sb3:"):
         learn, evaluate, steps_done = _sb3_side(kind[4:], cfg, seed, eval_episodes)
     else:
         trainer = Trainer(
-            env, agent_models(env, seed=seed, **cfg["ppo"]), seed=seed, verbose=0, **cfg["trainer"]
+            env,
+            agent_models(env, seed=seed, **cfg["ppo"]),
+            seed=seed,
+            verbose=0,
+            lookahead=LookaheadConfig(**cfg["lookahead"]) if lookahead else False,
+            **cfg["trainer"],
         )
-        learn = trainer.learn
+        recorder = lookahead_recorder(kind, seed, lookahead_rows) if lookahead else None
+        learn = lambda n: trainer.learn(n, callback=recorder)  # noqa: E731
         evaluate = lambda: trainer.evaluate(eval_episodes, seed=10_000 + seed)["mean_return"]  # noqa: E731
         steps_done = lambda: trainer.num_timesteps  # noqa: E731
     rows, wall = [], 0.0
@@ -58,7 +108,7 @@ def run_one(
             f"{kind} seed {seed}: {rows[-1]['steps']} steps, return {rows[-1]['eval_return']:.1f}", flush=True
         )
         if steps_done() >= steps:
-            return rows
+            return rows, lookahead_rows
         tic = time.perf_counter()
         learn(eval_every)
         wall += time.perf_counter() - tic  # training time only, evaluations excluded
@@ -132,6 +182,51 @@ def plot(summary: list[dict], env: str, path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
+def report_lookahead(kind: str, summary: list[dict], rows: list[dict]) -> None:
+    """Print a lookahead kind's mean kl_gain, its time split after warm-up and its wall time per real
+    step relative to the plain algo, when that ran too."""
+    algo, lookahead, _ = parse_kind(kind)
+    active = [r for r in rows if r["algo"] == kind and r["active"] == 1.0]
+    if not lookahead or not active:
+        return
+    gains = np.array([r["kl_gain"] for r in active], dtype=float)
+    split = {k[5:]: float(np.mean([r[k] for r in active])) for k in LOOKAHEAD_LOGS if k.startswith("time_")}
+    total = sum(split.values())
+    print(
+        f"{kind}: kl_gain mean {gains.mean():.2e} (positive in {np.mean(gains > 0):.0%} of {len(gains)} lookahead "
+        f"iterations); seconds per lookahead iteration: "
+        + ", ".join(f"{k} {v:.3f} ({v / total:.0%})" for k, v in split.items())
+    )
+    plain = [r for r in summary if r["algo"] == algo]
+    mine = [r for r in summary if r["algo"] == kind]
+    if plain:
+        ratio = (mine[-1]["wall_s"] / mine[-1]["steps"]) / (plain[-1]["wall_s"] / plain[-1]["steps"])
+        print(
+            f"{kind}: training wall time per real step {ratio:.2f}x {algo}'s (whole runs, warm-up included)"
+        )
+
+
+def plot_kl_gain(rows: list[dict], env: str, path: Path) -> None:
+    """The paper's Figure 5 quantity over training: mean and range over seeds of each lookahead kind."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for kind in dict.fromkeys(r["algo"] for r in rows):
+        active = [r for r in rows if r["algo"] == kind and float(r["active"]) == 1.0]
+        steps = sorted({int(r["steps"]) for r in active})
+        gains = [[float(r["kl_gain"]) for r in active if int(r["steps"]) == s] for s in steps]
+        ax.plot(steps, [np.mean(g) for g in gains], label=kind)
+        ax.fill_between(steps, [min(g) for g in gains], [max(g) for g in gains], alpha=0.2)
+    ax.axhline(0.0, color="gray", lw=0.8)
+    ax.set(xlabel="env steps", ylabel="KL(new || start) - KL(new || lookahead)", title=env)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
 def write_csv(path: Path, rows: list[dict]) -> None:
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -144,44 +239,72 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--env", required=True)
-    parser.add_argument("--algo", default="happo", help=f"comma-separated, from {ALGOS}")
+    parser.add_argument(
+        "--algo",
+        default="happo",
+        help=f"comma-separated, from {ALGOS}, each optionally as lookahead-<algo>[+variant]",
+    )
     parser.add_argument("--steps", type=int, required=True)
     parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1")
     parser.add_argument("--eval-every", type=int, default=None, help="default: steps / 20")
     parser.add_argument("--eval-episodes", type=int, default=5)
-    parser.add_argument("--ppo", type=json.loads, default={}, help='JSON overriding the preset\'s PPO kwargs')
+    parser.add_argument("--ppo", type=json.loads, default={}, help="JSON overriding the preset's PPO kwargs")
     parser.add_argument("--trainer", type=json.loads, default={}, help="JSON overriding its Trainer kwargs")
+    parser.add_argument(
+        "--lookahead", type=json.loads, default={}, help="JSON overriding its LookaheadConfig"
+    )
+    parser.add_argument(
+        "--variants", type=json.loads, default={}, help='JSON {"name": LookaheadConfig overrides}'
+    )
     parser.add_argument("--sb3-reference", default=None, help="single-agent gym id, e.g. HalfCheetah-v5")
     parser.add_argument("--workers", type=int, default=1, help="runs in parallel processes")
     parser.add_argument("--out", default="benchmarks/out/learning")
     args = parser.parse_args()
     algos = args.algo.split(",")
-    bad = [a for a in algos if a not in ALGOS]
+    bad = [a for a in algos if parse_kind(a)[0] not in ALGOS or (parse_kind(a)[2] and not parse_kind(a)[1])]
+    bad += [a for a in algos if parse_kind(a)[2] not in (None, *args.variants)]
     if bad:
-        parser.error(f"--algo {bad} not allowed; use {ALGOS}")
+        parser.error(
+            f"--algo {bad} not allowed; use {ALGOS}, lookahead-<algo> or lookahead-<algo>+<a --variants key>"
+        )
     kinds = algos + ([f"sb3:{args.sb3_reference}"] if args.sb3_reference else [])
     eval_every = args.eval_every or max(1, args.steps // 20)
-    overrides = {"ppo": args.ppo, "trainer": args.trainer}
+    overrides = {
+        "ppo": args.ppo,
+        "trainer": args.trainer,
+        "lookahead": args.lookahead,
+        "variants": args.variants,
+    }
     jobs = [
         (k, args.env, s, args.steps, eval_every, args.eval_episodes, overrides)
         for k in kinds
         for s in range(args.seeds)
     ]
     with ProcessPoolExecutor(args.workers) as pool:
-        rows = [row for result in pool.map(run_one, *zip(*jobs)) for row in result]
+        results = list(pool.map(run_one, *zip(*jobs)))
+    rows = [row for curve, _ in results for row in curve]
+    lookahead_rows = [row for _, per_iteration in results for row in per_iteration]
     out = Path(args.out)
     os.makedirs(out, exist_ok=True)
     summary = summarize(rows)
     write_csv(out / "curves.csv", rows)
     write_csv(out / "summary.csv", summary)
     plot(summary, args.env, out / "curves.png")
+    if lookahead_rows:
+        write_csv(out / "lookahead.csv", lookahead_rows)
+        plot_kl_gain(lookahead_rows, args.env, out / "kl_gain.png")
     for algo in kinds:
         last = [r for r in summary if r["algo"] == algo][-1]
         print(
             f"{algo}: final return {last['mean']:.1f} +- {last['stderr']:.1f} (SE, {last['n_seeds']} seeds) at "
             f"{last['steps']} steps, training wall time {last['wall_s']:.0f} s per run"
         )
-    print(f"wrote {out / 'curves.csv'}, {out / 'summary.csv'}, {out / 'curves.png'}")
+    for algo in kinds:
+        report_lookahead(algo, summary, lookahead_rows)
+    print(
+        f"wrote {out / 'curves.csv'}, {out / 'summary.csv'}, {out / 'curves.png'}"
+        + (f", {out / 'lookahead.csv'}, {out / 'kl_gain.png'}" if lookahead_rows else "")
+    )
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ __version__ = "0.1.0"
 
 _LAZY = {
     "Trainer": "marl_lookahead.algos",
+    "LookaheadConfig": "marl_lookahead.algos",
     "agent_models": "marl_lookahead.algos",
     "presets": "marl_lookahead.algos",
     "preset_envs": "marl_lookahead.algos",

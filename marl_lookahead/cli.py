@@ -7,11 +7,17 @@ Subcommands:
   plot   learning curves of run groups (mean and standard error over seeds)
   demo   the README's main job
 User errors (unknown ids, bad values) exit with status 2 and a one-line message, never a traceback.
+A failed run (an env copy that raised, hung or returned NaN/inf; a non-finite loss) exits with 1.
+SIGINT/SIGTERM during ``train`` writes a checkpoint and exits with 128 + the signal number, saying how
+to resume.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
+import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -122,6 +128,7 @@ def _train_config(args: argparse.Namespace) -> dict:
         config["lookahead"] = True
     config.setdefault("steps", 100_000)
     config.setdefault("checkpoint_every", 0)
+    config.setdefault("keep_checkpoints", runs.DEFAULT_KEEP)
     for assignment in args.set or []:
         runs.apply_set(config, assignment)
     return runs.validate(config)
@@ -139,17 +146,38 @@ def cmd_train(args: argparse.Namespace) -> int:
     base = _train_config(args)
     jobs = [({**base, "seed": seed}, f"{args.out}/seed-{seed}") for seed in _seeds(args)]
     if args.workers > 1 and len(jobs) > 1:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(runs.train_run, cfg, out, progress_bar=False, echo=print) for cfg, out in jobs]
-            results = [f.result() for f in futures]
-    else:
-        results = [runs.train_run(cfg, out, progress_bar=not args.no_progress) for cfg, out in jobs]
-    for result in results:
-        _print_result(result)
+        return _train_in_workers(jobs, args.workers)
+    for k, (cfg, out) in enumerate(jobs):
+        try:
+            _print_result(runs.train_run(cfg, out, progress_bar=not args.no_progress))
+        except runs.TrainingInterrupted:
+            if jobs[k + 1:]:
+                print(f"not started: {', '.join(out for _, out in jobs[k + 1:])}", file=sys.stderr)
+            raise
     return 0
+
+
+def _train_in_workers(jobs: list[tuple[dict, str]], workers: int) -> int:
+    """Seeds in parallel processes; a stop signal here is passed on to them as SIGTERM."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from marl_lookahead import runs
+
+    def forward(_signum: int) -> None:
+        for child in multiprocessing.active_children():
+            os.kill(child.pid, signal.SIGTERM)
+
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool, \
+            runs.StopSignals(on_first=forward):
+        futures = [pool.submit(runs.train_run, cfg, out, progress_bar=False, echo=print) for cfg, out in jobs]
+        status = 0
+        for future in futures:
+            try:
+                _print_result(future.result())
+            except runs.TrainingInterrupted as stopped:
+                print(f"marl-lookahead train: {stopped}", file=sys.stderr)
+                status = 128 + stopped.signum
+    return status
 
 
 def _print_result(result: dict) -> None:
@@ -165,7 +193,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     if not Path(args.run_dir).exists():
         raise UserError(f"run dir {args.run_dir} does not exist")
-    checkpoint = runs.latest_checkpoint(args.run_dir)
+    checkpoint = runs.latest_checkpoint(args.run_dir, echo=lambda line: print(line, file=sys.stderr))
     with ml.Trainer.load(checkpoint, verbose=0, log_formats=()) as trainer:
         result = trainer.evaluate(n_episodes=args.episodes, deterministic=args.deterministic, seed=args.seed)
         print(f"{checkpoint} ({trainer.env_id}, {trainer.algo}, {trainer.num_timesteps} steps)")
@@ -213,7 +241,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--config", help="YAML run config (see marl_lookahead/runs.py for the keys)")
     train.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
     train.add_argument("--out", help="run group directory; seeds go to OUT/seed-S")
-    train.add_argument("--resume", metavar="RUN_DIR", help="continue runs/NAME/seed-S from its newest checkpoint")
+    train.add_argument("--resume", metavar="RUN_DIR",
+                       help="continue runs/NAME/seed-S from its newest checkpoint that verifies")
     train.add_argument("--workers", type=int, default=1, help="seeds trained in parallel processes")
     train.add_argument("--no-progress", action="store_true", help="SB3 stdout tables instead of a progress bar")
     train.set_defaults(func=cmd_train)
@@ -244,8 +273,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("marl-lookahead train: error: give an ENV_ID (see `marl-lookahead envs`) or --resume RUN_DIR",
               file=sys.stderr)
         return 2
+    from marl_lookahead.envs.vector import EnvTimeoutError, EnvWorkerError
+    from marl_lookahead.runs import TrainingInterrupted
+
     try:
         return args.func(args)
     except (UserError, ValueError, FileNotFoundError) as error:
         print(f"marl-lookahead {args.command}: error: {error}", file=sys.stderr)
         return 2
+    except (EnvWorkerError, EnvTimeoutError, FloatingPointError) as error:  # FloatingPointError: NaN/inf
+        print(f"marl-lookahead {args.command}: error: {error}", file=sys.stderr)
+        return 1
+    except TrainingInterrupted as stopped:
+        print(f"marl-lookahead {args.command}: {stopped}", file=sys.stderr)
+        return 128 + stopped.signum
+    except KeyboardInterrupt:
+        print(f"marl-lookahead {args.command}: interrupted", file=sys.stderr)
+        return 128 + signal.SIGINT

@@ -3,7 +3,12 @@
 A run config is a flat dict: the run keys below, every :class:`~marl_lookahead.Trainer` argument
 (``algo``, ``n_envs``, ``critic_kwargs``, ...) and ``ppo`` (the per-agent PPO arguments given to
 :func:`~marl_lookahead.agent_models`). A run directory ``runs/NAME/seed-S/`` holds ``config.yaml``,
-the SB3 logs (``progress.csv``, tensorboard events), ``checkpoints/step-N/`` and ``final/``.
+the SB3 logs (``progress.csv``, tensorboard events), ``checkpoints/step-N/`` and ``final/``; every
+checkpoint is written atomically with a manifest (:mod:`marl_lookahead.checkpoint`).
+
+Resuming takes the newest checkpoint that verifies (moving the ones that do not to ``rejected/``,
+with the reason printed), drops the ``progress.csv`` rows past it and continues. SIGINT or SIGTERM
+during training finishes the iteration, writes a checkpoint and raises :class:`TrainingInterrupted`.
 """
 
 from __future__ import annotations
@@ -12,21 +17,53 @@ import copy
 import csv
 import inspect
 import json
+import os
+import signal
+import threading
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
 import yaml
+
+from marl_lookahead.checkpoint import CheckpointError, clean_staging, verify_checkpoint, write_checkpoint
 
 RUN_KEYS = {
     "env": "registered env id",
     "steps": "env steps to train (total, counting resumed ones)",
     "seed": "seed of the run (envs, weights, sampling)",
     "checkpoint_every": "env steps between checkpoints (0: only the final one)",
+    "keep_checkpoints": "newest periodic checkpoints kept (default 3; null keeps all)",
     "ppo": "per-agent PPO arguments (learning_rate, n_epochs, clip_range, policy_kwargs, ...)",
 }
+# Allowed values of the run keys: (test, description).
+_RUN_VALUES: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "env": (lambda v: isinstance(v, str), "a registered env id (str)"),
+    "steps": (lambda v: _is_int(v) and v >= 1, "a positive integer"),
+    "seed": (lambda v: v is None or _is_int(v), "an integer or null"),
+    "checkpoint_every": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
+    "keep_checkpoints": (lambda v: v is None or _is_int(v) and v >= 1,
+                         "a positive integer or null (keep all)"),
+}
+DEFAULT_KEEP = 3
 # Trainer arguments the command line owns: it builds the models and places the logs itself.
 _NOT_CONFIGURABLE = {"self", "env", "models", "log_dir", "log_formats"}
-CHECKPOINTS, FINAL, CONFIG = "checkpoints", "final", "config.yaml"
+CHECKPOINTS, FINAL, CONFIG, REJECTED = "checkpoints", "final", "config.yaml", "rejected"
+PROGRESS = "progress.csv"
+KEPT_ROWS = "progress.resume.csv"  # the rows a resume keeps, until they are back in progress.csv
+STEP_COLUMN = "time/total_timesteps"
+
+
+class TrainingInterrupted(Exception):
+    """Training stopped by SIGINT/SIGTERM after writing a checkpoint.
+
+    :ivar signum: the signal; ``run_dir``, ``checkpoint``: where to resume from.
+    """
+
+    def __init__(
+        self, message: str, signum: int = signal.SIGINT, run_dir: str = "", checkpoint: str = ""
+    ) -> None:
+        super().__init__(message)
+        self.signum, self.run_dir, self.checkpoint = signum, run_dir, checkpoint
 
 
 class ConfigError(ValueError):
@@ -50,13 +87,17 @@ def known_keys() -> list[str]:
 
 
 def validate(config: Mapping[str, Any]) -> dict[str, Any]:
-    """Check every key; unknown ones raise :class:`ConfigError` listing the known keys."""
+    """Check every key and the run keys' values; anything wrong raises :class:`ConfigError` (listing
+    the known keys, or the allowed values)."""
     if not isinstance(config, Mapping):
         raise ConfigError(f"a run config must be a mapping of keys to values, got {type(config).__name__}")
     unknown = sorted(str(k) for k in config if k not in known_keys())
     if unknown:
         raise ConfigError(f"unknown config key(s) {unknown}; known keys: {', '.join(known_keys())}")
-    ppo = config.get("ppo", {}) or {}
+    for key, (allowed, description) in _RUN_VALUES.items():
+        if key in config and not allowed(config[key]):
+            raise ConfigError(f"config key {key!r} must be {description}, got {config[key]!r}")
+    ppo = {} if config.get("ppo") is None else config["ppo"]
     if not isinstance(ppo, Mapping):
         raise ConfigError(f"config key 'ppo' must be a mapping, got {ppo!r}")
     bad_ppo = sorted(str(k) for k in ppo if k not in ppo_keys())
@@ -66,12 +107,12 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def load_file(path: str | Path) -> dict[str, Any]:
-    """Read and validate a YAML run config."""
+    """Read and validate a YAML run config; an unreadable or invalid file raises :class:`ConfigError`."""
     try:
         data = yaml.safe_load(Path(path).read_text())
-    except (OSError, yaml.YAMLError) as error:
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as error:
         raise ConfigError(f"cannot read config file {path}: {error}") from None
-    return validate(data or {})
+    return validate({} if data is None else data)
 
 
 def preset_config(env_id: str, algo: str) -> dict[str, Any]:
@@ -87,7 +128,9 @@ def preset_config(env_id: str, algo: str) -> dict[str, Any]:
 
 
 def apply_set(config: dict[str, Any], assignment: str) -> None:
-    """Apply one ``--set key=value`` (``value`` is YAML; dotted keys reach into dicts: ``ppo.n_epochs=10``)."""
+    """Apply one ``--set key=value`` (``value`` is YAML; dotted keys reach into dicts: ``ppo.n_epochs=10``).
+
+    A bad assignment raises :class:`ConfigError` and leaves ``config`` unchanged."""
     key, sep, raw = assignment.partition("=")
     if not sep or not key:
         raise ConfigError(f"--set takes key=value, got {assignment!r}")
@@ -96,13 +139,16 @@ def apply_set(config: dict[str, Any], assignment: str) -> None:
     except yaml.YAMLError as error:
         raise ConfigError(f"--set {key}: cannot parse value {raw!r}: {error}") from None
     *parents, leaf = key.split(".")
-    target = config
+    updated = copy.deepcopy(config)
+    target = updated
     for part in parents:
         target = target.setdefault(part, {})
         if not isinstance(target, dict):
             raise ConfigError(f"--set {key}: {part!r} is not a mapping")
     target[leaf] = value
-    validate(config)
+    validate(updated)
+    config.clear()
+    config.update(updated)
 
 
 def resolve_ppo(ppo: Mapping[str, Any]) -> dict[str, Any]:
@@ -120,30 +166,101 @@ def resolve_ppo(ppo: Mapping[str, Any]) -> dict[str, Any]:
     return ppo
 
 
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+# ---------------------------------------------------------------------- checkpoints of a run
 def checkpoint_steps(path: Path) -> int:
     return int(json.loads((path / "trainer.json").read_text())["num_timesteps"])
 
 
-def latest_checkpoint(run_dir: str | Path) -> Path:
-    """The newest checkpoint of a run dir (``final/`` or the largest ``checkpoints/step-N``)."""
+def save_checkpoint(trainer: Any, path: str | Path, keep: int | None = None) -> Path:
+    """``trainer.save`` into ``path`` atomically, with a manifest
+    (:func:`~marl_lookahead.checkpoint.write_checkpoint`)."""
+    return write_checkpoint(path, trainer.save, keep=keep)
+
+
+def find_checkpoint(run_dir: str | Path) -> tuple[Path | None, list[tuple[Path, str]]]:
+    """The newest checkpoint of a run dir that verifies (``final/``, else the last ``checkpoints/step-N``),
+    and the newer ones that did not, with the reason. A checkpoint dir itself is verified as is."""
     run_dir = Path(run_dir)
     if (run_dir / "trainer.json").is_file():
-        return run_dir
-    candidates = [run_dir / FINAL] + sorted((run_dir / CHECKPOINTS).glob("step-*"))
-    found = [c for c in candidates if (c / "trainer.json").is_file()]
-    if not found:
-        raise ConfigError(f"{run_dir} holds no checkpoint (expected {FINAL}/ or {CHECKPOINTS}/step-N/)")
-    return max(found, key=checkpoint_steps)
+        verify_checkpoint(run_dir)
+        return run_dir, []
+    steps = sorted((p for p in (run_dir / CHECKPOINTS).glob("step-*") if p.is_dir()), reverse=True)
+    skipped = []
+    for candidate in [run_dir / FINAL, *steps]:
+        if not candidate.exists():
+            continue
+        try:
+            verify_checkpoint(candidate)
+            return candidate, skipped
+        except CheckpointError as error:
+            skipped.append((candidate, "; ".join(error.problems)))
+    return None, skipped
 
 
+def latest_checkpoint(run_dir: str | Path, echo: Callable[[str], None] | None = None) -> Path:
+    """The newest checkpoint of a run dir that verifies (see :func:`find_checkpoint`); ``echo`` hears
+    about each newer one skipped."""
+    found, skipped = find_checkpoint(run_dir)
+    for path, reason in skipped:
+        if echo is not None:
+            echo(f"skipping checkpoint {path}: {reason}")
+    if found is None:
+        reasons = "".join(f"; {path.name}: {reason}" for path, reason in skipped)
+        raise ConfigError(f"{run_dir} holds no checkpoint that verifies (expected {FINAL}/ or "
+                          f"{CHECKPOINTS}/step-N/ with a manifest){reasons}")
+    return found
+
+
+def _reject(run_dir: Path, checkpoint: Path) -> Path:
+    """Move a checkpoint that failed verification to ``rejected/`` (kept for inspection, never loaded)."""
+    target = run_dir / REJECTED / checkpoint.name
+    target.parent.mkdir(exist_ok=True)
+    k = 1
+    while target.exists():
+        target, k = run_dir / REJECTED / f"{checkpoint.name}-{k}", k + 1
+    checkpoint.rename(target)
+    return target
+
+
+# ---------------------------------------------------------------------- the CSV log across resumes
 def truncate_csv_log(run_dir: Path, steps: int) -> list[dict[str, str]]:
-    """Rows of ``progress.csv`` up to ``steps`` env steps (the ones a resume keeps)."""
-    path = run_dir / "progress.csv"
+    """The complete rows of ``progress.csv`` up to ``steps`` env steps (the ones a resume keeps).
+
+    Reads :data:`KEPT_ROWS` instead when an earlier resume died before putting its rows back. A last
+    line without its newline (the process was killed while writing it) and rows whose field count or
+    step does not parse are dropped.
+    """
+    path = run_dir / KEPT_ROWS if (run_dir / KEPT_ROWS).is_file() else run_dir / PROGRESS
     if not path.is_file():
         return []
-    with path.open(newline="") as handle:
-        rows = list(csv.DictReader(handle))
-    return [row for row in rows if row.get("time/total_timesteps") and int(float(row["time/total_timesteps"])) <= steps]
+    lines = path.read_text(errors="replace").splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):
+        lines.pop()
+    header, *records = list(csv.reader(lines)) or [[]]
+    rows = [dict(zip(header, record)) for record in records if len(record) == len(header)]
+    return [row for row in rows if (step := _row_step(row)) is not None and step <= steps]
+
+
+def _row_step(row: dict[str, str]) -> int | None:
+    try:
+        return int(float(row[STEP_COLUMN]))
+    except (KeyError, ValueError):
+        return None
+
+
+def _write_kept_rows(run_dir: Path, rows: list[dict[str, str]]) -> None:
+    """Keep ``rows`` safe in :data:`KEPT_ROWS` (atomically) while a new logger truncates ``progress.csv``."""
+    tmp = run_dir / f".{KEPT_ROWS}.tmp"
+    with tmp.open("w", newline="") as handle:
+        if rows:
+            writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+    os.replace(tmp, run_dir / KEPT_ROWS)
 
 
 def restore_csv_rows(trainer: Any, rows: list[dict[str, str]]) -> None:
@@ -161,46 +278,138 @@ def restore_csv_rows(trainer: Any, rows: list[dict[str, str]]) -> None:
             fmt.file.flush()
 
 
+# ---------------------------------------------------------------------- stopping on signals
+class StopSignals:
+    """While active (a context manager), SIGINT and SIGTERM only set :attr:`signum`: the training loop
+    stops after its current iteration. A second Ctrl-C raises ``KeyboardInterrupt`` at once.
+
+    :param on_first: called with the first signal's number (inside the handler: keep it to
+        async-signal-safe work such as ``os.kill``).
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, on_first: Callable[[int], None] | None = None) -> None:
+        self.signum: int | None = None
+        self._on_first = on_first
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> "StopSignals":
+        if threading.current_thread() is threading.main_thread():  # handlers can only be set there
+            self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+
+    def _handle(self, signum: int, _frame: Any) -> None:
+        if signum == signal.SIGINT and self.signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        if self.signum is None:
+            self.signum = signum
+            if self._on_first is not None:
+                self._on_first(signum)
+
+
+# ---------------------------------------------------------------------- training one run dir
 def train_run(config: Mapping[str, Any], run_dir: str | Path, *, resume: bool = False,
               progress_bar: bool = True, echo: Callable[[str], None] = print) -> dict[str, Any]:
-    """Train (or resume) one seed in ``run_dir``; returns ``{"run_dir", "steps", "evaluation"}``."""
-    import marl_lookahead as ml
+    """Train (or resume) one seed in ``run_dir``; returns ``{"run_dir", "steps", "evaluation"}``.
 
+    :raises TrainingInterrupted: after SIGINT/SIGTERM, once the checkpoint is written.
+    """
     run_dir = Path(run_dir)
     formats = ("stdout", "csv", "tensorboard") if progress_bar is False else ("csv", "tensorboard")
     if resume:
-        checkpoint = latest_checkpoint(run_dir)
-        done = checkpoint_steps(checkpoint)
-        config = validate(yaml.safe_load((run_dir / CONFIG).read_text()))
-        echo(f"resuming from {checkpoint} at step {done}")
-        kept = truncate_csv_log(run_dir, done)
-        trainer = ml.Trainer.load(checkpoint, log_dir=str(run_dir), log_formats=formats)
-        restore_csv_rows(trainer, kept)
+        config, trainer = _resume(run_dir, formats, echo)
     else:
         config = validate(config)
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / CONFIG).write_text(yaml.safe_dump(dict(config), sort_keys=False))
-        trainer_kwargs = {k: v for k, v in config.items() if k not in RUN_KEYS}
-        models = ml.agent_models(config["env"], seed=config.get("seed"), **resolve_ppo(config.get("ppo", {})))
-        trainer = ml.Trainer(config["env"], models, seed=config.get("seed"), log_dir=str(run_dir),
-                             log_formats=formats, **trainer_kwargs)
-    with trainer:
-        remaining = int(config["steps"]) - trainer.num_timesteps
-        if remaining > 0:
-            trainer.learn(remaining, callback=_checkpointer(trainer, run_dir, config), progress_bar=progress_bar)
-        trainer.save(run_dir / FINAL)
+        trainer = _new_trainer(config, run_dir, formats)
+    steps = int(config["steps"])
+    with trainer, StopSignals() as stop:
+        checkpointer = _Checkpointer(trainer, run_dir, config, stop, echo)
+        if trainer.num_timesteps < steps:
+            trainer.learn(steps - trainer.num_timesteps, callback=checkpointer, progress_bar=progress_bar)
+        if trainer.num_timesteps < steps:  # stopped by a signal
+            path = checkpointer.save()
+            raise TrainingInterrupted(
+                f"training stopped by {signal.Signals(stop.signum).name} at step {trainer.num_timesteps} of "
+                f"{steps}; checkpoint {path}; resume with: marl-lookahead train --resume {run_dir}",
+                stop.signum, str(run_dir), str(path),
+            )
+        save_checkpoint(trainer, run_dir / FINAL)
         evaluation = trainer.evaluate(n_episodes=5, deterministic=True)
     return {"run_dir": str(run_dir), "steps": trainer.num_timesteps, "evaluation": evaluation}
 
 
-def _checkpointer(trainer: Any, run_dir: Path, config: Mapping[str, Any]) -> Callable:
-    every = int(config.get("checkpoint_every") or 0)
-    next_step = [(trainer.num_timesteps // every + 1) * every if every else None]
+def _new_trainer(config: Mapping[str, Any], run_dir: Path, formats: tuple[str, ...]) -> Any:
+    import marl_lookahead as ml
 
-    def on_iteration(_locals: dict, _globals: dict) -> bool:
-        if next_step[0] is not None and trainer.num_timesteps >= next_step[0]:
-            trainer.save(run_dir / CHECKPOINTS / f"step-{trainer.num_timesteps:010d}")
-            next_step[0] = (trainer.num_timesteps // every + 1) * every
-        return True
+    trainer_kwargs = {k: v for k, v in config.items() if k not in RUN_KEYS}
+    models = ml.agent_models(config["env"], seed=config.get("seed"), **resolve_ppo(config.get("ppo", {})))
+    return ml.Trainer(config["env"], models, seed=config.get("seed"), log_dir=str(run_dir),
+                      log_formats=formats, **trainer_kwargs)
 
-    return on_iteration
+
+def _resume(
+    run_dir: Path, formats: tuple[str, ...], echo: Callable[[str], None]
+) -> tuple[dict[str, Any], Any]:
+    """Config and trainer of a run dir at its newest good checkpoint (or at step 0 when it has none)."""
+    import marl_lookahead as ml
+
+    for folder in (run_dir, run_dir / CHECKPOINTS):
+        for action in clean_staging(folder) if folder.is_dir() else []:
+            echo(action)
+    checkpoint, skipped = find_checkpoint(run_dir)
+    for path, reason in skipped:
+        echo(f"skipping checkpoint {path}: {reason}; moved to {_reject(run_dir, path)}")
+    if checkpoint is None and not (run_dir / CONFIG).is_file():
+        raise ConfigError(f"{run_dir} holds no checkpoint that verifies (expected {FINAL}/ or "
+                          f"{CHECKPOINTS}/step-N/ with a manifest) and no {CONFIG} to start again from")
+    config = validate(yaml.safe_load((run_dir / CONFIG).read_text()))
+    done = 0 if checkpoint is None else checkpoint_steps(checkpoint)
+    kept = truncate_csv_log(run_dir, done)
+    _write_kept_rows(run_dir, kept)
+    if checkpoint is None:
+        echo(f"{run_dir} has no checkpoint that verifies: starting again from step 0")
+        trainer = _new_trainer(config, run_dir, formats)
+    else:
+        echo(f"resuming from {checkpoint} at step {done}")
+        trainer = ml.Trainer.load(checkpoint, log_dir=str(run_dir), log_formats=formats)
+    restore_csv_rows(trainer, kept)
+    (run_dir / KEPT_ROWS).unlink()
+    return config, trainer
+
+
+class _Checkpointer:
+    """The learn callback (run once per iteration): a checkpoint every ``checkpoint_every`` steps,
+    keeping ``keep_checkpoints``; returns False (stop) once a stop signal came."""
+
+    def __init__(self, trainer: Any, run_dir: Path, config: Mapping[str, Any], stop: StopSignals,
+                 echo: Callable[[str], None]) -> None:
+        self.trainer, self.run_dir, self.stop, self.echo = trainer, run_dir, stop, echo
+        self.every = int(config.get("checkpoint_every") or 0)
+        self.keep = config.get("keep_checkpoints", DEFAULT_KEEP)
+        self.next = (trainer.num_timesteps // self.every + 1) * self.every if self.every else None
+        self.saved_at: int | None = None
+
+    def __call__(self, _locals: dict, _globals: dict) -> bool:
+        steps = self.trainer.num_timesteps
+        if self.next is not None and steps >= self.next:
+            self.save()
+            self.next = (steps // self.every + 1) * self.every
+        if self.stop.signum is not None:
+            self.echo(f"{signal.Signals(self.stop.signum).name} received: writing a checkpoint and stopping")
+        return self.stop.signum is None
+
+    def save(self) -> Path:
+        """The checkpoint of the current step (written unless it already was)."""
+        steps = self.trainer.num_timesteps
+        path = self.run_dir / CHECKPOINTS / f"step-{steps:010d}"
+        if self.saved_at != steps:
+            save_checkpoint(self.trainer, path, self.keep)
+            self.saved_at = steps
+        return path

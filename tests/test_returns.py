@@ -56,12 +56,15 @@ def scalable_agent_oracle(r, v, nv, term, trunc, rho, gamma, lam, rho_bar, c_bar
     return targets
 
 
+@pytest.mark.parametrize("advantage", ["action", "lambda"])
 @pytest.mark.parametrize("gamma,lam", [(0.99, 0.95), (0.9, 1.0), (0.5, 0.0), (1.0, 0.7)])
 @pytest.mark.parametrize("seed", range(3))
-def test_vtrace_equals_gae_when_on_policy(gamma, lam, seed):
+def test_vtrace_equals_gae_when_on_policy(gamma, lam, seed, advantage):
     data = random_rollout(np.random.default_rng(seed))
     ret_gae, adv_gae = gae(**data, gamma=gamma, gae_lambda=lam)
-    ret_vt, adv_vt = vtrace(**data, log_rho=np.zeros((12, 5)), gamma=gamma, gae_lambda=lam)
+    ret_vt, adv_vt = vtrace(
+        **data, log_rho=np.zeros((12, 5)), gamma=gamma, gae_lambda=lam, advantage=advantage
+    )
     np.testing.assert_allclose(adv_vt, adv_gae, rtol=0, atol=1e-10)
     np.testing.assert_allclose(ret_vt, ret_gae, rtol=0, atol=1e-10)
 
@@ -89,7 +92,15 @@ def test_vtrace_matches_brute_force_for_random_rho(rho_bar, c_bar, seed):
     rho = np.exp(rng.normal(scale=0.8, size=(12, 5)))  # both sides of 1
     assert (rho < 1).mean() > 0.2 and (rho > 1).mean() > 0.2
     gamma, lam = 0.95, 0.9
-    targets, adv = vtrace(**d, log_rho=np.log(rho), gamma=gamma, gae_lambda=lam, rho_bar=rho_bar, c_bar=c_bar)
+    targets, adv = vtrace(
+        **d,
+        log_rho=np.log(rho),
+        gamma=gamma,
+        gae_lambda=lam,
+        rho_bar=rho_bar,
+        c_bar=c_bar,
+        advantage="lambda",
+    )
     args = (
         d["rewards"],
         d["values"],
@@ -109,28 +120,29 @@ def test_vtrace_matches_brute_force_for_random_rho(rho_bar, c_bar, seed):
     assert np.abs(scalable_agent_oracle(*args) - expected).max() > 1e-3
 
 
-def test_vtrace_q_advantage_uses_next_target_and_bootstraps():
+def test_vtrace_action_advantage_has_no_weight_at_the_sampled_step():
     rng = np.random.default_rng(7)
     d = random_rollout(rng)
     rho = np.exp(rng.normal(scale=0.5, size=(12, 5)))
     gamma, lam = 0.9, 0.8
-    targets, adv = vtrace(**d, log_rho=np.log(rho), gamma=gamma, gae_lambda=lam, advantage="q")
+    targets, adv = vtrace(**d, log_rho=np.log(rho), gamma=gamma, gae_lambda=lam)  # "action" by default
+    args = (d["rewards"], d["values"], d["next_values"], d["terminated"], d["truncated"], rho, gamma, lam)
+    expected_targets = brute_force_vtrace(*args, 1.0, 1.0)
+    np.testing.assert_allclose(targets, expected_targets, rtol=0, atol=1e-10)
     done = d["terminated"] | d["truncated"]
     for j in range(5):
         for s in range(12):
-            if d["terminated"][s, j]:
-                nxt = 0.0
-            elif done[s, j] or s == 11:
-                nxt = d["next_values"][s, j]
-            else:
-                nxt = targets[s + 1, j]
-            assert adv[s, j] == pytest.approx(d["rewards"][s, j] + gamma * nxt - d["values"][s, j], abs=1e-10)
-    # with lambda = 1 and rho = 1 the q form is GAE(lambda = 1) too, once V(s'_t) = V(s_{t+1}) inside episodes
-    d["next_values"][:-1] = np.where(done[:-1], d["next_values"][:-1], d["values"][1:])
-    on = dict(log_rho=np.zeros((12, 5)), gamma=gamma, gae_lambda=1.0)
-    np.testing.assert_allclose(
-        vtrace(**d, **on, advantage="q")[1], gae(**d, gamma=gamma, gae_lambda=1.0)[1], atol=1e-10
-    )
+            delta = d["rewards"][s, j] + gamma * (1 - d["terminated"][s, j]) * d["next_values"][s, j]
+            delta -= d["values"][s, j]
+            # inside a trajectory: lambda-mix of V(s') and the V-trace target v(s'); neither depends on rho_s
+            later = 0.0 if done[s, j] or s == 11 else expected_targets[s + 1, j] - d["values"][s + 1, j]
+            assert adv[s, j] == pytest.approx(delta + gamma * lam * later, abs=1e-10)
+    scaled = rho.copy()
+    scaled[3] *= 0.1  # the ratio at step 3 changes the step-3 advantage only in the "lambda" form
+    _, adv_scaled = vtrace(**d, log_rho=np.log(scaled), gamma=gamma, gae_lambda=lam)
+    np.testing.assert_array_equal(adv_scaled[3], adv[3])
+    _, lam_form = vtrace(**d, log_rho=np.log(scaled), gamma=gamma, gae_lambda=lam, advantage="lambda")
+    assert not np.allclose(lam_form[3], adv[3])
 
 
 def test_truncation_bootstraps_and_termination_cuts():

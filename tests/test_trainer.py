@@ -88,15 +88,33 @@ class Hetero(ParallelEnv):
         )
 
 
+class HeteroWithSnapshots(Hetero):
+    """Hetero whose episodes can be saved and restored mid-way (state, clock, RNG)."""
+
+    def get_env_state(self):
+        return {
+            "s": self.s.copy(),
+            "t": self.t,
+            "running": bool(self.agents),
+            "rng": self.rng.bit_generator.state,
+        }
+
+    def set_env_state(self, snapshot):
+        self.s, self.t = snapshot["s"].copy(), snapshot["t"]
+        self.agents = list(self.possible_agents) if snapshot["running"] else []
+        self.rng.bit_generator.state = snapshot["rng"]
+
+
 register("test/Hetero-v0", Hetero, override=True)
+register("test/HeteroSnapshots-v0", HeteroWithSnapshots, override=True)
 
 
-def hetero_trainer(algo="mappo", **kwargs):
+def hetero_trainer(algo="mappo", env="test/Hetero-v0", **kwargs):
     models = agent_models(
-        "test/Hetero-v0", seed=0, n_steps=8, batch_size=16, n_epochs=2, policy_kwargs=dict(net_arch=[16])
+        env, seed=0, n_steps=8, batch_size=16, n_epochs=2, policy_kwargs=dict(net_arch=[16])
     )
     return Trainer(
-        "test/Hetero-v0",
+        env,
         models,
         algo,
         n_envs=2,
@@ -164,6 +182,74 @@ def test_resume_equals_uninterrupted_training(tmp_path, algo):
         assert_same_state(state_of(resumed), expected)
 
 
+def resume_state(trainer):
+    """state_of plus where the episodes in progress are."""
+    out = state_of(trainer)
+    out["episodes"] = list(trainer.episodes)
+    out["collector"] = {k: th.as_tensor(v) for k, v in trainer.collector.state_dict().items()}
+    return out
+
+
+@pytest.mark.parametrize("backend", ["sync", "async"])
+def test_resume_mid_episode_equals_uninterrupted_training(tmp_path, backend):
+    env = "test/HeteroSnapshots-v0"  # 5-step episodes, 8 steps per copy per iteration: always mid-episode
+    with hetero_trainer("happo", env=env, vec_backend=backend) as one_run:
+        one_run.learn(48)
+        expected = resume_state(one_run)
+    with hetero_trainer("happo", env=env, vec_backend=backend) as first:
+        first.learn(16)
+        assert (first.collector.episode_length > 0).any()
+        first.save(tmp_path / "ckpt")
+    with Trainer.load(tmp_path / "ckpt", verbose=0) as resumed:
+        resumed.learn(32)
+        assert_same_state(resume_state(resumed), expected)
+
+
+def test_resume_without_env_snapshots_warns_and_restarts_episodes(tmp_path):
+    with hetero_trainer("mappo") as first:
+        first.learn(16)
+        first.save(tmp_path / "ckpt")
+    assert json.loads((tmp_path / "ckpt" / "env_states.json").read_text()) is None
+    with pytest.warns(
+        UserWarning, match="has no get_env_state.*episodes in progress at the checkpoint restart"
+    ):
+        resumed = Trainer.load(tmp_path / "ckpt", verbose=0)
+    with resumed:
+        assert (resumed.collector.episode_length == 0).all()
+        resumed.learn(16)
+
+
+def _mamujoco_has_snapshots():
+    from marl_lookahead.envs import make
+
+    return "mamujoco/HalfCheetah-2x3-v0" in list_envs() and hasattr(
+        make("mamujoco/HalfCheetah-2x3-v0"), "get_env_state"
+    )
+
+
+@pytest.mark.skipif(not _mamujoco_has_snapshots(), reason="MA-MuJoCo has no get_env_state() yet")
+def test_mamujoco_resume_mid_episode_equals_uninterrupted_training(tmp_path):
+    env, kwargs = "mamujoco/HalfCheetah-2x3-v0", dict(env_kwargs={"max_episode_steps": 7}, n_envs=2)
+
+    def trainer():
+        models = agent_models(
+            env, seed=0, n_steps=5, batch_size=10, n_epochs=1, policy_kwargs=dict(net_arch=[8])
+        )
+        return Trainer(
+            env, models, "happo", seed=0, verbose=0, critic_kwargs=dict(net_arch=[8], batch_size=10), **kwargs
+        )
+
+    with trainer() as one_run:
+        one_run.learn(30)
+        expected = resume_state(one_run)
+    with trainer() as first:
+        first.learn(20)
+        first.save(tmp_path / "ckpt")
+    with Trainer.load(tmp_path / "ckpt", verbose=0) as resumed:
+        resumed.learn(10)
+        assert_same_state(resume_state(resumed), expected)
+
+
 @pytest.mark.parametrize("algo", ["ippo", "mappo", "happo"])
 def test_heterogeneous_spaces_train_save_and_predict(tmp_path, algo):
     with hetero_trainer(algo) as trainer:
@@ -173,9 +259,14 @@ def test_heterogeneous_spaces_train_save_and_predict(tmp_path, algo):
         path = trainer.save(tmp_path / algo)
         result = trainer.evaluate(n_episodes=3, seed=1)
     assert len(result["returns"]) == 3 and all(1 <= n <= 5 for n in result["lengths"])
-    expected = {"agent_0.zip", "agent_1.zip", "rng.pt", "trainer.json"} | (
-        {"critic.pt"} if algo != "ippo" else set()
-    )
+    expected = {
+        "agent_0.zip",
+        "agent_1.zip",
+        "rng.pt",
+        "trainer.json",
+        "collector.npz",
+        "env_states.json",
+    } | ({"critic.pt"} if algo != "ippo" else set())
     assert set(os.listdir(path)) == expected
     a0, a1 = PPO.load(path / "agent_0.zip"), PPO.load(path / "agent_1.zip")
     assert a0.num_timesteps == 32

@@ -353,10 +353,14 @@ def test_update_config_rejects_bad_values():
 def test_off_policy_options_run_and_report_rho():
     models = make_models(n_agents=2)
     batch = make_batch(models, behaviour_noise=0.5)
-    cfg = UpdateConfig("mappo", advantage="q", rho_bar=2.0, c_bar=0.5, is_clip=3.0)
+    cfg = UpdateConfig("mappo", advantage="lambda", rho_bar=2.0, c_bar=0.5, is_clip=3.0)
     _, stats = update(models, make_critic(), batch, cfg, np.random.default_rng(0))
     assert stats.rho["max"] > 2.0 and 0 < stats.rho["truncated_fraction"] < 1
     assert 1.0 < stats.agents["agent_0"]["weight_max"] <= 3.0
+    _, exact = update(
+        make_models(n_agents=2), make_critic(), batch, UpdateConfig("mappo"), np.random.default_rng(0)
+    )
+    assert exact.agents["agent_0"]["weight_max"] > 2.0  # is_clip=None keeps the exact ratio start_i / mu_i
 
 
 def test_ippo_without_critic_training_leaves_value_heads_alone():

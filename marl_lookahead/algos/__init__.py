@@ -1,6 +1,8 @@
-"""Training: SB3 PPO agents as IPPO / MAPPO / HAPPO with a centralized critic (paper Algorithm 1)."""
+"""Training: SB3 PPO agents as IPPO / MAPPO / HAPPO with a centralized critic, optionally with the
+paper's teammate lookahead (Algorithm 1; Algorithm 2 with HAPPO)."""
 
 from marl_lookahead.algos.critic import CentralCritic, ValueNorm
+from marl_lookahead.algos.lookahead import LookaheadConfig
 from marl_lookahead.algos.policies import agent_models, check_models, clone_models
 from marl_lookahead.algos.presets import preset_envs, presets
 from marl_lookahead.algos.returns import gae, vtrace
@@ -11,6 +13,7 @@ from marl_lookahead.algos.update import NonFiniteError, UpdateConfig, UpdateStat
 __all__ = [
     "AgentBatch",
     "CentralCritic",
+    "LookaheadConfig",
     "NonFiniteError",
     "RolloutBatch",
     "RolloutCollector",

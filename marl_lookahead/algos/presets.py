@@ -17,11 +17,13 @@ _ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
 
 def presets(env_id: str, algo: str = "happo") -> dict[str, dict[str, Any]]:
-    """The preset for ``env_id``: ``{"ppo": agent_models kwargs, "trainer": Trainer kwargs}``.
+    """The preset for ``env_id``: ``{"ppo": agent_models kwargs, "trainer": Trainer kwargs,
+    "lookahead": LookaheadConfig kwargs}``.
 
     >>> cfg = presets("mamujoco/HalfCheetah-2x3-v0", algo="happo")
     >>> models = agent_models("mamujoco/HalfCheetah-2x3-v0", **cfg["ppo"])
     >>> trainer = Trainer("mamujoco/HalfCheetah-2x3-v0", models, **cfg["trainer"])
+    >>> lookahead = LookaheadConfig(**cfg["lookahead"])  # Trainer(..., lookahead=lookahead)
     """
     if algo not in ALGOS:
         raise ValueError(f"algo={algo!r} is not allowed; use one of {ALGOS}")
@@ -34,6 +36,11 @@ def presets(env_id: str, algo: str = "happo") -> dict[str, dict[str, Any]]:
     if "activation_fn" in policy_kwargs:
         policy_kwargs["activation_fn"] = _ACTIVATIONS[policy_kwargs["activation_fn"]]
     return preset
+
+
+def lookahead_preset(env_id: str) -> dict[str, Any]:
+    """The ``lookahead`` part of ``env_id``'s preset (``{}`` for envs without a preset)."""
+    return copy.deepcopy(_tables().get(env_id, {}).get("lookahead", {}))
 
 
 def preset_envs() -> list[str]:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-ADVANTAGE_MODES = ("lambda", "q")
+ADVANTAGE_MODES = ("action", "lambda")
 
 
 def gae(
@@ -49,7 +49,7 @@ def vtrace(
     gae_lambda: float,
     rho_bar: float = 1.0,
     c_bar: float = 1.0,
-    advantage: str = "lambda",
+    advantage: str = "action",
 ) -> tuple[np.ndarray, np.ndarray]:
     """V-trace targets of the target policy from data of a behaviour policy (IMPALA, with lambda).
 
@@ -57,10 +57,12 @@ def vtrace(
     ``rhobar_t = min(rho_bar, rho_t)``, ``c_t = lambda min(c_bar, rho_t)``,
     ``v_t - V(s_t) = rhobar_t delta_t + gamma c_t (1 - done_t) (v_{t+1} - V(s_{t+1}))``.
 
-    :param advantage: ``"lambda"``: ``A_t = v_t - V(s_t)`` (equals GAE when rho = 1);
-        ``"q"``: ``A_t = r_t + gamma v'_{t+1} - V(s_t)`` with ``v'_{t+1}`` the V-trace target of the next
-        state (``V(s'_t)`` at a truncation or the end of the batch, 0 at a termination): the advantage of
-        the sampled joint action itself, with no importance weight (equals GAE only when lambda = 1).
+    :param advantage: ``"action"`` (default): the advantage of the sampled action itself under the
+        target policy, ``A_t = delta_t + gamma lambda (1 - done_t) (v_{t+1} - V(s_{t+1}))``: no
+        importance weight at step t, V-trace corrections from t+1 on. This is the
+        ``A_{pi^k}(s, a)`` of the paper's objective J(pi, mu) (eq. 11), where the joint action
+        comes from mu on purpose. ``"lambda"``: ``A_t = v_t - V(s_t)``, which also weights step t by
+        ``rhobar_t``. Both equal GAE(gamma, lambda) when rho = 1.
     :return: ``(targets v, advantages)``, both ``(T, n)`` float64.
     """
     if advantage not in ADVANTAGE_MODES:
@@ -75,16 +77,16 @@ def vtrace(
     c = gae_lambda * np.minimum(c_bar, rho)
     delta = r + gamma * (1.0 - term) * nv - v
     correction = np.zeros_like(delta)  # v_t - V(s_t)
+    later = np.zeros_like(delta)  # v_{t+1} - V(s_{t+1}) inside the trajectory, 0 where it ends
     running = np.zeros(delta.shape[1])
     for t in reversed(range(delta.shape[0])):
-        running = rho_clipped[t] * delta[t] + gamma * c[t] * (1.0 - done[t]) * running
+        later[t] = (1.0 - done[t]) * running
+        running = rho_clipped[t] * delta[t] + gamma * c[t] * later[t]
         correction[t] = running
     targets = v + correction
     if advantage == "lambda":
         return targets, correction
-    next_targets = nv.copy()  # bootstrap value where the trajectory leaves the batch
-    next_targets[:-1] = np.where(done[:-1] > 0, nv[:-1], targets[1:])
-    return targets, r + gamma * (1.0 - term) * next_targets - v
+    return targets, delta + gamma * gae_lambda * later
 
 
 def _as_arrays(rewards, values, next_values, terminated, truncated):

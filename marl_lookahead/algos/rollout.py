@@ -109,6 +109,22 @@ class RolloutCollector:
         self.episode_return = np.zeros(self.vec_env.num_envs)
         self.episode_length = np.zeros(self.vec_env.num_envs, dtype=np.int64)
 
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Copies of what the next :meth:`collect` continues from: ``obs/<agent>`` (n, ...), ``state``
+        (n, S) and the running ``episode_return`` / ``episode_length`` (n,)."""
+        arrays = {f"obs/{agent}": value for agent, value in self.obs.items()}
+        arrays.update(
+            state=self.state, episode_return=self.episode_return, episode_length=self.episode_length
+        )
+        return {key: np.array(value, copy=True) for key, value in arrays.items()}
+
+    def load_state_dict(self, arrays: Mapping[str, np.ndarray]) -> None:
+        """Continue from a :meth:`state_dict` (the envs themselves are restored separately)."""
+        self.obs = {agent: np.array(arrays[f"obs/{agent}"]) for agent in self.obs}
+        self.state = np.array(arrays["state"])
+        self.episode_return = np.array(arrays["episode_return"])
+        self.episode_length = np.array(arrays["episode_length"])
+
     def collect(
         self, behaviour: Mapping[str, PPO], n_steps: int
     ) -> tuple[RolloutBatch, list[tuple[float, int]]]:

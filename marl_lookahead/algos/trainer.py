@@ -1,7 +1,9 @@
-"""The Trainer: SB3 PPO agents trained jointly as IPPO / MAPPO / HAPPO (paper Algorithm 1, plain form).
+"""The Trainer: SB3 PPO agents trained jointly as IPPO / MAPPO / HAPPO, optionally with the paper's
+teammate lookahead (Algorithm 1; Algorithm 2 with HAPPO).
 
-Each iteration k collects a real rollout with the behaviour policy mu = pi^k and applies the update
-operator once: ``pi^{k+1} = psi(pi^k, pi^k)``.
+Each iteration k collects a real rollout with a behaviour policy mu and applies the update operator
+``pi^{k+1} = psi(mu, pi^k)``. Plain: mu = pi^k. Lookahead: mu = pi~ = psi(pi^k, pi^k) computed on
+data of the learned twin, so psi runs twice.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import shutil
 import sys
 import tempfile
 import time
+import warnings
 from collections import deque
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -29,20 +32,29 @@ from stable_baselines3.common.logger import HumanOutputFormat, Logger, make_outp
 from tqdm.auto import tqdm
 
 from marl_lookahead.algos.critic import CentralCritic
-from marl_lookahead.algos.policies import agent_models, check_env_spaces, check_models, shared_hyperparameters
+from marl_lookahead.algos.lookahead import Lookahead, LookaheadConfig, action_distributions
+from marl_lookahead.algos.policies import (
+    agent_models,
+    check_env_spaces,
+    check_models,
+    clone_models,
+    shared_hyperparameters,
+)
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
 from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update
-from marl_lookahead.algos.utils import check_positive
+from marl_lookahead.algos.utils import check_positive, from_json, timed, to_json
 from marl_lookahead.envs.vector import BACKENDS, VecParallelEnv, make_vec
 
 CHECKPOINT_VERSION = 1
 CONFIG_FILE, RNG_FILE, CRITIC_FILE = "trainer.json", "rng.pt", "critic.pt"
+COLLECTOR_FILE, ENV_STATES_FILE = "collector.npz", "env_states.json"
 LOG_FORMATS = ("stdout", "csv", "tensorboard", "json", "log")
 _LOADABLE_OVERRIDES = ("vec_backend", "log_dir", "log_formats", "verbose", "nan_checkpoint")
 
 
 class Trainer:
-    """Train one SB3 ``PPO`` per agent of a cooperative env as IPPO, MAPPO or HAPPO.
+    """Train one SB3 ``PPO`` per agent of a cooperative env as IPPO, MAPPO or HAPPO, with or without
+    teammate lookahead.
 
     :param env: a registered env id, e.g. ``"mamujoco/HalfCheetah-2x3-v0"``.
     :param models: ``{agent: PPO}`` (any per-agent spaces, Box or Discrete actions); default:
@@ -54,6 +66,9 @@ class Trainer:
         all models share (a conflict raises); a value here is written into every model.
     :param fixed_order: HAPPO updates the agents in ``possible_agents`` order instead of a fresh random
         order each iteration.
+    :param lookahead: False (plain), True (:meth:`LookaheadConfig.for_env` defaults), a
+        :class:`LookaheadConfig` or a dict of its fields (overriding those defaults); with
+        ``lookahead_steps=0`` training is exactly plain.
     :param critic_kwargs: arguments of :class:`CentralCritic` (``net_arch``, ``learning_rate``, ...).
     :param env_kwargs: passed to :func:`marl_lookahead.make` for every env copy (JSON-serializable).
     :param vec_backend: ``"sync"`` or ``"async"`` (subprocesses).
@@ -79,6 +94,7 @@ class Trainer:
         gamma: float | None = None,
         gae_lambda: float | None = None,
         fixed_order: bool = False,
+        lookahead: bool | LookaheadConfig | Mapping[str, Any] = False,
         critic_kwargs: dict[str, Any] | None = None,
         env_kwargs: dict[str, Any] | None = None,
         vec_backend: str = "sync",
@@ -100,6 +116,7 @@ class Trainer:
         check_positive("stats_window_size", stats_window_size, integer=True)
         if n_steps is not None:
             check_positive("n_steps", n_steps, integer=True)
+        self.lookahead_config = _lookahead_config(lookahead, env)
         self.env_id, self.algo, self.n_envs, self.seed = env, algo, int(n_envs), seed
         self.env_kwargs = dict(env_kwargs or {})
         self.vec_backend, self.fixed_order = vec_backend, bool(fixed_order)
@@ -123,10 +140,15 @@ class Trainer:
             self.critic = None if algo == "ippo" else self._build_critic(critic_kwargs or {}, device)
             self.log_dir, self.log_formats, self.verbose = log_dir, tuple(log_formats), verbose
             self.logger = self._make_logger()
+            self.lookahead: Lookahead | None = None
+            if self.lookahead_config is not None and self.lookahead_config.lookahead_steps > 0:
+                self.lookahead = Lookahead(self.lookahead_config, env, self.env_kwargs, seed)
+                self.lookahead_update_config = self.lookahead_config.update_config(self.update_config)
         except Exception:
             self.vec_env.close()
             raise
         self.collector = RolloutCollector(self.vec_env, seed=seed)
+        self.times: dict[str, float] = {}  # wall time of each phase of the last iteration
         self.num_timesteps, self.iteration = 0, 0
         self.episodes: deque[tuple[float, int]] = deque(maxlen=stats_window_size)
         self.nan_checkpoint = nan_checkpoint
@@ -201,16 +223,44 @@ class Trainer:
         return self
 
     def _iteration(self, callback: BaseCallback) -> tuple[RolloutBatch, UpdateStats]:
-        """Iteration k of the paper's Algorithm 1 in its plain form (no lookahead): mu = pi^k."""
-        behaviour = self.models
+        """Iteration k of the paper's Algorithm 1 (Algorithm 2 with HAPPO).
+
+        Plain (also during warm-up): mu = pi^k, then pi^{k+1} = psi(pi^k, pi^k). Lookahead: fit the twin,
+        pi~ = psi(pi^k, pi^k) on twin data (L rounds, each from the newest pi~), mu = pi~, then
+        pi^{k+1} = psi(pi~, pi^k) on the real data.
+        """
+        self.times = {}
+        behaviour, config = self.models, self.update_config  # mu = pi^k
+        active = self.lookahead is not None and self.lookahead.ready(self.num_timesteps)
+        if self.lookahead is not None:
+            self.lookahead.logs = {"active": float(active)}
+        if active:
+            with timed(self.times, "model_fit"):
+                self.lookahead.fit_model()  # line 4: update the environment model on the buffer
+            for _ in range(self.lookahead_config.lookahead_steps):  # line 5 (L > 1: paper C.2)
+                with timed(self.times, "model_rollout"):
+                    model_batch = self.lookahead.rollout(behaviour, self.collector, self.rng)
+                with timed(self.times, "lookahead_update"):  # a throw-away copy; the critic is only read
+                    behaviour, lookahead_stats = update(
+                        clone_models(behaviour), self.critic, model_batch, self.update_config, self.rng,
+                        train_critic=False,
+                    )  # fmt: skip
+            config = self.lookahead_update_config
         callback.on_rollout_start()
-        batch, episodes = self.collector.collect(behaviour, self.n_steps)  # sample trajectories with mu
+        with timed(self.times, "real_rollout"):
+            batch, episodes = self.collector.collect(behaviour, self.n_steps)  # line 6: sample with mu
         self.num_timesteps += batch.size
         self.episodes.extend(episodes)
         callback.update_locals(locals())
         callback.on_rollout_end()
-        # pi^{k+1} = psi(mu, pi^k), here with mu = pi^k
-        self.models, stats = update(self.models, self.critic, batch, self.update_config, self.rng)
+        start = action_distributions(self.models, batch) if active else None
+        with timed(self.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
+            self.models, stats = update(self.models, self.critic, batch, config, self.rng)
+        if self.lookahead is not None:
+            self.lookahead.add(batch, self.models)  # line 7: add the real trajectories to the buffer
+        if active:
+            self.lookahead.log_updates(lookahead_stats, stats)
+            self.lookahead.log_kl_gain(start, self.models, behaviour, batch)
         self.iteration += 1
         return batch, stats
 
@@ -262,6 +312,11 @@ class Trainer:
             log("train/explained_variance", stats.critic["explained_variance"])
         if self.algo == "happo":
             log("train/order", " ".join(stats.order), exclude=("tensorboard", "csv"))
+        if self.lookahead is not None:
+            for key, value in self.lookahead.logs.items():
+                log(f"lookahead/{key}", value)
+            for phase, seconds in self.times.items():
+                log(f"lookahead/time_{phase}", seconds)
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(
@@ -286,6 +341,7 @@ class Trainer:
             gamma=self.update_config.gamma,
             gae_lambda=self.update_config.gae_lambda,
             fixed_order=self.fixed_order,
+            lookahead=None if self.lookahead_config is None else self.lookahead_config.to_dict(),
             critic_kwargs=(
                 None
                 if self.critic is None
@@ -305,7 +361,11 @@ class Trainer:
         """Write a resumable checkpoint directory atomically (a temp dir renamed into place).
 
         Contents: ``<agent>.zip`` per agent (plain SB3, ``num_timesteps`` set), ``critic.pt`` (weights,
-        optimizer, value-norm statistics; not for IPPO), ``rng.pt`` and ``trainer.json``.
+        optimizer, value-norm statistics; not for IPPO), ``rng.pt``, ``trainer.json``, the episodes in
+        progress (``collector.npz``: current observations, states and episode counters;
+        ``env_states.json``: each env copy's snapshot, null when the env has no ``get_env_state``)
+        and, with the learned lookahead twin, ``buffer.npz``, ``dynamics.pt`` and ``twin.pt``. Every
+        file loads without unpickling code (JSON, npz or ``torch.load(weights_only=True)``).
         """
         path = Path(path)
         for agent in self.models:
@@ -325,6 +385,7 @@ class Trainer:
             raise TypeError(
                 f"the trainer config must be JSON-serializable to save it (env_kwargs?): {error}"
             ) from None
+        resume = self._resume_state()
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
         try:
@@ -334,6 +395,11 @@ class Trainer:
             if self.critic is not None:
                 th.save(self.critic.checkpoint(), tmp / CRITIC_FILE)
             th.save({"torch": th.get_rng_state(), "numpy": self.rng.bit_generator.state}, tmp / RNG_FILE)
+            np.savez(tmp / COLLECTOR_FILE, **resume["collector"])
+            envs = None if resume["envs"] is None else [to_json(snapshot) for snapshot in resume["envs"]]
+            (tmp / ENV_STATES_FILE).write_text(json.dumps(envs))
+            if self.lookahead is not None:
+                self.lookahead.save(tmp)
             (tmp / CONFIG_FILE).write_text(text)
             old = path.with_name(f".{path.name}.old-{os.getpid()}")
             if path.exists():
@@ -349,8 +415,9 @@ class Trainer:
     def load(cls, path: str | os.PathLike, device: str = "cpu", **overrides: Any) -> "Trainer":
         """Rebuild a trainer from :meth:`save` so that training continues as if never interrupted.
 
-        The envs are reset at load (episodes in progress at the save restart); everything else (weights,
-        optimizers, value norm, RNG streams, counters) resumes exactly.
+        Weights, optimizers, value norm, RNG streams, counters, the lookahead's buffer and model, and
+        the episodes in progress all resume exactly. Envs without ``get_env_state``/``set_env_state``
+        cannot resume mid-episode: they are reset (with a warning) and their episodes restart.
 
         :param overrides: any of ``vec_backend``, ``log_dir``, ``log_formats``, ``verbose``,
             ``nan_checkpoint``.
@@ -365,7 +432,8 @@ class Trainer:
         if state.get("version") != CHECKPOINT_VERSION:
             raise ValueError(f"{path}: checkpoint version {state.get('version')} is not {CHECKPOINT_VERSION}")
         config = {**state["config"], **overrides}
-        needed = [f"{agent}.zip" for agent in state["agents"]] + [RNG_FILE]
+        config["lookahead"] = config.get("lookahead") or False
+        needed = [f"{agent}.zip" for agent in state["agents"]] + [RNG_FILE, COLLECTOR_FILE, ENV_STATES_FILE]
         if config["algo"] != "ippo":
             needed.append(CRITIC_FILE)
         missing = [name for name in needed if not (path / name).is_file()]
@@ -379,19 +447,47 @@ class Trainer:
                 f"checkpoint {path} does not fit env {state['config']['env']!r}: {error}"
             ) from error
         if trainer.critic is not None:
-            trainer.critic.restore(th.load(path / CRITIC_FILE, weights_only=False))
+            trainer.critic.restore(th.load(path / CRITIC_FILE, weights_only=True))
+        if trainer.lookahead is not None:
+            trainer.lookahead.load(path)
         trainer.num_timesteps, trainer.iteration = state["num_timesteps"], state["iteration"]
         trainer.episodes.extend(tuple(e) for e in state["episodes"])
-        seed = None if trainer.seed is None else trainer.seed + trainer.num_timesteps
-        trainer.collector.reset(seed)
-        rng_state = th.load(path / RNG_FILE, weights_only=False)
+        envs = json.loads((path / ENV_STATES_FILE).read_text())
+        with np.load(path / COLLECTOR_FILE, allow_pickle=False) as collector:
+            resume = {
+                "collector": dict(collector),
+                "envs": None if envs is None else [from_json(snapshot) for snapshot in envs],
+            }
+        trainer._restore_resume_state(resume)
+        rng_state = th.load(path / RNG_FILE, weights_only=True)
         trainer.rng.bit_generator.state = rng_state["numpy"]
         th.set_rng_state(rng_state["torch"])  # last: PPO.load reseeds the global RNG
         return trainer
 
+    def _resume_state(self) -> dict[str, Any]:
+        """Where the envs are: the collector's arrays and each copy's snapshot (None if unsupported)."""
+        try:
+            envs = self.vec_env.get_env_states()
+        except ValueError:  # the env has no get_env_state()
+            envs = None
+        return {"collector": self.collector.state_dict(), "envs": envs}
+
+    def _restore_resume_state(self, resume: dict[str, Any]) -> None:
+        if resume["envs"] is None:
+            warnings.warn(
+                f"{self.env_id} has no get_env_state()/set_env_state(): the envs are reset and the "
+                "episodes in progress at the checkpoint restart (resume is exact only at episode ends)",
+                stacklevel=3,
+            )
+            self.collector.reset(None if self.seed is None else self.seed + self.num_timesteps)
+            return
+        self.vec_env.set_env_states(resume["envs"])
+        self.collector.load_state_dict(resume["collector"])
+
     # ------------------------------------------------------------------ non-finite values
     def _snapshot(self) -> dict[str, Any]:
-        """An in-memory copy of everything :meth:`save` writes, taken before an iteration."""
+        """An in-memory copy of everything :meth:`save` writes, taken before an iteration (the
+        lookahead's buffer is only added to after the update, so it needs no copy)."""
         return copy.deepcopy(
             dict(
                 policies={
@@ -399,6 +495,8 @@ class Trainer:
                     for a, m in self.models.items()
                 },
                 critic=None if self.critic is None else self.critic.checkpoint(),
+                lookahead=None if self.lookahead is None else self.lookahead.state_dict(),
+                resume=self._resume_state(),
                 torch=th.get_rng_state(),
                 numpy=self.rng.bit_generator.state,
                 num_timesteps=self.num_timesteps,
@@ -413,6 +511,10 @@ class Trainer:
             self.models[agent].policy.optimizer.load_state_dict(optimizer)
         if self.critic is not None:
             self.critic.restore(last_good["critic"])
+        if self.lookahead is not None:
+            self.lookahead.load_state_dict(last_good["lookahead"])
+        if last_good["resume"]["envs"] is not None:
+            self._restore_resume_state(last_good["resume"])
         th.set_rng_state(last_good["torch"])
         self.rng.bit_generator.state = last_good["numpy"]
         self.num_timesteps, self.iteration = last_good["num_timesteps"], last_good["iteration"]
@@ -430,11 +532,27 @@ class Trainer:
         ) from error
 
     def close(self) -> None:
-        """Close the envs."""
+        """Close the envs (the oracle's copies too)."""
         self.vec_env.close()
+        if self.lookahead is not None:
+            self.lookahead.close()
 
     def __enter__(self) -> "Trainer":
         return self
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def _lookahead_config(
+    lookahead: bool | LookaheadConfig | Mapping[str, Any], env: str
+) -> LookaheadConfig | None:
+    if isinstance(lookahead, LookaheadConfig):
+        return lookahead
+    if isinstance(lookahead, bool):
+        return LookaheadConfig.for_env(env) if lookahead else None
+    if isinstance(lookahead, Mapping):
+        return LookaheadConfig.for_env(env, **lookahead)
+    raise TypeError(
+        f"lookahead={lookahead!r} is not allowed; use True, False, a LookaheadConfig or a dict of its fields"
+    )

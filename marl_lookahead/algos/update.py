@@ -4,12 +4,15 @@ Plain IPPO / MAPPO / HAPPO is ``psi(pi^k, pi^k)``; the lookahead calls the same 
 agent i, in the update order:
 
     r_i   = pi_i(a_i|o_i) / start_i(a_i|o_i)             ratio inside the trust region around pi^k
-    w_i   = min(is_clip, start_i(a_i|o_i) / mu_i(a_i|o_i))   behaviour correction (1 when mu = start)
+    w_i   = start_i(a_i|o_i) / mu_i(a_i|o_i)             behaviour correction (1 when mu = start),
+                                                         optionally truncated at is_clip
     M     = prod_{j updated before i} new_j(a_j|o_j) / mu_j(a_j|o_j)   HAPPO factor (1 for MAPPO / IPPO)
     L_i   = -mean(M w_i min(r_i A, clip(r_i, 1 - eps, 1 + eps) A)) - c_ent H(pi_i)
 
 with A the V-trace advantage of pi^k (GAE when mu = start), computed once for the batch from the joint
-ratio rho = prod_i start_i / mu_i. ``clip_around="behaviour"`` instead uses r_i = pi_i / mu_i and w_i = 1.
+ratio rho = prod_i start_i / mu_i. Together ``w_i r_i = pi_i / mu_i``: each agent's own action is
+reweighted from mu to pi_i while its teammates' actions stay mu's, the paper's J(pi, mu) (eq. 11).
+``clip_around="behaviour"`` instead uses r_i = pi_i / mu_i and w_i = 1.
 The centralized critic (MAPPO / HAPPO) is then fitted on the V-trace targets; IPPO trains each agent's own
 SB3 value head on its local observations.
 """
@@ -60,8 +63,11 @@ class UpdateConfig:
     :param fixed_order: HAPPO updates agents in ``possible_agents`` order instead of a fresh random one.
     :param rho_bar: V-trace truncation of the joint ratio in the TD term.
     :param c_bar: V-trace truncation of the joint ratio in the trace.
-    :param advantage: ``"lambda"`` (v_t - V(s_t), GAE when mu = start) or ``"q"`` (see ``returns.vtrace``).
-    :param is_clip: upper bound of the behaviour weight w_i.
+    :param advantage: ``"action"`` (the advantage of the sampled joint action, no importance weight at
+        its own step: J(pi, mu)'s A_{pi^k}(s, a)) or ``"lambda"`` (v_t - V(s_t)); see ``returns.vtrace``.
+        Both are GAE when mu = start.
+    :param is_clip: upper bound of the behaviour weight w_i; None (default) keeps the exact ratio of
+        J(pi, mu).
     :param clip_around: trust region around the start policy (``"start"``) or the behaviour (``"behaviour"``).
     :param factor_clip: if set, HAPPO's factor M is clipped to ``[1 / factor_clip, factor_clip]``.
     """
@@ -72,8 +78,8 @@ class UpdateConfig:
     fixed_order: bool = False
     rho_bar: float = 1.0
     c_bar: float = 1.0
-    advantage: str = "lambda"
-    is_clip: float = 1.0
+    advantage: str = "action"
+    is_clip: float | None = None
     clip_around: str = "start"
     factor_clip: float | None = None
 
@@ -83,8 +89,10 @@ class UpdateConfig:
                 raise ValueError(f"{name}={getattr(self, name)!r} is not allowed; use one of {allowed}")
         check_fraction("gamma", self.gamma)
         check_fraction("gae_lambda", self.gae_lambda)
-        for name in ("rho_bar", "c_bar", "is_clip"):
-            check_positive(name, getattr(self, name))
+        check_positive("rho_bar", self.rho_bar)
+        check_positive("c_bar", self.c_bar)
+        if self.is_clip is not None:
+            check_positive("is_clip", self.is_clip)
         if self.factor_clip is not None and not (
             isinstance(self.factor_clip, (int, float)) and self.factor_clip > 1
         ):
@@ -143,9 +151,11 @@ def update(
     for agent in order:
         model = start_policies[agent]
         obs, actions, logp_mu = data[agent]
-        if config.clip_around == "start":  # r_i = pi_i / start_i,  w_i = min(is_clip, start_i / mu_i)
+        if config.clip_around == "start":  # r_i = pi_i / start_i,  w_i = start_i / mu_i (<= is_clip)
             ref_logp = start_logp[agent]
-            weight = th.exp(start_logp[agent] - logp_mu).clamp(max=config.is_clip)
+            weight = th.exp(start_logp[agent] - logp_mu)
+            if config.is_clip is not None:
+                weight = weight.clamp(max=config.is_clip)
         else:  # r_i = pi_i / mu_i,  w_i = 1
             ref_logp, weight = logp_mu, th.ones_like(logp_mu)
         m = factor if config.factor_clip is None else factor.clamp(1 / config.factor_clip, config.factor_clip)

@@ -30,6 +30,10 @@ defaults:
       value_norm: true
       clip_range_vf: 0.2
       huber_delta: 10.0
+  # LookaheadConfig: its class defaults are the MA-MuJoCo ones (warm-up 50k steps, 256 x 15 model
+  # steps from the newest 1000 real states, a 50k-transition buffer, a 5-member 3x128 ensemble fitted
+  # 40 steps per iteration), sized for <= 2x HAPPO's wall time per real step on HalfCheetah 2x3.
+  lookahead: {}
 
 tasks:
   mamujoco/HalfCheetah-2x3-v0:

@@ -20,6 +20,17 @@ defaults:
       learning_rate: 3.0e-3
       n_epochs: 5
       batch_size: 64
+  # LookaheadConfig: one plain iteration of warm-up, then a tiny twin refitted every iteration.
+  lookahead:
+    warmup_steps: 1
+    model_rollouts: 256
+    model_horizon: 1
+    start_window: 64
+    buffer_size: 10000
+    fit_steps: 40
+    first_fit_epochs: 200
+    fit_batch_size: 64
+    model_kwargs: {members: 3, elites: 2, hidden: [32, 32], termination_hidden: [8]}
 
 tasks:
   toy/TwoVariable-v0: {}

@@ -3,20 +3,63 @@
 A :class:`JointEnv` adapter turns one PettingZoo ``ParallelEnv`` into a single-agent ``gym.Env`` whose
 observation is ``{"obs": {agent: obs}, "state": state}`` and whose action is ``{agent: action}``;
 gymnasium then batches, auto-resets (in the same step) and, for the async backend, runs the copies in
-worker processes. :class:`VecParallelEnv` hands the batch back in the multi-agent layout a trainer wants.
+worker processes. :class:`VecParallelEnv` hands the batch back in the multi-agent layout a trainer wants,
+checks the actions before any copy sees them, and turns faults of the copies (an exception, a hung or
+dead worker, NaN/inf numbers) into clear errors or per-copy resets.
 """
 
 from __future__ import annotations
 
+import multiprocessing
+import queue
+import signal
+import time
+from collections.abc import Mapping
 from typing import Any, Callable
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
+from gymnasium.vector.async_vector_env import AsyncState
 from pettingzoo import ParallelEnv
 
 BACKENDS = ("sync", "async")
+ON_NON_FINITE = ("ignore", "reset", "raise")
+
+
+class EnvWorkerError(RuntimeError):
+    """An env copy raised an exception or its worker process died; the vector env is closed.
+
+    :ivar index: the env copy (None when unknown).
+    :ivar worker_traceback: the traceback text from the worker process (async backend), else None.
+    """
+
+    def __init__(self, message: str, index: int | None = None) -> None:
+        super().__init__(message)
+        self.index, self.worker_traceback = index, None
+
+
+class EnvTimeoutError(TimeoutError):
+    """Worker processes did not answer within ``step_timeout``; they were killed, the vector env is closed.
+
+    :ivar indices: the env copies that did not answer.
+    """
+
+    def __init__(self, message: str, indices: list[int] | None = None) -> None:
+        super().__init__(message)
+        self.indices = list(indices or [])
+
+
+class NonFiniteEnvError(FloatingPointError):
+    """An env copy returned NaN or inf in an observation, the state or the reward.
+
+    :ivar index: the first such copy; ``what`` lists where the numbers were not finite.
+    """
+
+    def __init__(self, message: str, index: int | None = None, what: list[str] | None = None) -> None:
+        super().__init__(message)
+        self.index, self.what = index, list(what or [])
 
 
 class JointEnv(gym.Env):
@@ -25,11 +68,12 @@ class JointEnv(gym.Env):
     The reward is the shared team reward. All agents must end their episode together. The info is
     ``{"team": info}`` when every agent got the very same info dict (cooperative envs such as MA-MuJoCo
     share one), else ``{"agents": {agent: info}}``; batching one shared dict instead of one per agent
-    keeps the vectorized step cheap.
+    keeps the vectorized step cheap. An exception of the wrapped env in ``reset``/``step`` is re-raised as
+    :class:`EnvWorkerError` naming copy ``index`` and the original exception.
     """
 
-    def __init__(self, env: ParallelEnv) -> None:
-        self.env = env
+    def __init__(self, env: ParallelEnv, index: int = 0) -> None:
+        self.env, self.index = env, index
         self.agents = list(env.possible_agents)
         self.observation_space = spaces.Dict(
             {
@@ -42,10 +86,23 @@ class JointEnv(gym.Env):
         self.render_mode = getattr(env, "render_mode", None)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        obs, infos = self.env.reset(seed=seed, options=options)
-        return {"obs": obs, "state": self.env.state()}, self._joint_info(infos)
+        try:
+            obs, infos = self.env.reset(seed=seed, options=options)
+            return {"obs": obs, "state": self.env.state()}, self._joint_info(infos)
+        except Exception as error:
+            raise self._fault("reset", error) from error
 
     def step(self, action: dict[str, Any]):
+        try:
+            return self._step(action)
+        except Exception as error:
+            raise self._fault("step", error) from error
+
+    def _fault(self, what: str, error: Exception) -> EnvWorkerError:
+        message = f"env {self.index} raised {type(error).__name__} in {what}: {error}"
+        return EnvWorkerError(message, self.index)
+
+    def _step(self, action: dict[str, Any]):
         obs, rewards, terminations, truncations, infos = self.env.step(action)
         first = self.agents[0]
         terminated, truncated = terminations[first], truncations[first]
@@ -87,11 +144,15 @@ class JointEnv(gym.Env):
 def _snapshot_method(env: ParallelEnv, name: str) -> Callable:
     method = getattr(env, name, None)
     if method is None:
-        raise ValueError(
-            f"{type(env).__name__} has no {name}(); exact mid-episode resume needs envs with "
-            "get_env_state()/set_env_state() (MA-MuJoCo and the toy games have them)"
-        )
+        raise _no_snapshots(type(env).__name__, name)
     return method
+
+
+def _no_snapshots(env_name: str, name: str) -> ValueError:
+    return ValueError(
+        f"{env_name} has no {name}(); exact mid-episode resume needs envs with "
+        "get_env_state()/set_env_state() (MA-MuJoCo and the toy games have them)"
+    )
 
 
 class VecParallelEnv:
@@ -104,23 +165,60 @@ class VecParallelEnv:
     returned ones where nothing ended). ``info["done"]`` is ``terminated | truncated``. The envs' own
     infos arrive batched by gymnasium under ``info["team"]`` (one info dict shared by all agents) or
     ``info["agents"][agent]`` (see :class:`JointEnv`).
+
+    Faults: bad actions raise ``ValueError`` before any copy sees them. An exception in a copy raises
+    :class:`EnvWorkerError` (env index, original exception); on the async backend a dead worker does
+    too, and a worker that does not answer a reset/step/snapshot within ``step_timeout`` seconds raises
+    :class:`EnvTimeoutError`. Either closes the vector env, worker processes included.
+
+    Non-finite numbers: ``info["non_finite"]`` (bool ``(n,)``) marks the copies whose obs, state or
+    reward (or final obs/state) held NaN/inf in this step, and :attr:`non_finite_count` counts them.
+    ``on_non_finite="ignore"`` (default) passes the numbers on; ``"reset"`` resets those copies, so
+    obs/state are a new episode's, sets their reward and the NaN/inf entries of final obs/state to 0,
+    and marks the step truncated: a trainer should drop these transitions; ``"raise"`` raises
+    :class:`NonFiniteEnvError` naming the copy and what was not finite. A reset that returns NaN/inf
+    raises with ``"reset"`` and ``"raise"``.
     """
 
-    def __init__(self, env_fns: list[Callable[[], ParallelEnv]], backend: str = "sync", seed: int | None = None):
+    def __init__(
+        self,
+        env_fns: list[Callable[[], ParallelEnv]],
+        backend: str = "sync",
+        seed: int | None = None,
+        *,
+        step_timeout: float | None = None,
+        on_non_finite: str = "ignore",
+    ):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if on_non_finite not in ON_NON_FINITE:
+            raise ValueError(f"on_non_finite must be one of {ON_NON_FINITE}, got {on_non_finite!r}")
+        if step_timeout is not None:
+            number = isinstance(step_timeout, (int, float)) and not isinstance(step_timeout, bool)
+            if not (number and step_timeout > 0):
+                raise ValueError(
+                    f"step_timeout must be a positive number of seconds or None, got {step_timeout!r}"
+                )
+            if backend != "async":
+                raise ValueError(
+                    f"step_timeout={step_timeout!r} needs backend='async' (an env stepped in this "
+                    "process cannot be interrupted), got backend='sync'"
+                )
         probe = env_fns[0]()
         self.possible_agents = list(probe.possible_agents)
         self._observation_spaces = {a: probe.observation_space(a) for a in self.possible_agents}
         self._action_spaces = {a: probe.action_space(a) for a in self.possible_agents}
         self.state_space = probe.state_space
+        self._env_name = type(probe).__name__
+        self._snapshots = callable(getattr(probe, "get_env_state", None))
         probe.close()
-        joint_fns = [_JointFactory(fn) for fn in env_fns]
-        vector_cls = SyncVectorEnv if backend == "sync" else AsyncVectorEnv
-        self.backend = backend
+        self.backend, self.step_timeout, self.on_non_finite = backend, step_timeout, on_non_finite
+        joint_fns = [_JointFactory(fn, i, in_worker=backend == "async") for i, fn in enumerate(env_fns)]
+        vector_cls = SyncVectorEnv if backend == "sync" else _AsyncVectorEnv
         self._vec = vector_cls(joint_fns, autoreset_mode=AutoresetMode.SAME_STEP)
         self.num_envs = len(env_fns)
         self._seed = seed
+        self.non_finite_count = 0
 
     def observation_space(self, agent: str) -> spaces.Space:
         return self._observation_spaces[agent]
@@ -131,15 +229,17 @@ class VecParallelEnv:
     def reset(self, seed: int | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         """Reset every copy; copy ``i`` is seeded with ``seed + i`` (default: the constructor's seed)."""
         seed = self._seed if seed is None else seed
-        observation, info = self._vec.reset(seed=seed)
-        info["state"] = observation["state"]
-        return observation["obs"], info
+        observation, info = self._call("reset", seed=seed)
+        obs, state = observation["obs"], observation["state"]
+        bad = self._non_finite(obs, state)
+        mask = self._count(bad)
+        if bad and self.on_non_finite != "ignore":
+            self._raise_non_finite(bad, "reset")
+        info.update(state=state, non_finite=mask)
+        return obs, info
 
     def step(self, actions: dict[str, np.ndarray]):
-        missing = [agent for agent in self.possible_agents if agent not in actions]
-        if missing:
-            raise ValueError(f"actions are missing agents {missing}; expected keys {self.possible_agents}")
-        observation, rewards, terminated, truncated, info = self._vec.step(actions)
+        observation, rewards, terminated, truncated, info = self._call("step", self._check_actions(actions))
         obs, state = observation["obs"], observation["state"]
         done = terminated | truncated
         final_obs = {agent: value.copy() for agent, value in obs.items()}
@@ -149,19 +249,33 @@ class VecParallelEnv:
             final_state[i] = last["state"]
             for agent in self.possible_agents:
                 final_obs[agent][i] = last["obs"][agent]
-        info.update(state=state, final_obs=final_obs, final_state=final_state, done=done)
+        bad = self._non_finite(obs, state, (rewards, final_obs, final_state, done))
+        mask = self._count(bad)
+        if bad and self.on_non_finite == "raise":
+            self._raise_non_finite(bad, "step")
+        if bad and self.on_non_finite == "reset":
+            self._reset_copies(mask, obs, state)
+            for array in (rewards, final_state, *final_obs.values()):
+                array[mask] = np.nan_to_num(array[mask], nan=0.0, posinf=0.0, neginf=0.0)
+            terminated[mask], truncated[mask] = False, True
+            done = terminated | truncated
+        info.update(state=state, final_obs=final_obs, final_state=final_state, done=done, non_finite=mask)
         return obs, rewards, terminated, truncated, info
 
     def get_env_states(self) -> list[dict[str, Any]]:
         """One snapshot per copy (physics, RNG and step counter), from which
         :meth:`set_env_states` continues every episode exactly where it was."""
-        return list(self._vec.get_attr("env_state"))
+        if not self._snapshots:
+            raise _no_snapshots(self._env_name, "get_env_state")
+        return list(self._call("call", "env_state"))
 
     def set_env_states(self, snapshots: list[dict[str, Any]]) -> None:
         """Restore the copies from :meth:`get_env_states` (call after :meth:`reset`)."""
         if len(snapshots) != self.num_envs:
             raise ValueError(f"snapshots must hold one entry per env ({self.num_envs}), got {len(snapshots)}")
-        self._vec.set_attr("env_state", list(snapshots))
+        if not self._snapshots:
+            raise _no_snapshots(self._env_name, "set_env_state")
+        self._call("set_attr", "env_state", list(snapshots))
 
     def render(self):
         return self._vec.render()
@@ -175,15 +289,199 @@ class VecParallelEnv:
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
+    # ------------------------------------------------------------------ faults
+    def _call(self, method: str, *args: Any, **kwargs: Any) -> Any:
+        """``self._vec.<method>(...)``; on the async backend with the step timeout, and worker faults
+        turned into :class:`EnvWorkerError` / :class:`EnvTimeoutError` after closing everything."""
+        try:
+            if self.backend == "async" and method in ("reset", "step", "call"):
+                getattr(self._vec, f"{method}_async")(*args, **kwargs)
+                return getattr(self._vec, f"{method}_wait")(timeout=self.step_timeout)
+            return getattr(self._vec, method)(*args, **kwargs)
+        except multiprocessing.TimeoutError:
+            pipes = self._vec.parent_pipes
+            silent = [i for i, pipe in enumerate(pipes) if pipe is not None and not pipe.poll()]
+            self._shut_down()
+            raise EnvTimeoutError(
+                f"env worker(s) {silent} did not answer {method} within step_timeout={self.step_timeout} s; "
+                "all workers were killed", silent,
+            ) from None
+        except EnvWorkerError:
+            self._shut_down()
+            raise
+        except (EOFError, OSError) as error:  # a worker's pipe broke: the process died
+            if self.backend == "sync":
+                raise
+            dead = self._dead_workers()
+            self._shut_down()
+            reasons = ", ".join(f"env {i} ({_exit_reason(code)})" for i, code in dead) or "unknown workers"
+            raise EnvWorkerError(f"env worker(s) died during {method}: {reasons}",
+                                 dead[0][0] if dead else None) from error
+
+    def _dead_workers(self, wait: float = 1.0) -> list[tuple[int, int | None]]:
+        """``(index, exit code)`` of the finished worker processes, waiting up to ``wait`` s for one."""
+        deadline = time.monotonic() + wait
+        while True:
+            dead = [(i, p.exitcode) for i, p in enumerate(self._vec.processes) if not p.is_alive()]
+            if dead or time.monotonic() > deadline:
+                return dead
+            time.sleep(0.01)
+
+    def _shut_down(self) -> None:
+        """Close after a fault; on the async backend kill the workers instead of asking them to stop."""
+        if self.backend == "sync":
+            self._vec.close()
+        else:
+            self._vec.kill_workers()
+
+    # ------------------------------------------------------------------ inputs and numbers
+    def _check_actions(self, actions: Any) -> dict[str, np.ndarray]:
+        """The batched actions as arrays; ``ValueError`` naming the agent, env and allowed values."""
+        if not isinstance(actions, Mapping):
+            raise ValueError(
+                f"actions must be a dict {{agent: array (n, ...)}}, got {type(actions).__name__}"
+            )
+        missing = [agent for agent in self.possible_agents if agent not in actions]
+        if missing:
+            raise ValueError(f"actions are missing agents {missing}; expected keys {self.possible_agents}")
+        unknown = [agent for agent in actions if agent not in self._action_spaces]
+        if unknown:
+            raise ValueError(f"actions have unknown agents {unknown}; expected keys {self.possible_agents}")
+        return {
+            agent: _batch_action(agent, actions[agent], self._action_spaces[agent], self.num_envs)
+            for agent in self.possible_agents
+        }
+
+    def _non_finite(self, obs: dict[str, np.ndarray], state: np.ndarray, step: tuple | None = None
+                    ) -> dict[int, list[str]]:
+        """``{copy: [what held NaN/inf]}``; ``step = (rewards, final_obs, final_state, done)`` adds the
+        reward and, where ``done``, the final obs/state."""
+        parts = [("state", state, None)] + [(f"obs of {a}", obs[a], None) for a in self.possible_agents]
+        if step is not None:
+            rewards, final_obs, final_state, done = step
+            parts += [("reward", rewards, None), ("final state", final_state, done)]
+            parts += [(f"final obs of {a}", final_obs[a], done) for a in self.possible_agents]
+        bad: dict[int, list[str]] = {}
+        for what, array, where in parts:
+            if not np.issubdtype(array.dtype, np.inexact) or np.isfinite(array).all():
+                continue
+            rows = ~np.isfinite(array.reshape(self.num_envs, -1)).all(axis=1)
+            for i in np.flatnonzero(rows if where is None else rows & where):
+                bad.setdefault(int(i), []).append(what)
+        return dict(sorted(bad.items()))
+
+    def _count(self, bad: dict[int, list[str]]) -> np.ndarray:
+        """Add the flagged copies to :attr:`non_finite_count`; returns them as a bool mask ``(n,)``."""
+        self.non_finite_count += len(bad)
+        mask = np.zeros(self.num_envs, dtype=bool)
+        mask[list(bad)] = True
+        return mask
+
+    def _raise_non_finite(self, bad: dict[int, list[str]], what: str) -> None:
+        index, parts = next(iter(bad.items()))
+        others = f" (also env(s) {list(bad)[1:]})" if len(bad) > 1 else ""
+        hint = "" if what == "reset" else "; on_non_finite='reset' resets such copies instead"
+        raise NonFiniteEnvError(
+            f"env {index} returned NaN/inf in its {', '.join(parts)} after {what}{others} "
+            f"(on_non_finite={self.on_non_finite!r}{hint})", index, parts,
+        )
+
+    def _reset_copies(self, mask: np.ndarray, obs: dict[str, np.ndarray], state: np.ndarray) -> None:
+        """Reset the copies in ``mask`` and write their new first obs/state into ``obs``/``state``."""
+        observation, _ = self._call("reset", options={"reset_mask": mask})
+        for agent in self.possible_agents:
+            obs[agent][mask] = observation["obs"][agent][mask]
+        state[mask] = observation["state"][mask]
+        still = {i: w for i, w in self._non_finite(obs, state).items() if mask[i]}
+        if still:
+            self._raise_non_finite(still, "reset")
+
+
+def _batch_action(agent: str, action: Any, space: spaces.Space, n: int) -> np.ndarray:
+    """One agent's actions for ``n`` copies, checked against its single-env space."""
+    try:
+        array = np.asarray(action)
+    except Exception as error:  # e.g. ragged nested lists
+        raise ValueError(f"actions[{agent!r}] is not array-like: {error}") from None
+    if isinstance(space, spaces.Discrete):
+        low, high = int(space.start), int(space.start + space.n)
+        allowed = f"shape ({n},) of integers in [{low}, {high})"
+        if array.shape != (n,):
+            raise ValueError(f"actions[{agent!r}] must have {allowed}, got shape {array.shape}")
+        integral = np.issubdtype(array.dtype, np.floating) and (array == np.round(array)).all()
+        if not (np.issubdtype(array.dtype, np.integer) or integral):  # integral floats: e.g. sampled ones
+            raise ValueError(f"actions[{agent!r}] must have {allowed}, got {array.dtype} values {array!r}")
+        outside = np.flatnonzero((array < low) | (array >= high))  # NaN is caught above, inf here
+        if outside.size:
+            i = outside[0]
+            raise ValueError(f"actions[{agent!r}] must have {allowed}; env {i} got {array[i]}")
+        return array.astype(np.int64, copy=False)
+    if isinstance(space, spaces.Box):
+        allowed = f"shape {(n, *space.shape)} of finite real numbers"
+        if array.shape != (n, *space.shape):
+            raise ValueError(f"actions[{agent!r}] must have {allowed}, got shape {array.shape}")
+        if not (np.issubdtype(array.dtype, np.number) or array.dtype == np.bool_) or np.iscomplexobj(array):
+            raise ValueError(f"actions[{agent!r}] must have {allowed}, got dtype {array.dtype}")
+        with np.errstate(over="ignore", invalid="ignore"):
+            array = array.astype(space.dtype, copy=False)
+        rows = np.flatnonzero(~np.isfinite(array.reshape(n, -1)).all(axis=1))
+        if rows.size:
+            raise ValueError(f"actions[{agent!r}] must have {allowed} (as {space.dtype}); "
+                             f"env {rows[0]} got {array[rows[0]]!r}")
+        return array
+    return array  # other spaces: the env checks its own actions
+
+
+def _exit_reason(code: int | None) -> str:
+    if code is not None and code < 0:
+        return f"killed by {signal.Signals(-code).name}"
+    return f"exit code {code}"
+
+
+class _AsyncVectorEnv(AsyncVectorEnv):
+    """``AsyncVectorEnv`` whose worker errors keep the env index and the worker's traceback."""
+
+    def kill_workers(self) -> None:
+        """Kill and reap every worker, dropping any pending call, and mark the env closed."""
+        for process in self.processes:
+            if process.is_alive():
+                process.kill()
+            process.join()
+        self._state = AsyncState.DEFAULT  # nothing is awaited any more: close must not wait for answers
+        self.close(terminate=True)
+
+    def _raise_if_errors(self, successes) -> None:
+        if all(successes):
+            return
+        self._state = AsyncState.DEFAULT
+        reports = []
+        for _ in range(self.num_envs - sum(successes)):
+            try:
+                reports.append(self.error_queue.get(timeout=5.0))
+            except queue.Empty:  # an exception that could not be pickled never arrives
+                break
+        if not reports:
+            raise EnvWorkerError("an env worker failed with an error that could not be sent to this process")
+        index, error_type, value, trace = min(reports, key=lambda report: report[0])
+        error = value if isinstance(value, EnvWorkerError) else EnvWorkerError(
+            f"env {index} raised {error_type.__name__}: {value}", index
+        )
+        error.worker_traceback = trace
+        raise error
+
 
 class _JointFactory:
-    """Picklable ``() -> JointEnv`` (the async backend sends factories to worker processes)."""
+    """Picklable ``() -> JointEnv`` (the async backend sends factories to worker processes). In a worker,
+    Ctrl-C is ignored (the main process decides when to stop) and SIGTERM keeps its default action."""
 
-    def __init__(self, env_fn: Callable[[], ParallelEnv]) -> None:
-        self.env_fn = env_fn
+    def __init__(self, env_fn: Callable[[], ParallelEnv], index: int = 0, in_worker: bool = False) -> None:
+        self.env_fn, self.index, self.in_worker = env_fn, index, in_worker
 
     def __call__(self) -> JointEnv:
-        return JointEnv(self.env_fn())
+        if self.in_worker:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        return JointEnv(self.env_fn(), self.index)
 
 
 class _RegisteredEnvFactory:
@@ -199,11 +497,19 @@ class _RegisteredEnvFactory:
 
 
 def make_vec(
-    env_id: str, n_envs: int, backend: str = "sync", seed: int | None = None, **env_kwargs: Any
+    env_id: str,
+    n_envs: int,
+    backend: str = "sync",
+    seed: int | None = None,
+    *,
+    step_timeout: float | None = None,
+    on_non_finite: str = "ignore",
+    **env_kwargs: Any,
 ) -> VecParallelEnv:
     """``n_envs`` copies of the registered env ``env_id`` on the ``"sync"`` or ``"async"`` backend.
 
-    ``seed`` seeds copy ``i`` with ``seed + i`` at the first :meth:`VecParallelEnv.reset`; ``env_kwargs``
+    ``seed`` seeds copy ``i`` with ``seed + i`` at the first :meth:`VecParallelEnv.reset`;
+    ``step_timeout`` and ``on_non_finite`` are described at :class:`VecParallelEnv`; ``env_kwargs``
     go to :func:`marl_lookahead.make`.
     """
     if not isinstance(n_envs, (int, np.integer)) or isinstance(n_envs, bool) or n_envs < 1:
@@ -212,4 +518,5 @@ def make_vec(
 
     spec(env_id)  # unknown ids fail here, in the caller's process, with the close matches
     factory = _RegisteredEnvFactory(env_id, env_kwargs)
-    return VecParallelEnv([factory] * int(n_envs), backend=backend, seed=seed)
+    return VecParallelEnv([factory] * int(n_envs), backend=backend, seed=seed, step_timeout=step_timeout,
+                          on_non_finite=on_non_finite)
