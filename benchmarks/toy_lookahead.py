@@ -1,18 +1,4 @@
-"""The paper's Figure 3 through the public Trainer API: MAPPO vs lookahead-MAPPO on TwoVariable.
-
-Both agents start with the deterministic action 0.1 (their action head is set to output 0.1) and both
-arms use identical PPO, critic and trainer hyperparameters (the toy preset, plus ``--ppo`` /
-``--trainer`` JSON overrides); the lookahead arm adds ``LookaheadConfig.for_env`` (one plain warm-up
-iteration, then a small twin refitted every iteration), and ``--oracle`` adds an arm whose lookahead
-runs in real env copies (``model="oracle"``, steps not counted). After every iteration the
-deterministic joint action (a0, a1) is read off the policies. Reported, over ``--seeds`` seeds:
-
-(a) real samples until R(a0, a1) >= 3.8: medians and a paired bootstrap 95% CI of the ratio
-    lookahead / MAPPO (runs that never get there count as the budget and are listed);
-(b) the gap |a1 - a1*| between agent 1's action and its best response to the updated agent 0
-    (a1* = a0), averaged over the first ``--gap-iterations`` iterations and the seeds;
-(c) ``<out>/toy_lookahead.png``: learning curves (median and quartiles) and the optimisation paths of
-    seed 0 over the reward landscape; ``<out>/runs.csv`` with every iteration of every run.
+"""The paper's Figure 3: MAPPO vs lookahead-MAPPO on TwoVariable (see ``marl_lookahead.figure3``).
 
     python benchmarks/toy_lookahead.py --seeds 20 --oracle
 
@@ -22,117 +8,16 @@ The last line is machine-readable: ``ratio=<x> ci=<lo>,<hi> gap_reduction=<y> se
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import time
-from pathlib import Path
 
-import numpy as np
 import torch as th
 
-from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, presets
-from marl_lookahead.envs.toy import reward_two_variable
-
-ENV = "toy/TwoVariable-v0"
-TARGET = 3.8
-INITIAL_ACTION = 0.1
-
-
-def joint_action(trainer: Trainer) -> tuple[float, float]:
-    """The deterministic actions of agent_0 and agent_1, clipped to [0, 1] as the env does."""
-    obs = np.ones(1, dtype=np.float32)
-    actions = (trainer.models[a].predict(obs, deterministic=True)[0][0] for a in ("agent_0", "agent_1"))
-    a0, a1 = (float(np.clip(action, 0.0, 1.0)) for action in actions)
-    return a0, a1
-
-
-def start_at(models: dict, action: float) -> None:
-    """Make every agent's deterministic action ``action``: zero action-head weights, bias = action."""
-    with th.no_grad():
-        for model in models.values():
-            model.policy.action_net.weight.zero_()
-            model.policy.action_net.bias.fill_(action)
-
-
-def run(arm: str, seed: int, ppo: dict, trainer_kwargs: dict, budget: int) -> list[dict]:
-    """One run; a row per iteration (the first row is the start): samples, a0, a1, R."""
-    cfg = presets(ENV, "mappo")
-    cfg["ppo"].update(ppo)
-    cfg["trainer"].update(trainer_kwargs)
-    lookahead = {"mappo": False, "lookahead": LookaheadConfig.for_env(ENV)}.get(arm)
-    if arm == "oracle":
-        lookahead = LookaheadConfig.for_env(ENV, model="oracle")
-    models = agent_models(ENV, seed=seed, **cfg["ppo"])
-    start_at(models, INITIAL_ACTION)
-    rows = []
-    with Trainer(ENV, models, seed=seed, verbose=0, lookahead=lookahead, **cfg["trainer"]) as trainer:
-        step = trainer.n_envs * trainer.n_steps
-        while True:
-            a0, a1 = joint_action(trainer)
-            reward = reward_two_variable(a0, a1)
-            rows.append(dict(arm=arm, seed=seed, samples=trainer.num_timesteps, a0=a0, a1=a1, R=reward))
-            if trainer.num_timesteps >= budget:
-                return rows
-            trainer.learn(step)
-
-
-def samples_to_target(rows: list[dict], budget: int) -> int:
-    return next((r["samples"] for r in rows if r["R"] >= TARGET), budget)
-
-
-def mean_gap(rows: list[dict], iterations: int) -> float:
-    """Mean |a1 - a0| after each of the first ``iterations`` updates."""
-    return float(np.mean([abs(r["a1"] - r["a0"]) for r in rows[1 : iterations + 1]]))
-
-
-def paired_bootstrap_ratio(
-    lookahead: np.ndarray, plain: np.ndarray, n: int = 10_000, seed: int = 0
-) -> tuple[float, float]:
-    """95% CI of median(lookahead) / median(plain), resampling seeds (pairs) with replacement."""
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(len(plain), size=(n, len(plain)))
-    ratios = np.median(lookahead[idx], axis=1) / np.median(plain[idx], axis=1)
-    return float(np.percentile(ratios, 2.5)), float(np.percentile(ratios, 97.5))
-
-
-def plot(runs: dict[str, list[list[dict]]], path: Path, xmax: float) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (curves, paths) = plt.subplots(1, 2, figsize=(11, 4.5))
-    styles = {"mappo": "-", "lookahead": "-", "oracle": "--"}
-    for arm, arm_runs in runs.items():
-        length = min(len(r) for r in arm_runs)
-        x = np.array([row["samples"] for row in arm_runs[0][:length]])
-        y = np.array([[row["R"] for row in r[:length]] for r in arm_runs])
-        q1, med, q3 = np.percentile(y, [25, 50, 75], axis=0)
-        curves.plot(x, med, ls=styles[arm], label=f"{arm} (median of {len(arm_runs)})")
-        curves.fill_between(x, q1, q3, alpha=0.2)
-    curves.axhline(TARGET, color="gray", ls="--", lw=0.8)
-    curves.set_xlim(0, xmax)
-    curves.set(xlabel="real env samples", ylabel="R of the deterministic joint action", title="TwoVariable")
-    curves.legend()
-    grid = np.linspace(0, 1, 201)
-    a0, a1 = np.meshgrid(grid, grid)
-    shade = paths.contourf(a0, a1, reward_two_variable(a0, a1), levels=30, cmap="Greys")
-    fig.colorbar(shade, ax=paths, label="R")
-    paths.plot(grid, grid, color="tab:green", lw=0.8, ls=":", label="best response a1* = a0")
-    for arm, arm_runs in runs.items():
-        path_0 = arm_runs[0]
-        xs, ys = [r["a0"] for r in path_0], [r["a1"] for r in path_0]
-        paths.plot(xs, ys, marker=".", ls=styles[arm], label=f"{arm}, seed 0")
-    paths.set(xlabel="a0", ylabel="a1", xlim=(0, 1.02), ylim=(0, 1.02), title="optimisation paths")
-    paths.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+from marl_lookahead import figure3
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = argparse.ArgumentParser(description=figure3.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--budget", type=int, default=3200, help="real samples per run")
     parser.add_argument("--gap-iterations", type=int, default=10)
@@ -142,44 +27,14 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/out/toy_lookahead")
     args = parser.parse_args()
     th.set_num_threads(1)
-    arms = ["mappo", "lookahead"] + (["oracle"] if args.oracle else [])
-    runs: dict[str, list[list[dict]]] = {arm: [] for arm in arms}
     tic = time.perf_counter()
-    for seed in range(args.seeds):  # one trainer at a time: trainers share torch's global RNG
-        for arm in arms:
-            runs[arm].append(run(arm, seed, args.ppo, args.trainer, args.budget))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "runs.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(runs["mappo"][0][0]))
-        writer.writeheader()
-        for arm_runs in runs.values():
-            for rows in arm_runs:
-                writer.writerows(rows)
-    samples = {arm: np.array([samples_to_target(r, args.budget) for r in runs[arm]]) for arm in arms}
-    plot(runs, out / "toy_lookahead.png", xmax=min(args.budget, 2 * max(s.max() for s in samples.values())))
-    gaps = {arm: np.array([mean_gap(r, args.gap_iterations) for r in runs[arm]]) for arm in arms}
+    result = figure3.compare(args.seeds, args.budget, args.oracle, args.gap_iterations, args.out,
+                             args.ppo, args.trainer)
     print(f"{args.seeds} seeds, budget {args.budget} real samples, {time.perf_counter() - tic:.0f} s")
-    for arm in arms:
-        missed = int((samples[arm] >= args.budget).sum())
-        print(
-            f"{arm:>9}: median samples to R >= {TARGET}: {np.median(samples[arm]):.0f} "
-            f"(quartiles {np.percentile(samples[arm], 25):.0f}-{np.percentile(samples[arm], 75):.0f}, "
-            f"{missed} runs never reached it); mean gap |a1 - a0| over the first {args.gap_iterations} "
-            f"iterations: {gaps[arm].mean():.4f}"
-        )
-    results = {}
-    for arm in arms[1:]:
-        ratio = float(np.median(samples[arm]) / np.median(samples["mappo"]))
-        lo, hi = paired_bootstrap_ratio(samples[arm], samples["mappo"])
-        reduction = float(1 - gaps[arm].mean() / gaps["mappo"].mean())
-        results[arm] = (ratio, lo, hi, reduction)
-        print(
-            f"{arm:>9} / mappo: sample ratio {ratio:.3f} (95% CI {lo:.3f}-{hi:.3f}), gap reduction {reduction:.1%}"
-        )
-    print(f"wrote {out / 'runs.csv'} and {out / 'toy_lookahead.png'}")
-    ratio, lo, hi, reduction = results["lookahead"]
-    print(f"ratio={ratio:.3f} ci={lo:.3f},{hi:.3f} gap_reduction={reduction:.3f} seeds={args.seeds}")
+    lines = result.lines(args.gap_iterations)
+    print("\n".join(lines[:-1]))
+    print(f"wrote {result.csv} and {result.png}")
+    print(lines[-1])
 
 
 if __name__ == "__main__":

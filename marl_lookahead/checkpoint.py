@@ -39,8 +39,7 @@ def write_checkpoint(
 ) -> Path:
     """Write the checkpoint directory ``path`` atomically; returns ``path``.
 
-    :param write_files: called with an empty temp dir (a sibling of ``path``) to fill; it may also
-        replace that dir by a renamed one of its own, as ``Trainer.save`` does.
+    :param write_files: called with an empty temp dir (a sibling of ``path``) to fill.
     :param keep: afterwards delete all but the ``keep`` newest checkpoints among ``path``'s siblings
         (directories with a manifest, newest = last by name, so name them like ``step-0000000032``);
         ``path`` itself is always kept. None keeps them all.

@@ -19,11 +19,9 @@ import multiprocessing
 import os
 import signal
 import sys
-import time
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
 
 
 class UserError(Exception):
@@ -70,32 +68,10 @@ def _has_obs_indices(env) -> bool:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """Random-policy rollout of MA-MuJoCo HalfCheetah 2x3: per-agent spaces and steps/s."""
-    import marl_lookahead as ml
+    """The README's main job: the paper's Figure 3 and a short HalfCheetah 2x3 comparison."""
+    from marl_lookahead.demo import run_demo
 
-    env_id = "mamujoco/HalfCheetah-2x3-v0"
-    env = ml.make(env_id)
-    print(f"{env_id}: {len(env.possible_agents)} agents, global state {env.state_space.shape}")
-    for agent in env.possible_agents:
-        print(f"  {agent}: observation {env.observation_space(agent)}, action {env.action_space(agent)}")
-    env.reset(seed=0)
-    for agent in env.possible_agents:
-        env.action_space(agent).seed(0)
-    steps = 2_000 if args.quick else 20_000
-    episode_return, returns = 0.0, []
-    start = time.perf_counter()
-    for _ in range(steps):
-        actions = {agent: env.action_space(agent).sample() for agent in env.agents}
-        _, rewards, terminations, truncations, _ = env.step(actions)
-        episode_return += rewards["agent_0"]
-        if terminations["agent_0"] or truncations["agent_0"]:
-            returns.append(episode_return)
-            episode_return = 0.0
-            env.reset()
-    elapsed = time.perf_counter() - start
-    print(f"random policy: {steps} steps in {elapsed:.2f} s = {steps / elapsed:,.0f} steps/s; "
-          f"episode returns {np.round(returns, 1).tolist()}")
-    env.close()
+    run_demo(args.out, quick=args.quick)
     return 0
 
 
@@ -262,7 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
     plot.set_defaults(func=cmd_plot)
 
     demo = sub.add_parser("demo", help="the README's main job")
-    demo.add_argument("--quick", action="store_true", help="a short version (used by the tests)")
+    demo.add_argument("--quick", action="store_true", help="a one-minute version (used by the tests)")
+    demo.add_argument("--out", default="runs/demo", help="where the plots and runs go")
     demo.set_defaults(func=cmd_demo)
     return parser
 

@@ -25,7 +25,7 @@ from typing import Any, Callable, Mapping
 
 import yaml
 
-from marl_lookahead.checkpoint import CheckpointError, clean_staging, verify_checkpoint, write_checkpoint
+from marl_lookahead.checkpoint import CheckpointError, clean_staging, verify_checkpoint
 
 RUN_KEYS = {
     "env": "registered env id",
@@ -176,9 +176,9 @@ def checkpoint_steps(path: Path) -> int:
 
 
 def save_checkpoint(trainer: Any, path: str | Path, keep: int | None = None) -> Path:
-    """``trainer.save`` into ``path`` atomically, with a manifest
-    (:func:`~marl_lookahead.checkpoint.write_checkpoint`)."""
-    return write_checkpoint(path, trainer.save, keep=keep)
+    """``trainer.save``: ``path`` written atomically with a manifest, keeping the ``keep`` newest
+    checkpoints next to it (:func:`~marl_lookahead.checkpoint.write_checkpoint`)."""
+    return trainer.save(path, keep=keep)
 
 
 def find_checkpoint(run_dir: str | Path) -> tuple[Path | None, list[tuple[Path, str]]]:

@@ -4,6 +4,7 @@ import csv
 import importlib.util
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -16,6 +17,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 
 from marl_lookahead.algos import NonFiniteError, Trainer, agent_models, presets
+from marl_lookahead.checkpoint import CheckpointError, write_checkpoint
 from marl_lookahead.envs import list_envs, register
 
 th.set_num_threads(1)
@@ -266,6 +268,7 @@ def test_heterogeneous_spaces_train_save_and_predict(tmp_path, algo):
         "trainer.json",
         "collector.npz",
         "env_states.json",
+        "manifest.json",
     } | ({"critic.pt"} if algo != "ippo" else set())
     assert set(os.listdir(path)) == expected
     a0, a1 = PPO.load(path / "agent_0.zip"), PPO.load(path / "agent_1.zip")
@@ -316,17 +319,20 @@ def test_load_reports_missing_files_and_incompatible_env(tmp_path):
     with hetero_trainer() as trainer:
         trainer.learn(16)
         path = trainer.save(tmp_path / "ckpt")
-    with pytest.raises(FileNotFoundError, match="is not a Trainer checkpoint"):
+    with pytest.raises(CheckpointError, match="manifest.json is missing"):
         Trainer.load(tmp_path)
     state = json.loads((path / "trainer.json").read_text())
     state["config"]["env"] = "toy/CookPurchaser-v0"
     (path / "trainer.json").write_text(json.dumps(state))
+    with pytest.raises(CheckpointError, match="partial or corrupt: trainer.json has"):
+        Trainer.load(path)
+    write_checkpoint(path, lambda tmp: shutil.copytree(path, tmp, dirs_exist_ok=True))  # a new manifest
     with pytest.raises(
         ValueError, match=r"does not fit env 'toy/CookPurchaser-v0'.*agent_0: model observation"
     ):
         Trainer.load(path)
     (path / "critic.pt").unlink()
-    with pytest.raises(FileNotFoundError, match=r"missing \['critic.pt'\]"):
+    with pytest.raises(CheckpointError, match="critic.pt is missing"):
         Trainer.load(path)
     with pytest.raises(ValueError, match=r"cannot override \['n_envs'\]"):
         Trainer.load(path, n_envs=4)
@@ -334,7 +340,10 @@ def test_load_reports_missing_files_and_incompatible_env(tmp_path):
 
 def test_non_finite_loss_stops_with_a_checkpoint_of_the_last_good_state(tmp_path):
     with hetero_trainer(
-        "happo", env_kwargs={"nan_after": 16}, nan_checkpoint=str(tmp_path / "nan")
+        "happo",
+        env_kwargs={"nan_after": 16},
+        nan_checkpoint=str(tmp_path / "nan"),
+        on_non_finite="ignore",  # the NaN reward reaches the loss
     ) as trainer:
         trainer.learn(32)  # 2 iterations of 8 steps per copy: still finite
         good = state_of(trainer)

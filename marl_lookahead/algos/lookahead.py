@@ -258,24 +258,24 @@ class Lookahead:
         return batch
 
     def add(self, batch: RolloutBatch, models: Mapping[str, PPO]) -> None:
-        """Add a real batch to the buffer, Box actions clipped to what the env received."""
+        """Add a real batch's valid steps to the buffer, Box actions clipped to what the env received."""
         if self.buffer is None:
             return
-        n = batch.size
+        valid = batch.valid.reshape(-1)
 
         def flat(x: np.ndarray) -> np.ndarray:
-            return x.reshape(n, *x.shape[2:])
+            return x.reshape(batch.size, *x.shape[2:])[valid]
 
         parts = batch.agents
         self.buffer.add_batch(
             flat(batch.state),
             {agent: flat(part.obs) for agent, part in parts.items()},
             env_actions(models, {agent: flat(part.actions) for agent, part in parts.items()}),
-            batch.reward.reshape(n),
+            flat(batch.reward),
             flat(batch.next_state),
             {agent: flat(part.next_obs) for agent, part in parts.items()},
-            batch.terminated.reshape(n),
-            batch.truncated.reshape(n),
+            flat(batch.terminated),
+            flat(batch.truncated),
         )
         self.logs["buffer_size"] = float(len(self.buffer))
 

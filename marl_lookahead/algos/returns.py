@@ -50,6 +50,7 @@ def vtrace(
     rho_bar: float = 1.0,
     c_bar: float = 1.0,
     advantage: str = "action",
+    valid: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """V-trace targets of the target policy from data of a behaviour policy (IMPALA, with lambda).
 
@@ -63,6 +64,9 @@ def vtrace(
         ``A_{pi^k}(s, a)`` of the paper's objective J(pi, mu) (eq. 11), where the joint action
         comes from mu on purpose. ``"lambda"``: ``A_t = v_t - V(s_t)``, which also weights step t by
         ``rhobar_t``. Both equal GAE(gamma, lambda) when rho = 1.
+    :param valid: ``(T, n)`` bool; where False (a step that must not be learned from, e.g. a reset
+        after NaN/inf) ``delta_t`` is taken as 0, so that step has advantage 0 and target ``V(s_t)``
+        and the episode counts as truncated at ``s_t``.
     :return: ``(targets v, advantages)``, both ``(T, n)`` float64.
     """
     if advantage not in ADVANTAGE_MODES:
@@ -76,6 +80,8 @@ def vtrace(
     rho_clipped = np.minimum(rho_bar, rho)
     c = gae_lambda * np.minimum(c_bar, rho)
     delta = r + gamma * (1.0 - term) * nv - v
+    if valid is not None:
+        delta = np.where(valid, delta, 0.0)
     correction = np.zeros_like(delta)  # v_t - V(s_t)
     later = np.zeros_like(delta)  # v_{t+1} - V(s_{t+1}) inside the trajectory, 0 where it ends
     running = np.zeros(delta.shape[1])

@@ -42,6 +42,8 @@ class RolloutBatch:
     :param reward: ``(T, n)`` shared team reward.
     :param terminated: ``(T, n)`` bool, the episode reached a terminal state (no bootstrap).
     :param truncated: ``(T, n)`` bool, the episode was cut by a time limit (bootstrap from next_state).
+    :param valid: ``(T, n)`` bool, False where the env returned NaN/inf and was reset
+        (``on_non_finite="reset"``): such steps are left out of training; None: all True.
     """
 
     agents: dict[str, AgentBatch]
@@ -50,6 +52,11 @@ class RolloutBatch:
     reward: np.ndarray
     terminated: np.ndarray
     truncated: np.ndarray
+    valid: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.valid is None:
+            self.valid = np.ones(self.reward.shape, dtype=bool)
 
     @property
     def n_steps(self) -> int:
@@ -95,7 +102,9 @@ class RolloutCollector:
     """Steps a :class:`VecParallelEnv` with the agents' policies and records :class:`RolloutBatch` es.
 
     Keeps the envs' current observations between calls (episodes continue across rollouts) and
-    the returns and lengths of the episodes in progress.
+    the returns and lengths of the episodes in progress. With a vector env that resets copies on
+    NaN/inf (``on_non_finite="reset"``), those steps are marked invalid in the batch and the
+    episodes they cut short are not reported.
     """
 
     def __init__(self, vec_env: VecParallelEnv, seed: int | None = None) -> None:
@@ -134,10 +143,12 @@ class RolloutCollector:
         """
         for model in behaviour.values():
             model.policy.set_training_mode(False)
+        drop_non_finite = getattr(self.vec_env, "on_non_finite", None) == "reset"
         steps, episodes = [], []
         for _ in range(n_steps):
             actions, log_prob = sample_actions(behaviour, self.obs)
             obs, reward, terminated, truncated, info = self.vec_env.step(env_actions(behaviour, actions))
+            valid = ~info["non_finite"] if drop_non_finite else np.ones(len(reward), dtype=bool)
             steps.append(
                 dict(
                     obs=self.obs,
@@ -149,12 +160,14 @@ class RolloutCollector:
                     reward=reward,
                     terminated=terminated,
                     truncated=truncated,
+                    valid=valid,
                 )
             )
             self.episode_return += reward
             self.episode_length += 1
             for i in np.flatnonzero(info["done"]):
-                episodes.append((float(self.episode_return[i]), int(self.episode_length[i])))
+                if valid[i]:
+                    episodes.append((float(self.episode_return[i]), int(self.episode_length[i])))
                 self.episode_return[i], self.episode_length[i] = 0.0, 0
             self.obs, self.state = obs, info["state"]
 
@@ -171,6 +184,7 @@ class RolloutCollector:
             reward=stack("reward").astype(np.float64),
             terminated=stack("terminated").astype(bool),
             truncated=stack("truncated").astype(bool),
+            valid=stack("valid"),
         )
         return batch, episodes
 

@@ -13,9 +13,7 @@ import importlib.util
 import json
 import os
 import re
-import shutil
 import sys
-import tempfile
 import time
 import warnings
 from collections import deque
@@ -43,13 +41,16 @@ from marl_lookahead.algos.policies import (
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
 from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update
 from marl_lookahead.algos.utils import check_positive, from_json, timed, to_json
-from marl_lookahead.envs.vector import BACKENDS, VecParallelEnv, make_vec
+from marl_lookahead.checkpoint import verify_checkpoint, write_checkpoint
+from marl_lookahead.envs.vector import BACKENDS, NonFiniteEnvError, VecParallelEnv, make_vec
 
 CHECKPOINT_VERSION = 1
 CONFIG_FILE, RNG_FILE, CRITIC_FILE = "trainer.json", "rng.pt", "critic.pt"
 COLLECTOR_FILE, ENV_STATES_FILE = "collector.npz", "env_states.json"
 LOG_FORMATS = ("stdout", "csv", "tensorboard", "json", "log")
-_LOADABLE_OVERRIDES = ("vec_backend", "log_dir", "log_formats", "verbose", "nan_checkpoint")
+_LOADABLE_OVERRIDES = (
+    "vec_backend", "log_dir", "log_formats", "verbose", "nan_checkpoint", "step_timeout", "on_non_finite"
+)
 
 
 class Trainer:
@@ -72,14 +73,21 @@ class Trainer:
     :param critic_kwargs: arguments of :class:`CentralCritic` (``net_arch``, ``learning_rate``, ...).
     :param env_kwargs: passed to :func:`marl_lookahead.make` for every env copy (JSON-serializable).
     :param vec_backend: ``"sync"`` or ``"async"`` (subprocesses).
+    :param step_timeout: seconds an async env worker may take to answer before training stops with
+        ``EnvTimeoutError`` (None: wait forever; needs ``vec_backend="async"``).
+    :param on_non_finite: what a NaN/inf obs, state or reward from an env does: ``"raise"`` stops
+        training like a non-finite loss (checkpoint of the last good state, error naming the env and the
+        iteration), ``"reset"`` resets that env copy, leaves the step out of training and counts it
+        (``rollout/non_finite_resets``), ``"ignore"`` passes the numbers on.
     :param seed: seeds the envs, the torch global RNG (action sampling) and the trainer's RNG (HAPPO
         order, minibatches).
     :param log_dir: folder of the csv / tensorboard logs.
     :param log_formats: SB3 logger formats, from ``("stdout", "csv", "tensorboard", "json", "log")``.
     :param verbose: 0 silences stdout logging.
     :param stats_window_size: episodes averaged in ``rollout/ep_rew_mean`` and ``ep_len_mean``.
-    :param nan_checkpoint: where the last good state is saved when a loss or parameter becomes
-        non-finite (default: ``<log_dir or cwd>/nan_checkpoint``).
+    :param nan_checkpoint: where the last good state is saved when a loss, parameter or (with
+        ``on_non_finite="raise"``) env output becomes non-finite (default:
+        ``<log_dir or cwd>/nan_checkpoint``).
     :param device: torch device of the centralized critic (and of the default models).
     """
 
@@ -98,6 +106,8 @@ class Trainer:
         critic_kwargs: dict[str, Any] | None = None,
         env_kwargs: dict[str, Any] | None = None,
         vec_backend: str = "sync",
+        step_timeout: float | None = None,
+        on_non_finite: str = "raise",
         seed: int | None = None,
         log_dir: str | None = None,
         log_formats: Sequence[str] = ("stdout",),
@@ -120,13 +130,15 @@ class Trainer:
         self.env_id, self.algo, self.n_envs, self.seed = env, algo, int(n_envs), seed
         self.env_kwargs = dict(env_kwargs or {})
         self.vec_backend, self.fixed_order = vec_backend, bool(fixed_order)
+        self.step_timeout, self.on_non_finite = step_timeout, on_non_finite
         self.stats_window_size = stats_window_size
         if seed is not None:
             th.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.vec_env: VecParallelEnv = make_vec(
-            env, self.n_envs, backend=vec_backend, seed=seed, **self.env_kwargs
-        )
+            env, self.n_envs, backend=vec_backend, seed=seed, step_timeout=step_timeout,
+            on_non_finite=on_non_finite, **self.env_kwargs,
+        )  # fmt: skip
         try:
             check_env_spaces(self.vec_env)
             self.models: dict[str, PPO] = (
@@ -204,7 +216,7 @@ class Trainer:
                 last_good = self._snapshot()
                 try:
                     batch, stats = self._iteration(callback)
-                except NonFiniteError as error:
+                except (NonFiniteError, NonFiniteEnvError) as error:
                     self._stop_on_non_finite(error, last_good)
                 self._record(batch, stats, start_steps, start_time)
                 if self.iteration % log_interval == 0:
@@ -300,6 +312,8 @@ class Trainer:
                 outside = (part.actions < space.low) | (part.actions > space.high)
                 log(f"rollout/{agent}/clipped_action_fraction", float(outside.mean()))
         elapsed = max(time.perf_counter() - start_time, 1e-9)
+        if self.on_non_finite == "reset":  # env copies reset in this rollout for NaN/inf numbers
+            log("rollout/non_finite_resets", int((~batch.valid).sum()))
         log("time/fps", int((self.num_timesteps - start_steps) / elapsed))
         log("time/iterations", self.iteration, exclude="tensorboard")
         log("time/time_elapsed", int(elapsed), exclude="tensorboard")
@@ -349,6 +363,8 @@ class Trainer:
             ),
             env_kwargs=self.env_kwargs,
             vec_backend=self.vec_backend,
+            step_timeout=self.step_timeout,
+            on_non_finite=self.on_non_finite,
             seed=self.seed,
             log_dir=self.log_dir,
             log_formats=list(self.log_formats),
@@ -357,17 +373,20 @@ class Trainer:
             nan_checkpoint=self.nan_checkpoint,
         )
 
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write a resumable checkpoint directory atomically (a temp dir renamed into place).
+    def save(self, path: str | os.PathLike, keep: int | None = None) -> Path:
+        """Write a resumable checkpoint directory atomically, with a manifest of sizes and SHA-256
+        checksums (:func:`marl_lookahead.checkpoint.write_checkpoint`).
 
         Contents: ``<agent>.zip`` per agent (plain SB3, ``num_timesteps`` set), ``critic.pt`` (weights,
         optimizer, value-norm statistics; not for IPPO), ``rng.pt``, ``trainer.json``, the episodes in
         progress (``collector.npz``: current observations, states and episode counters;
         ``env_states.json``: each env copy's snapshot, null when the env has no ``get_env_state``)
         and, with the learned lookahead twin, ``buffer.npz``, ``dynamics.pt`` and ``twin.pt``. Every
-        file loads without unpickling code (JSON, npz or ``torch.load(weights_only=True)``).
+        file but the SB3 zips loads without unpickling code (JSON, npz or
+        ``torch.load(weights_only=True)``); the zips hold cloudpickle: load them from trusted sources.
+
+        :param keep: afterwards keep only the ``keep`` newest checkpoints next to ``path`` (by name).
         """
-        path = Path(path)
         for agent in self.models:
             if not re.fullmatch(r"[A-Za-z0-9_.\-]+", agent):
                 raise ValueError(f"agent name {agent!r} cannot be a file name; use letters, digits, _ . -")
@@ -386,30 +405,22 @@ class Trainer:
                 f"the trainer config must be JSON-serializable to save it (env_kwargs?): {error}"
             ) from None
         resume = self._resume_state()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
-        try:
+
+        def write(folder: Path) -> None:
             for agent, model in self.models.items():
                 model.num_timesteps = self.num_timesteps
-                model.save(tmp / f"{agent}.zip")
+                model.save(folder / f"{agent}.zip")
             if self.critic is not None:
-                th.save(self.critic.checkpoint(), tmp / CRITIC_FILE)
-            th.save({"torch": th.get_rng_state(), "numpy": self.rng.bit_generator.state}, tmp / RNG_FILE)
-            np.savez(tmp / COLLECTOR_FILE, **resume["collector"])
+                th.save(self.critic.checkpoint(), folder / CRITIC_FILE)
+            th.save({"torch": th.get_rng_state(), "numpy": self.rng.bit_generator.state}, folder / RNG_FILE)
+            np.savez(folder / COLLECTOR_FILE, **resume["collector"])
             envs = None if resume["envs"] is None else [to_json(snapshot) for snapshot in resume["envs"]]
-            (tmp / ENV_STATES_FILE).write_text(json.dumps(envs))
+            (folder / ENV_STATES_FILE).write_text(json.dumps(envs))
             if self.lookahead is not None:
-                self.lookahead.save(tmp)
-            (tmp / CONFIG_FILE).write_text(text)
-            old = path.with_name(f".{path.name}.old-{os.getpid()}")
-            if path.exists():
-                path.rename(old)
-            tmp.rename(path)
-            shutil.rmtree(old, ignore_errors=True)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        return path
+                self.lookahead.save(folder)
+            (folder / CONFIG_FILE).write_text(text)
+
+        return write_checkpoint(path, write, keep=keep)
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: str = "cpu", **overrides: Any) -> "Trainer":
@@ -420,12 +431,14 @@ class Trainer:
         cannot resume mid-episode: they are reset (with a warning) and their episodes restart.
 
         :param overrides: any of ``vec_backend``, ``log_dir``, ``log_formats``, ``verbose``,
-            ``nan_checkpoint``.
+            ``nan_checkpoint``, ``step_timeout``, ``on_non_finite``.
+        :raises CheckpointError: the checkpoint is partial or corrupt (its manifest does not verify).
         """
         path = Path(path)
         bad = sorted(set(overrides) - set(_LOADABLE_OVERRIDES))
         if bad:
             raise ValueError(f"Trainer.load cannot override {bad}; allowed: {list(_LOADABLE_OVERRIDES)}")
+        verify_checkpoint(path)
         if not (path / CONFIG_FILE).is_file():
             raise FileNotFoundError(f"{path} is not a Trainer checkpoint: {CONFIG_FILE} is missing")
         state = json.loads((path / CONFIG_FILE).read_text())
@@ -433,12 +446,6 @@ class Trainer:
             raise ValueError(f"{path}: checkpoint version {state.get('version')} is not {CHECKPOINT_VERSION}")
         config = {**state["config"], **overrides}
         config["lookahead"] = config.get("lookahead") or False
-        needed = [f"{agent}.zip" for agent in state["agents"]] + [RNG_FILE, COLLECTOR_FILE, ENV_STATES_FILE]
-        if config["algo"] != "ippo":
-            needed.append(CRITIC_FILE)
-        missing = [name for name in needed if not (path / name).is_file()]
-        if missing:
-            raise FileNotFoundError(f"checkpoint {path} is incomplete: missing {missing}")
         models = {agent: PPO.load(path / f"{agent}.zip", device=device) for agent in state["agents"]}
         try:
             trainer = cls(config.pop("env"), models, device=device, **config)
@@ -505,7 +512,11 @@ class Trainer:
             )
         )
 
-    def _stop_on_non_finite(self, error: NonFiniteError, last_good: dict[str, Any]) -> None:
+    def _stop_on_non_finite(
+        self, error: NonFiniteError | NonFiniteEnvError, last_good: dict[str, Any]
+    ) -> None:
+        """Go back to ``last_good``, save it and raise :class:`NonFiniteError` naming the agent (or
+        ``env <index>``) and the iteration."""
         for agent, (weights, optimizer) in last_good["policies"].items():
             self.models[agent].policy.load_state_dict(weights)
             self.models[agent].policy.optimizer.load_state_dict(optimizer)
@@ -526,7 +537,7 @@ class Trainer:
         raise NonFiniteError(
             f"training stopped in iteration {failed} (after {self.num_timesteps} good steps): {error}; "
             f"the last good state is saved in {target}",
-            error.agent,
+            error.agent if isinstance(error, NonFiniteError) else f"env {error.index}",
             failed,
             target,
         ) from error

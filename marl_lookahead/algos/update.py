@@ -41,13 +41,14 @@ CLIP_AROUND = ("start", "behaviour")
 class NonFiniteError(FloatingPointError):
     """A loss or parameter became NaN/inf.
 
-    :param agent: where (``"critic"`` for the centralized critic).
+    :param agent: where (``"critic"`` for the centralized critic, ``"env <index>"`` for an env copy);
+        defaults to "" so that the error pickles (process pools).
     :param iteration: the trainer iteration, when raised by the trainer.
     :param checkpoint: the directory holding the last good state, when the trainer saved one.
     """
 
     def __init__(
-        self, message: str, agent: str, iteration: int | None = None, checkpoint: str | None = None
+        self, message: str, agent: str = "", iteration: int | None = None, checkpoint: str | None = None
     ) -> None:
         super().__init__(message)
         self.agent, self.iteration, self.checkpoint = agent, iteration, checkpoint
@@ -122,7 +123,8 @@ def update(
     mu enters only through ``batch.agents[i].log_prob``. Each agent's SB3 hyperparameters are honoured
     (``learning_rate`` and ``clip_range`` schedules at the model's ``_current_progress_remaining``,
     ``ent_coef``, ``n_epochs``, ``batch_size``, ``max_grad_norm``, ``normalize_advantage``, ``target_kl``;
-    for IPPO also ``vf_coef`` and ``clip_range_vf``).
+    for IPPO also ``vf_coef`` and ``clip_range_vf``). Steps with ``batch.valid`` False get advantage 0
+    and are left out of the actor and critic losses, advantage normalization and explained variance.
 
     :param critic: the centralized critic (MAPPO / HAPPO); None for IPPO.
     :param rng: draws the HAPPO order and the minibatches.
@@ -143,6 +145,11 @@ def update(
     stats = UpdateStats(rho={"mean": float(rho.mean()), "max": float(rho.max())})
     stats.rho["truncated_fraction"] = float(np.mean(rho > config.rho_bar))
 
+    keep = th.as_tensor(batch.valid.reshape(-1))
+
+    def rows(x: th.Tensor) -> th.Tensor:
+        return x[keep.to(x.device)]
+
     order = agents
     if config.algo == "happo" and not config.fixed_order:
         order = [agents[i] for i in rng.permutation(len(agents))]
@@ -162,11 +169,11 @@ def update(
         targets, advantages = estimates[agent]
         value_head = None  # IPPO trains the agent's own value head on its targets alongside the actor
         if config.algo == "ippo" and train_critic:
-            value_head = (_flat(targets, model), _flat(values[agent], model))
-        adv = _flat(advantages, model)
+            value_head = (rows(_flat(targets, model)), rows(_flat(values[agent], model)))
         stats.agents[agent] = _train_actor(
-            agent, model, obs, actions, ref_logp, weight, m.to(ref_logp), adv, rng, value_head
-        )
+            agent, model, rows(obs), rows(actions), rows(ref_logp), rows(weight), rows(m.to(ref_logp)),
+            rows(_flat(advantages, model)), rng, value_head,
+        )  # fmt: skip
         new_logp = _log_prob(model, obs, actions)
         d = (new_logp - start_logp[agent]).double()
         stats.agents[agent].update(
@@ -213,7 +220,8 @@ def _value_estimates(
 
     def vtrace_of(v: np.ndarray, next_v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         data = (batch.reward, v, next_v, batch.terminated, batch.truncated, log_rho)
-        return vtrace(*data, config.gamma, config.gae_lambda, config.rho_bar, config.c_bar, config.advantage)
+        settings = (config.gamma, config.gae_lambda, config.rho_bar, config.c_bar, config.advantage)
+        return vtrace(*data, *settings, valid=batch.valid)
 
     if config.algo == "ippo":
         values = {a: _predict_values(m, batch.agents[a].obs) for a, m in start_policies.items()}
@@ -235,15 +243,17 @@ def _fit_values(
     config: UpdateConfig,
     rng: np.random.Generator,
 ) -> dict[str, float]:
-    """Fit the centralized critic on the V-trace targets (IPPO: report what the value heads did)."""
+    """Fit the centralized critic on the V-trace targets of the valid steps (IPPO: report what the
+    value heads did)."""
+    valid = batch.valid.ravel()
     if config.algo == "ippo":
         agents = list(values)
-        predicted = np.concatenate([values[a].ravel() for a in agents])
-        targets = np.concatenate([estimates[a][0].ravel() for a in agents])
+        predicted = np.concatenate([values[a].ravel()[valid] for a in agents])
+        targets = np.concatenate([estimates[a][0].ravel()[valid] for a in agents])
         loss = np.mean([stats.agents[a]["value_loss"] for a in agents])
         return {"loss": float(loss), "explained_variance": float(explained_variance(predicted, targets))}
     targets = next(iter(estimates.values()))[0]
-    result = critic.fit(batch.state.reshape(batch.size, -1), targets.ravel(), rng)
+    result = critic.fit(batch.state.reshape(batch.size, -1)[valid], targets.ravel()[valid], rng)
     _check_finite("critic", critic.parameters(), "parameters")
     return result
 

@@ -1,0 +1,34 @@
+"""HAPPO vs lookahead-HAPPO on MA-MuJoCo HalfCheetah 2x3 at equal real env steps, with a plot.
+
+    python examples/halfcheetah_lookahead.py [--steps 60000] [--out runs/hc_lookahead]
+
+HARL's HalfCheetah preset with smaller rollouts (10 envs x 200 steps); the lookahead arm starts its
+model-based phase after 4000 warm-up steps. At this budget both are early in training: the point is the
+pipeline; see benchmarks/RESULTS.md for longer runs.
+"""
+
+import argparse
+from pathlib import Path
+
+from marl_lookahead import runs
+from marl_lookahead.plotting import plot_runs
+
+ENV = "mamujoco/HalfCheetah-2x3-v0"
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=60_000)
+    parser.add_argument("--n-envs", type=int, default=10)
+    parser.add_argument("--out", default="runs/hc_lookahead")
+    args = parser.parse_args()
+    base = {**runs.preset_config(ENV, "happo"), "env": ENV, "steps": args.steps, "seed": 0,
+            "n_envs": args.n_envs, "checkpoint_every": 0}
+    base["ppo"].update(n_steps=2000 // args.n_envs, batch_size=2000)
+    base["critic_kwargs"]["batch_size"] = 2000
+    arms = {"happo": base, "lookahead-happo": {**base, "lookahead": {"warmup_steps": 4_000}}}
+    out = Path(args.out)
+    for name, config in arms.items():
+        result = runs.train_run(config, out / name / "seed-0", progress_bar=True)
+        evaluation = result["evaluation"]
+        print(f"{name}: {result['steps']} steps, return {evaluation['mean_return']:.1f} +- {evaluation['std_return']:.1f}")
+    print("plot:", plot_runs([out / name for name in arms], out / "curves.png"))
