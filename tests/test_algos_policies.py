@@ -10,20 +10,9 @@ from torch import nn
 from marl_lookahead.algos import CentralCritic, ValueNorm, agent_models, check_models, clone_models, presets
 from marl_lookahead.algos.policies import shared_hyperparameters
 from marl_lookahead.algos.presets import preset_envs
+from stubs import Spaces
 
 th.set_num_threads(1)
-
-
-class Spaces:
-    def __init__(self, obs, act):
-        self.possible_agents = list(obs)
-        self._obs, self._act = obs, act
-
-    def observation_space(self, agent):
-        return self._obs[agent]
-
-    def action_space(self, agent):
-        return self._act[agent]
 
 
 HETERO = Spaces(

@@ -23,24 +23,11 @@ from marl_lookahead.algos import (
     vtrace,
 )
 from marl_lookahead.algos.rollout import sample_actions
+from stubs import Spaces
 
 th.set_num_threads(1)
 T, N_ENVS, STATE_DIM = 4, 8, 3
 BIG = 1e9  # max_grad_norm that never clips
-
-
-class Spaces:
-    """Per-agent spaces without an env."""
-
-    def __init__(self, obs, act):
-        self.possible_agents = list(obs)
-        self._obs, self._act = obs, act
-
-    def observation_space(self, agent):
-        return self._obs[agent]
-
-    def action_space(self, agent):
-        return self._act[agent]
 
 
 def box(*shape, bound=1.0):
