@@ -6,8 +6,10 @@ once per step by gathering from :meth:`MaMuJoCoEnv.state` with index arrays buil
 
 from __future__ import annotations
 
+import contextlib
 import math
-from typing import Any
+import warnings
+from typing import Any, Iterator
 
 import mujoco
 import numpy as np
@@ -81,7 +83,8 @@ class MaMuJoCoEnv(ParallelEnv):
             "global_categories",
         )
         try:
-            base, default_steps = spec.make_env(render_mode=render_mode, **gym_kwargs)
+            with _mujoco_warnings_as_python_warnings():
+                base, default_steps = spec.make_env(render_mode=render_mode, **gym_kwargs)
         except TypeError as error:
             raise ValueError(f"invalid keyword arguments {sorted(gym_kwargs)} for {scenario}: {error}") from None
         max_episode_steps = default_steps if max_episode_steps is None else max_episode_steps
@@ -332,6 +335,19 @@ class MaMuJoCoEnv(ParallelEnv):
 
 #: ``parallel_env(scenario, agent_conf, agent_obsk=1, ...)`` builds a :class:`MaMuJoCoEnv`.
 parallel_env = MaMuJoCoEnv
+
+
+@contextlib.contextmanager
+def _mujoco_warnings_as_python_warnings() -> Iterator[None]:
+    """While compiling a model, send MuJoCo's warnings (e.g. mujoco 4's ``settotalmass`` deprecation in
+    Gymnasium's XML files) to Python's ``warnings`` (shown once per message) instead of stderr and a
+    ``MUJOCO_LOG.TXT`` in the working directory; the previous handler is restored afterwards."""
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda message: warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2))
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
 
 
 # mjData fields computed by the forward pass that rewards and observations read between steps.
