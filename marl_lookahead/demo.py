@@ -57,6 +57,8 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict:
     for name, r in results.items():
         score = f"{r['mean_return']:.1f} +- {r['std_return']:.1f} over {len(r['returns'])} episodes"
         print(f"{name + ' evaluation return':<46} {score:<44} {r['seconds']:>7.0f}")
+    print(f"(HalfCheetah at {steps} steps is the very start of training, before returns take off around "
+          "150k steps; benchmarks/RESULTS.md has 1M-step curves)")
     print()
     print(f"Figure 3 plot: {fig3.png}")
     print(f"HalfCheetah curves: {curves}; runs: {out / 'hc-happo'}, {out / 'hc-lookahead-happo'}")
