@@ -131,6 +131,10 @@ def test_collector_marks_reset_steps_invalid_and_update_ignores_them():
 
     assert all(th.equal(a, b) for a, b in zip(updated(0.0), updated(1e6)))  # the step is not learned from
 
+    batch.valid[...] = False
+    with pytest.raises(ValueError, match="all 16 steps of the batch are marked invalid"):
+        update(clone_models(models), None, batch, UpdateConfig("ippo"), np.random.default_rng(0))
+
 
 def test_new_settings_are_saved_overridable_and_run_config_keys(tmp_path):
     with flaky_trainer(None, on_non_finite="reset") as trainer:

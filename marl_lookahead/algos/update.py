@@ -203,6 +203,11 @@ def _check_inputs(
     for agent, part in batch.agents.items():
         if part.action_mask is not None:
             raise ValueError(f"{agent}: action masks are not supported by this update yet")
+    if not batch.valid.any():
+        raise ValueError(
+            f"all {batch.size} steps of the batch are marked invalid (every one was reset for non-finite "
+            "env values); there is nothing to update on: check the env"
+        )
 
 
 def _value_estimates(
