@@ -19,7 +19,7 @@ from typing import Any, Callable
 
 MANIFEST = "manifest.json"
 FORMAT = 1
-_TMP, _OLD = ".tmp-", ".old-"  # infixes of the hidden staging dirs: .<name>.tmp-XXXX, .<name>.old-PID
+_TMP, _OLD = ".tmp-", ".old-"  # infixes of the hidden staging dirs: .<name>.tmp-<random suffix>, .<name>.old-<pid>
 
 
 class CheckpointError(ValueError):

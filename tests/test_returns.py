@@ -26,8 +26,11 @@ def episode_end(done, s):
     return t
 
 
-def brute_force_vtrace(r, v, nv, term, trunc, rho, gamma, lam, rho_bar, c_bar):
-    """v_s = V(x_s) + sum_{t=s}^{end} gamma^(t-s) (prod_{i=s}^{t-1} c_i) rhobar_t delta_t, per env."""
+def brute_force_vtrace(r, v, nv, term, trunc, rho, gamma, lam, rho_bar, c_bar, trace_shortened_by=0):
+    """v_s = V(x_s) + sum_{t=s}^{end} gamma^(t-s) (prod_{i=s}^{t-1} c_i) rhobar_t delta_t, per env.
+
+    ``trace_shortened_by=1`` ends the trace product one factor early (i = s .. t-2).
+    """
     done = term | trunc
     targets = np.zeros_like(r)
     for j in range(r.shape[1]):
@@ -35,25 +38,15 @@ def brute_force_vtrace(r, v, nv, term, trunc, rho, gamma, lam, rho_bar, c_bar):
             total = 0.0
             for t in range(s, episode_end(done[:, j], s) + 1):
                 delta = r[t, j] + gamma * (1 - term[t, j]) * nv[t, j] - v[t, j]
-                trace = np.prod([lam * min(c_bar, rho[i, j]) for i in range(s, t)])  # i = s .. t-1
+                trace = np.prod([lam * min(c_bar, rho[i, j]) for i in range(s, t - trace_shortened_by)])
                 total += gamma ** (t - s) * trace * min(rho_bar, rho[t, j]) * delta
             targets[s, j] = v[s, j] + total
     return targets
 
 
-def scalable_agent_oracle(r, v, nv, term, trunc, rho, gamma, lam, rho_bar, c_bar):
+def scalable_agent_oracle(*args):
     """DeepMind's test oracle with its off-by-one: the trace product stops at t-2 (cs[s:t-1])."""
-    done = term | trunc
-    targets = np.zeros_like(r)
-    for j in range(r.shape[1]):
-        for s in range(r.shape[0]):
-            total = 0.0
-            for t in range(s, episode_end(done[:, j], s) + 1):
-                delta = r[t, j] + gamma * (1 - term[t, j]) * nv[t, j] - v[t, j]
-                trace = np.prod([lam * min(c_bar, rho[i, j]) for i in range(s, t - 1)])
-                total += gamma ** (t - s) * trace * min(rho_bar, rho[t, j]) * delta
-            targets[s, j] = v[s, j] + total
-    return targets
+    return brute_force_vtrace(*args, trace_shortened_by=1)
 
 
 @pytest.mark.parametrize("advantage", ["action", "lambda"])
