@@ -13,7 +13,9 @@ it); ``lookahead-<algo>+<name>`` further applies ``--variants[name]``. Writes ``
 (algo, seed, steps, eval_return, wall_s), ``<out>/summary.csv`` (algo, steps, mean, stderr, n_seeds),
 ``<out>/curves.png`` and, for lookahead runs, ``<out>/lookahead.csv`` (every iteration's kl_gain, rho,
 model quality and wall-time split) and ``<out>/kl_gain.png``; prints the final returns, wall times, the wall time per real step
-of each lookahead kind relative to its plain algo, its time split and its mean kl_gain.
+of each lookahead kind relative to its plain algo, its time split and its mean kl_gain. The files are
+rewritten after every finished run, so an interrupted batch keeps what it finished; ``--include`` adds an
+earlier run's ``summary.csv`` (same machine, same presets) to the plot and the report.
 """
 
 from __future__ import annotations
@@ -227,6 +229,16 @@ def plot_kl_gain(rows: list[dict], env: str, path: Path) -> None:
     fig.savefig(path, dpi=120)
 
 
+def read_summary(path: str) -> list[dict]:
+    """Rows of an earlier run's ``summary.csv`` with their numeric fields parsed."""
+    with open(path, newline="") as f:
+        return [
+            dict(r, steps=int(r["steps"]), n_seeds=int(r["n_seeds"]),
+                 **{k: float(r[k]) for k in ("mean", "stderr", "wall_s")})
+            for r in csv.DictReader(f)
+        ]  # fmt: skip
+
+
 def write_csv(path: Path, rows: list[dict]) -> None:
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -259,6 +271,12 @@ def main() -> None:
     parser.add_argument("--sb3-reference", default=None, help="single-agent gym id, e.g. HalfCheetah-v5")
     parser.add_argument("--workers", type=int, default=1, help="runs in parallel processes")
     parser.add_argument("--out", default="benchmarks/out/learning")
+    parser.add_argument(
+        "--include",
+        type=read_summary,
+        default=[],
+        help="a summary.csv of an earlier run on this machine, drawn and reported beside this run's kinds",
+    )
     args = parser.parse_args()
     algos = args.algo.split(",")
     bad = [a for a in algos if parse_kind(a)[0] not in ALGOS or (parse_kind(a)[2] and not parse_kind(a)[1])]
@@ -268,6 +286,9 @@ def main() -> None:
             f"--algo {bad} not allowed; use {ALGOS}, lookahead-<algo> or lookahead-<algo>+<a --variants key>"
         )
     kinds = algos + ([f"sb3:{args.sb3_reference}"] if args.sb3_reference else [])
+    clash = sorted({r["algo"] for r in args.include} & set(kinds))
+    if clash:
+        parser.error(f"--include holds {clash}, which this run trains too; include only other kinds")
     eval_every = args.eval_every or max(1, args.steps // 20)
     overrides = {
         "ppo": args.ppo,
@@ -275,24 +296,28 @@ def main() -> None:
         "lookahead": args.lookahead,
         "variants": args.variants,
     }
-    jobs = [
+    jobs = [  # seed-major, so that an interrupted batch still holds every kind's first seeds
         (k, args.env, s, args.steps, eval_every, args.eval_episodes, overrides)
-        for k in kinds
         for s in range(args.seeds)
+        for k in kinds
     ]
-    with ProcessPoolExecutor(args.workers) as pool:
-        results = list(pool.map(run_one, *zip(*jobs)))
-    rows = [row for curve, _ in results for row in curve]
-    lookahead_rows = [row for _, per_iteration in results for row in per_iteration]
     out = Path(args.out)
     os.makedirs(out, exist_ok=True)
-    summary = summarize(rows)
-    write_csv(out / "curves.csv", rows)
-    write_csv(out / "summary.csv", summary)
-    plot(summary, args.env, out / "curves.png")
-    if lookahead_rows:
-        write_csv(out / "lookahead.csv", lookahead_rows)
-        plot_kl_gain(lookahead_rows, args.env, out / "kl_gain.png")
+    rows: list[dict] = []
+    lookahead_rows: list[dict] = []
+    with ProcessPoolExecutor(args.workers) as pool:
+        for curve, per_iteration in pool.map(run_one, *zip(*jobs)):
+            rows += curve  # results are rewritten after every finished run
+            lookahead_rows += per_iteration
+            summary = summarize(rows)
+            write_csv(out / "curves.csv", rows)
+            write_csv(out / "summary.csv", summary)
+            plot(summary + args.include, args.env, out / "curves.png")
+            if lookahead_rows:
+                write_csv(out / "lookahead.csv", lookahead_rows)
+                plot_kl_gain(lookahead_rows, args.env, out / "kl_gain.png")
+    summary = summary + args.include
+    kinds = list(dict.fromkeys(r["algo"] for r in summary))
     for algo in kinds:
         last = [r for r in summary if r["algo"] == algo][-1]
         print(
