@@ -10,7 +10,8 @@ two parts (the SB3 reference uses the same PPO settings and n_envs on the single
 evaluated every ``--eval-every`` steps (rounded up to whole iterations). ``lookahead-<algo>`` runs the
 same algo and hyperparameters with the preset's ``LookaheadConfig`` (``--lookahead`` JSON overrides
 it); ``lookahead-<algo>+<name>`` further applies ``--variants[name]``. Writes ``<out>/curves.csv``
-(algo, seed, steps, eval_return, wall_s), ``<out>/summary.csv`` (algo, steps, mean, stderr, n_seeds),
+(algo, seed, steps, eval_return, eval_success, wall_s), ``<out>/summary.csv`` (algo, steps, mean, stderr,
+success, success_stderr, n_seeds, wall_s; success is NaN for envs without a success flag),
 ``<out>/curves.png`` and, for lookahead runs, ``<out>/lookahead.csv`` (every iteration's kl_gain, rho,
 model quality and wall-time split) and ``<out>/kl_gain.png``; prints the final returns, wall times, the wall time per real step
 of each lookahead kind relative to its plain algo, its time split and its mean kl_gain. The files are
@@ -99,15 +100,21 @@ def run_one(
         )
         recorder = lookahead_recorder(kind, seed, lookahead_rows) if lookahead else None
         learn = lambda n: trainer.learn(n, callback=recorder)  # noqa: E731
-        evaluate = lambda: trainer.evaluate(eval_episodes, seed=10_000 + seed)["mean_return"]  # noqa: E731
+        def evaluate() -> tuple[float, float]:
+            result = trainer.evaluate(eval_episodes, seed=10_000 + seed)
+            return result["mean_return"], result.get("success_rate", math.nan)
+
         steps_done = lambda: trainer.num_timesteps  # noqa: E731
     rows, wall = [], 0.0
     while True:
         rows.append(
-            dict(algo=kind, seed=seed, steps=steps_done(), eval_return=evaluate(), wall_s=round(wall, 2))
-        )
+            dict(algo=kind, seed=seed, steps=steps_done(), **dict(zip(("eval_return", "eval_success"), evaluate())),
+                 wall_s=round(wall, 2))
+        )  # fmt: skip
         print(
-            f"{kind} seed {seed}: {rows[-1]['steps']} steps, return {rows[-1]['eval_return']:.1f}", flush=True
+            f"{kind} seed {seed}: {rows[-1]['steps']} steps, return {rows[-1]['eval_return']:.1f}"
+            + ("" if math.isnan(rows[-1]["eval_success"]) else f", success {rows[-1]['eval_success']:.2f}"),
+            flush=True,
         )
         if steps_done() >= steps:
             return rows, lookahead_rows
@@ -135,14 +142,16 @@ def _sb3_side(gym_id: str, cfg: dict, seed: int, eval_episodes: int):
     def learn(n: int) -> None:
         model.learn(n, reset_num_timesteps=False)
 
-    def evaluate() -> float:
-        return float(evaluate_policy(model, eval_env, n_eval_episodes=eval_episodes, deterministic=True)[0])
+    def evaluate() -> tuple[float, float]:
+        mean = evaluate_policy(model, eval_env, n_eval_episodes=eval_episodes, deterministic=True)[0]
+        return float(mean), math.nan
 
     return learn, evaluate, lambda: model.num_timesteps
 
 
 def summarize(rows: list[dict]) -> list[dict]:
-    """Mean and standard error over seeds of each algo's k-th evaluation."""
+    """Mean and standard error over seeds of each algo's k-th evaluation: return (``mean``, ``stderr``)
+    and, for envs that report success, success rate (``success``, ``success_stderr``; NaN otherwise)."""
     out = []
     for algo in dict.fromkeys(r["algo"] for r in rows):
         by_seed: dict[int, list[dict]] = {}
@@ -150,36 +159,47 @@ def summarize(rows: list[dict]) -> list[dict]:
             if r["algo"] == algo:
                 by_seed.setdefault(r["seed"], []).append(r)
         for k in range(min(len(v) for v in by_seed.values())):
-            values = np.array([v[k]["eval_return"] for v in by_seed.values()])
-            stderr = values.std(ddof=1) / np.sqrt(len(values)) if len(values) > 1 else 0.0
+            returns, success = ([float(v[k][key]) for v in by_seed.values()] for key in ("eval_return", "eval_success"))
             out.append(
                 dict(
                     algo=algo,
                     steps=int(np.mean([v[k]["steps"] for v in by_seed.values()])),
-                    mean=float(values.mean()),
-                    stderr=float(stderr),
-                    n_seeds=len(values),
+                    **dict(zip(("mean", "stderr"), mean_and_stderr(returns))),
+                    **dict(zip(("success", "success_stderr"), mean_and_stderr(success))),
+                    n_seeds=len(returns),
                     wall_s=float(np.mean([v[k]["wall_s"] for v in by_seed.values()])),
                 )
-            )
+            )  # fmt: skip
     return out
 
 
+def mean_and_stderr(values: list[float]) -> tuple[float, float]:
+    """Mean and standard error over seeds (0 for one seed; NaN for NaN values)."""
+    values = np.asarray(values, dtype=float)
+    return float(values.mean()), float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else 0.0
+
+
 def plot(summary: list[dict], env: str, path: Path) -> None:
+    """Return curves (and success-rate curves where the env reports success) with one standard error."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for algo in dict.fromkeys(r["algo"] for r in summary):
-        rs = [r for r in summary if r["algo"] == algo]
-        x = np.array([r["steps"] for r in rs])
-        m, s = np.array([r["mean"] for r in rs]), np.array([r["stderr"] for r in rs])
-        ax.plot(x, m, label=f"{algo} (n={rs[0]['n_seeds']})")
-        ax.fill_between(x, m - s, m + s, alpha=0.25)
-    ax.set(xlabel="env steps", ylabel="evaluation return", title=env)
-    ax.legend()
+    panels = [("mean", "stderr", "evaluation return")]
+    if any(not math.isnan(float(r.get("success", math.nan))) for r in summary):
+        panels.append(("success", "success_stderr", "evaluation success rate"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
+    for ax, (key, err, label) in zip(axes[0], panels):
+        for algo in dict.fromkeys(r["algo"] for r in summary):
+            rs = [r for r in summary if r["algo"] == algo]
+            x = np.array([r["steps"] for r in rs])
+            m = np.array([float(r.get(key, math.nan)) for r in rs])
+            s = np.array([float(r.get(err, math.nan)) for r in rs])
+            ax.plot(x, m, label=f"{algo} (n={rs[0]['n_seeds']})")
+            ax.fill_between(x, m - s, m + s, alpha=0.25)
+        ax.set(xlabel="env steps", ylabel=label, title=env)
+        ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
@@ -320,9 +340,12 @@ def main() -> None:
     kinds = list(dict.fromkeys(r["algo"] for r in summary))
     for algo in kinds:
         last = [r for r in summary if r["algo"] == algo][-1]
+        success = float(last.get("success", math.nan))
         print(
             f"{algo}: final return {last['mean']:.1f} +- {last['stderr']:.1f} (SE, {last['n_seeds']} seeds) at "
-            f"{last['steps']} steps, training wall time {last['wall_s']:.0f} s per run"
+            f"{last['steps']} steps"
+            + ("" if math.isnan(success) else f", success rate {success:.2f} +- {float(last['success_stderr']):.2f}")
+            + f", training wall time {last['wall_s']:.0f} s per run"
         )
     for algo in kinds:
         report_lookahead(algo, summary, lookahead_rows)

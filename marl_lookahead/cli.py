@@ -45,7 +45,11 @@ def cmd_envs(args: argparse.Namespace) -> int:
     print(header)
     print("-" * len(header))
     for env_id in ids:
-        env = ml.make(env_id)
+        try:
+            env = ml.make(env_id)
+        except ImportError as error:  # an optional benchmark (GRF, SMAX) that is not installed here
+            print(f"{env_id:<44} not installed: {error}")
+            continue
         agents = env.possible_agents
         obs = ",".join(_space_shape(env.observation_space(a)) for a in agents)
         act = ",".join(_space_shape(env.action_space(a)) for a in agents)

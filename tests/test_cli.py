@@ -20,6 +20,22 @@ def test_envs_table(tmp_path):
     assert "toy/TwoVariable-v0" in result.stdout and "Discrete(3)" in result.stdout
 
 
+def test_envs_table_names_a_missing_optional_dependency(capsys):
+    import argparse
+
+    import marl_lookahead as ml
+    from marl_lookahead.cli import cmd_envs
+
+    def needs_a_package():
+        raise ImportError("needs somepackage; install it with `make somepackage`")
+
+    ml.register("fakeoptional/Needs-v0", needs_a_package, override=True)
+    assert cmd_envs(argparse.Namespace(namespace="fakeoptional")) == 0
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert last.startswith("fakeoptional/Needs-v0")
+    assert last.endswith("not installed: needs somepackage; install it with `make somepackage`")
+
+
 def test_train_resume_eval_plot(tmp_path):
     result = cli("train", "toy/TwoVariable-v0", "--algo", "happo", "--steps", "96", "--seeds", "0,1",
                  "--set", "checkpoint_every=32", "--out", "runs/tv", *TINY, cwd=tmp_path)

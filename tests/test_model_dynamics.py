@@ -6,7 +6,7 @@ import torch
 from test_model_stubs import GatherEnv, fitted
 
 from marl_lookahead.envs.toy import CookPurchaser, TwoVariable
-from marl_lookahead.model import DynamicsEnsemble, EnvSignature, ReplayBuffer
+from marl_lookahead.model import ActionSpec, DynamicsEnsemble, EnvSignature, ReplayBuffer
 from marl_lookahead.model.layers import EnsembleMLP, GaussianEnsemble, gaussian_nll
 
 torch.set_num_threads(1)
@@ -192,3 +192,27 @@ def test_bad_input_is_reported_clearly():
     toy.fit(toy_buffer, max_epochs=1)
     with pytest.raises(ValueError, match=r"must be integers in \[0, 3\), got \[3\]"):
         toy.predict(np.ones((2, 1)), {"agent_0": np.array([0, 3]), "agent_1": np.array([1, 1])})
+
+
+def test_discrete_joint_actions_enter_the_model_one_hot():
+    signature = EnvSignature.from_env(CookPurchaser())
+    assert [spec.kind for spec in signature.actions] == ["discrete", "discrete"]
+    assert signature.action_input_dim == 6
+    actions = {"agent_0": np.array([0, 2, 1]), "agent_1": np.array([1, 1, 0])}
+    expected = torch.tensor([[1, 0, 0, 0, 1, 0], [0, 0, 1, 0, 1, 0], [0, 1, 0, 1, 0, 0]], dtype=torch.float32)
+    assert torch.equal(signature.encode_actions(actions, 3), expected)
+    shifted = EnvSignature(("a",), 1, (1,), (ActionSpec("discrete", 3, start=-1),))
+    one_hot = torch.tensor([[1.0, 0, 0], [0, 0, 1]])
+    assert torch.equal(shifted.encode_actions({"a": np.array([-1, 1])}, 2), one_hot)
+    toy = DynamicsEnsemble.for_env(CookPurchaser(), members=2, elites=1, hidden=(4,))
+    toy_buffer = ReplayBuffer.for_env(CookPurchaser(), 20)
+    toy_buffer.collect(CookPurchaser(), steps=20, seed=0)
+    toy.fit(toy_buffer, max_epochs=1)
+    states = np.zeros((3, 1), np.float32)
+    by_hand = toy.step(torch.as_tensor(states), expected, sample=False)
+    for cast in (np.int64, np.int32, np.float32):  # (B,) integer-valued actions of any dtype, and (B, 1)
+        for shape in ((3,), (3, 1)):
+            given = {agent: value.astype(cast).reshape(shape) for agent, value in actions.items()}
+            next_states, rewards, _ = toy.predict(states, given, sample=False)
+            np.testing.assert_array_equal(rewards, by_hand.rewards.numpy())
+            np.testing.assert_array_equal(next_states, by_hand.next_states.numpy())

@@ -118,11 +118,11 @@ def test_nan_obs_with_reset_trains_on_counts_and_drops_the_steps(tmp_path, algo)
 def test_collector_marks_reset_steps_invalid_and_update_ignores_them():
     with make_vec(ENV, 2, seed=0, on_non_finite="reset", every=5) as vec:
         models = agent_models(ENV, seed=0, n_steps=8, batch_size=8, n_epochs=2)
-        batch, episodes = RolloutCollector(vec, seed=0).collect(models, 8)
+        batch, episodes, successes = RolloutCollector(vec, seed=0).collect(models, 8)
     expected = np.ones((8, 2), dtype=bool)
     expected[4, 1] = False  # copy 1's 5th step
     np.testing.assert_array_equal(batch.valid, expected)
-    assert batch.truncated[4, 1] and episodes == [(episodes[0][0], 6)]
+    assert batch.truncated[4, 1] and episodes == [(episodes[0][0], 6)] and successes == []
 
     def updated(reward):
         batch.reward[4, 1] = reward

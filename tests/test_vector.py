@@ -85,6 +85,11 @@ def test_truncated_episode_reports_its_final_state():
         assert not np.array_equal(info["final_state"], info["state"])
 
 
+def test_default_backend_is_sync_without_a_native_vector_env():
+    with ml.make_vec("toy/CookPurchaser-v0", 2) as vec:
+        assert vec.backend == "sync"
+
+
 @pytest.mark.parametrize("n_envs", [0, -2, 1.5, True])
 def test_bad_n_envs(n_envs):
     with pytest.raises(ValueError, match="n_envs must be a positive integer"):
@@ -92,8 +97,11 @@ def test_bad_n_envs(n_envs):
 
 
 def test_bad_backend_and_id():
-    with pytest.raises(ValueError, match=r"backend must be one of \('sync', 'async'\)"):
+    allowed = r"backend must be None or one of \('sync', 'async'\) for 'toy/TwoVariable-v0'"
+    with pytest.raises(ValueError, match=allowed):
         ml.make_vec("toy/TwoVariable-v0", 2, backend="threads")
+    with pytest.raises(ValueError, match="got 'native' \\(this env has no native vector env\\)"):
+        ml.make_vec("toy/TwoVariable-v0", 2, backend="native")
     with pytest.raises(ValueError, match="Did you mean"):
         ml.make_vec("toy/TwoVariabl-v0", 2)
 

@@ -6,6 +6,10 @@ read, then ``pi^{k+1} = psi(pi~, pi^k)`` on real data sampled by ``mu = pi~``. T
 the rest: the replay buffer and :class:`~marl_lookahead.model.DynamicsEnsemble` (or, with
 ``model="oracle"``, copies of the real env whose steps are not counted), the model rollouts, and the
 ``lookahead/`` diagnostics such as the paper's ``KL(pi^{k+1} || pi^k) - KL(pi^{k+1} || pi~)``.
+
+On envs with action masks the buffer stores the masks, the twin gives masks for its states (the env's
+``action_mask_from_state`` rule, else a :class:`~marl_lookahead.model.masks.MaskClassifier` fitted with
+the dynamics) and pi^k is rolled out and updated in the twin under them.
 """
 
 from __future__ import annotations
@@ -19,17 +23,20 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3 import PPO
 
+from marl_lookahead.algos.policies import Agent, action_distribution, env_has_action_masks
 from marl_lookahead.algos.returns import ADVANTAGE_MODES
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, env_actions
 from marl_lookahead.algos.update import CLIP_AROUND, UpdateConfig, UpdateStats
 from marl_lookahead.algos.utils import check_positive
 from marl_lookahead.envs.vector import make_vec
 from marl_lookahead.model import BatchedModelEnv, DynamicsEnsemble, FitReport, ReplayBuffer
+from marl_lookahead.model.masks import MaskClassifier
+from marl_lookahead.model.signature import env_method
 
 MODELS = ("learned", "oracle")
-BUFFER_FILE, DYNAMICS_FILE, TWIN_FILE = "buffer.npz", "dynamics.pt", "twin.pt"
+BUFFER_FILE, DYNAMICS_FILE, TWIN_FILE, MASKS_FILE = "buffer.npz", "dynamics.pt", "twin.pt", "mask_model.pt"
+MASK_FIRST_FIT_STEPS = 500  # gradient steps of the mask classifier's first fit (then fit_steps each)
 _SIZES = (
     "model_rollouts", "model_horizon", "start_window", "buffer_size", "fit_steps", "fit_batch_size",
     "fit_holdout",
@@ -192,8 +199,12 @@ class Lookahead:
             self.collector: RolloutCollector | None = RolloutCollector(oracle)
             return
         template = make(env_id, **env_kwargs)
-        self.buffer = ReplayBuffer.for_env(template, config.buffer_size)
+        masked = env_has_action_masks(template)
+        self.buffer = ReplayBuffer.for_env(template, config.buffer_size, masks=masked)
         self.dynamics = DynamicsEnsemble.for_env(template, **{"seed": base_seed, **config.model_kwargs})
+        self.mask_model: MaskClassifier | None = None  # only for masked envs without a mask rule
+        if masked and env_method(template, "action_mask_from_state") is None:
+            self.mask_model = MaskClassifier(self.buffer.signature, seed=base_seed + 2)
         self.twin = BatchedModelEnv(
             template,
             self.dynamics,
@@ -204,6 +215,7 @@ class Lookahead:
             sample=config.sample_model,
             max_disagreement=config.max_disagreement,
             seed=base_seed + 1,
+            mask_model=self.mask_model,
         )
         self.collector = None  # built at the first rollout: a twin cannot reset before its first fit
 
@@ -215,10 +227,14 @@ class Lookahead:
 
     def fit_model(self) -> None:
         """Fit the dynamics ensemble on the buffer: until early stopping the first time, then
-        ``fit_steps`` gradient steps per iteration (the oracle needs no fit)."""
+        ``fit_steps`` gradient steps per iteration (the oracle needs no fit); the mask classifier, when
+        there is one, ``MASK_FIRST_FIT_STEPS`` the first time, then ``fit_steps``."""
         if self.dynamics is None:
             return
         cfg = self.config
+        if self.mask_model is not None:
+            steps = cfg.fit_steps if self.mask_model.is_fitted else MASK_FIRST_FIT_STEPS
+            self.logs["mask_error"] = self.mask_model.fit(self.buffer, steps, cfg.fit_batch_size)
         if self.dynamics.is_fitted:
             budget = {"max_steps": cfg.fit_steps}
         else:
@@ -229,7 +245,7 @@ class Lookahead:
         self._log_fit(report)
 
     def rollout(
-        self, policies: Mapping[str, PPO], real: RolloutCollector, rng: np.random.Generator
+        self, policies: Mapping[str, Agent], real: RolloutCollector, rng: np.random.Generator
     ) -> RolloutBatch:
         """``model_rollouts`` x ``model_horizon`` steps of ``policies`` in the twin, from the newest real
         states (learned: buffer states; oracle: the real envs' current states, when they can be
@@ -243,7 +259,7 @@ class Lookahead:
             counts = dict(self.twin.counts)
         else:
             self._start_oracle(real, int(rng.integers(2**31)))
-        batch, _ = self.collector.collect(policies, cfg.model_horizon)
+        batch, _, _ = self.collector.collect(policies, cfg.model_horizon)
         self.logs["model_reward_mean"] = float(batch.reward.mean())
         if self.twin is not None:
             keys = ("episodes", "cut_by_disagreement", "non_finite", "clipped")
@@ -257,8 +273,9 @@ class Lookahead:
             )
         return batch
 
-    def add(self, batch: RolloutBatch, models: Mapping[str, PPO]) -> None:
-        """Add a real batch's valid steps to the buffer, Box actions clipped to what the env received."""
+    def add(self, batch: RolloutBatch, models: Mapping[str, Agent]) -> None:
+        """Add a real batch's valid steps to the buffer, Box actions clipped to what the env received
+        (and, on masked envs, each step's action masks)."""
         if self.buffer is None:
             return
         valid = batch.valid.reshape(-1)
@@ -267,6 +284,9 @@ class Lookahead:
             return x.reshape(batch.size, *x.shape[2:])[valid]
 
         parts = batch.agents
+        masks = None
+        if self.buffer.has_masks:
+            masks = {agent: flat(part.action_mask) for agent, part in parts.items()}
         self.buffer.add_batch(
             flat(batch.state),
             {agent: flat(part.obs) for agent, part in parts.items()},
@@ -276,6 +296,7 @@ class Lookahead:
             {agent: flat(part.next_obs) for agent, part in parts.items()},
             flat(batch.terminated),
             flat(batch.truncated),
+            masks,
         )
         self.logs["buffer_size"] = float(len(self.buffer))
 
@@ -322,8 +343,8 @@ class Lookahead:
     def log_kl_gain(
         self,
         start: Mapping[str, th.distributions.Distribution],
-        new: Mapping[str, PPO],
-        lookahead: Mapping[str, PPO],
+        new: Mapping[str, Agent],
+        lookahead: Mapping[str, Agent],
         batch: RolloutBatch,
     ) -> None:
         """``KL(pi^{k+1} || pi^k) - KL(pi^{k+1} || pi~)`` per agent and averaged over agents, on the
@@ -342,18 +363,22 @@ class Lookahead:
 
     # ------------------------------------------------------------------ checkpoints
     def save(self, path: Path) -> None:
-        """Write the buffer (npz), the ensemble and the twin's RNG (``torch.load(weights_only=True)``)."""
+        """Write the buffer (npz), the ensemble, the twin's RNG and the mask classifier, if any
+        (``torch.load(weights_only=True)``)."""
         if self.buffer is None:
             return
         self.buffer.save(path / BUFFER_FILE)
         self.dynamics.save(path / DYNAMICS_FILE)
         th.save({"generator": self.twin.generator.get_state()}, path / TWIN_FILE)
+        if self.mask_model is not None:
+            th.save(self.mask_model.checkpoint(), path / MASKS_FILE)
 
     def load(self, path: Path) -> None:
         """Restore :meth:`save`'s files into this (freshly built) lookahead."""
         if self.buffer is None:
             return
-        missing = [name for name in (BUFFER_FILE, DYNAMICS_FILE, TWIN_FILE) if not (path / name).is_file()]
+        names = (BUFFER_FILE, DYNAMICS_FILE, TWIN_FILE) + (() if self.mask_model is None else (MASKS_FILE,))
+        missing = [name for name in names if not (path / name).is_file()]
         if missing:
             raise FileNotFoundError(f"checkpoint {path} is incomplete: missing {missing} (lookahead is on)")
         saved = ReplayBuffer.load(path / BUFFER_FILE)
@@ -361,22 +386,29 @@ class Lookahead:
             data = saved.all()
             self.buffer.add_batch(
                 data.state, data.obs, data.actions, data.reward, data.next_state, data.next_obs,
-                data.terminated, data.truncated,
+                data.terminated, data.truncated, data.masks,
             )  # fmt: skip
         self.dynamics.load_state_dict(th.load(path / DYNAMICS_FILE, weights_only=True))
         self.twin.generator.set_state(th.load(path / TWIN_FILE, weights_only=True)["generator"])
+        if self.mask_model is not None:
+            self.mask_model.restore(th.load(path / MASKS_FILE, weights_only=True))
 
     def state_dict(self) -> dict[str, Any] | None:
-        """In-memory copy of the parts an iteration changes before its real update (model and RNG)."""
+        """In-memory copy of the parts an iteration changes before its real update (models and RNG)."""
         if self.dynamics is None:
             return None
-        return {"dynamics": self.dynamics.state_dict(), "generator": self.twin.generator.get_state()}
+        state = {"dynamics": self.dynamics.state_dict(), "generator": self.twin.generator.get_state()}
+        if self.mask_model is not None:
+            state["mask_model"] = self.mask_model.checkpoint()
+        return state
 
     def load_state_dict(self, state: dict[str, Any] | None) -> None:
         """Restore a :meth:`state_dict`."""
         if state is not None:
             self.dynamics.load_state_dict(state["dynamics"])
             self.twin.generator.set_state(state["generator"])
+            if self.mask_model is not None:
+                self.mask_model.restore(state["mask_model"])
 
     def close(self) -> None:
         """Close the oracle's env copies."""
@@ -386,14 +418,18 @@ class Lookahead:
 
 @th.no_grad()
 def action_distributions(
-    models: Mapping[str, PPO], batch: RolloutBatch
+    models: Mapping[str, Agent], batch: RolloutBatch
 ) -> dict[str, th.distributions.Distribution]:
-    """Each agent's torch action distribution on the batch's observations, flattened to ``(T * n,)``."""
+    """Each agent's torch action distribution on the batch's observations, flattened to ``(T * n,)``
+    (masked by the batch's action masks, where it has them)."""
     out = {}
     for agent, model in models.items():
-        obs = batch.agents[agent].obs
-        flat = th.as_tensor(obs.reshape(batch.size, *obs.shape[2:]), device=model.policy.device)
-        out[agent] = model.policy.get_distribution(flat).distribution
+        part, device = batch.agents[agent], model.policy.device
+        flat = th.as_tensor(part.obs.reshape(batch.size, *part.obs.shape[2:]), device=device)
+        mask = None
+        if part.action_mask is not None:
+            mask = th.as_tensor(part.action_mask.reshape(batch.size, -1), device=device)
+        out[agent] = action_distribution(model, flat, mask).distribution
     return out
 
 

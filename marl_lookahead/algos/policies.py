@@ -1,8 +1,10 @@
-"""SB3 adapter: one stock ``PPO("MlpPolicy")`` per agent, and the checks a user's models must pass.
+"""SB3 adapter: one stock ``PPO("MlpPolicy")`` per agent (``sb3_contrib.MaskablePPO("MlpPolicy")`` on
+envs with action masks), and the checks a user's models must pass.
 
-Agents stay ordinary SB3 models (``PPO.load(zip).predict(obs)`` needs SB3 only). The trainer uses their
-``policy`` (``get_distribution``, ``evaluate_actions``, ``optimizer``) and their per-agent
-hyperparameters; the centralized critic lives outside them.
+Agents stay ordinary SB3 models (``PPO.load(zip).predict(obs)`` needs SB3 only;
+``MaskablePPO.load(zip).predict(obs, action_masks=mask)`` needs sb3-contrib). The trainer uses their
+``policy`` (``get_distribution``, ``evaluate_actions``, ``optimizer``; masked ones take ``action_masks=``)
+and their per-agent hyperparameters; the centralized critic lives outside them.
 """
 
 from __future__ import annotations
@@ -15,11 +17,17 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+import torch as th
+from sb3_contrib import MaskablePPO
+from sb3_contrib.common.maskable.policies import MaskableActorCriticPolicy
 from stable_baselines3 import PPO
 from stable_baselines3.common.policies import ActorCriticPolicy
 
+from marl_lookahead.envs.vector import infos_have_action_masks
+
 SUPPORTED_ACTION_SPACES = (spaces.Box, spaces.Discrete)
 SHARED_HYPERPARAMETERS = ("gamma", "gae_lambda", "n_steps")
+Agent = PPO | MaskablePPO  # one agent's model: MaskablePPO on envs with action masks, else PPO
 
 
 class SpaceSource(Protocol):
@@ -47,24 +55,36 @@ class _SpaceStub(gym.Env):
 
 
 def agent_models(
-    env: str | SpaceSource, *, seed: int | None = None, device: str = "cpu", **ppo_kwargs: Any
-) -> dict[str, PPO]:
-    """One stock ``PPO("MlpPolicy")`` per agent of ``env``, built on that agent's spaces.
+    env: str | SpaceSource,
+    *,
+    seed: int | None = None,
+    device: str = "cpu",
+    masked: bool | None = None,
+    **ppo_kwargs: Any,
+) -> dict[str, Agent]:
+    """One stock ``PPO("MlpPolicy")`` per agent of ``env``, built on that agent's spaces; on an env with
+    action masks one ``sb3_contrib.MaskablePPO("MlpPolicy")`` per agent instead.
 
     :param env: a registered env id (``"mamujoco/HalfCheetah-2x3-v0"``) or an env with per-agent spaces.
     :param seed: agent ``i`` (in ``possible_agents`` order) gets ``seed + i``, so the agents differ.
     :param device: torch device of every model.
-    :param ppo_kwargs: any ``PPO`` argument (``learning_rate``, ``n_epochs``, ``policy_kwargs``, ...),
-        the same for every agent.
-    :return: ``{agent: PPO}``.
+    :param masked: build MaskablePPO models; None (default): exactly when the env gives action masks
+        (:func:`env_has_action_masks`).
+    :param ppo_kwargs: any ``PPO`` / ``MaskablePPO`` argument (``learning_rate``, ``n_epochs``,
+        ``policy_kwargs``, ...), the same for every agent.
+    :return: ``{agent: PPO}`` (``{agent: MaskablePPO}`` when masked).
     """
     for name in ("env", "policy"):
         if name in ppo_kwargs:
             raise ValueError(f"agent_models builds {name!r} itself; do not pass {name}=")
     source = _as_space_source(env)
-    if source is not env:
-        source.close()  # only its spaces are needed
-    check_env_spaces(source)
+    try:
+        masked = env_has_action_masks(source) if masked is None else bool(masked)
+    finally:
+        if source is not env:
+            source.close()  # only its spaces (and whether it gives masks) are needed
+    check_env_spaces(source, masked)
+    model_class = MaskablePPO if masked else PPO
     n_steps = ppo_kwargs.get("n_steps", 2048)
     models = {}
     for i, agent in enumerate(source.possible_agents):
@@ -73,14 +93,31 @@ def agent_models(
             warnings.filterwarnings("ignore", message=".*mini-batch size.*")
             # SB3 insists on n_steps * n_envs > 1 for its own buffer; the trainer's batch is n_steps * n_envs
             kwargs = {**ppo_kwargs, "n_steps": max(2, n_steps)}
-            model = PPO("MlpPolicy", stub, seed=None if seed is None else seed + i, device=device, **kwargs)
+            model = model_class(
+                "MlpPolicy", stub, seed=None if seed is None else seed + i, device=device, **kwargs
+            )
         model.n_steps = n_steps
         models[agent] = model
     return models
 
 
-def check_env_spaces(env: SpaceSource) -> None:
-    """Raise ``ValueError`` if some agent's spaces cannot be trained (the agent and space are named)."""
+def env_has_action_masks(env: SpaceSource) -> bool:
+    """Whether ``env`` gives per-agent action masks: a vector env's ``has_action_masks``; a
+    ``ParallelEnv`` is reset once and its infos are read; a source of spaces only has none."""
+    flag = getattr(env, "has_action_masks", None)
+    if flag is not None:
+        return bool(flag)
+    if not callable(getattr(env, "reset", None)):
+        return False
+    infos = env.reset()[1]
+    if hasattr(env, "num_envs"):  # a vector env of another kind: the batched key of the shared interface
+        return "action_masks" in infos
+    return infos_have_action_masks(infos, list(env.possible_agents))
+
+
+def check_env_spaces(env: SpaceSource, masked: bool = False) -> None:
+    """Raise ``ValueError`` if some agent's spaces cannot be trained (the agent and space are named);
+    ``masked``: the env gives action masks, which need Discrete actions."""
     for agent in env.possible_agents:
         obs_space, act_space = env.observation_space(agent), env.action_space(agent)
         if isinstance(obs_space, (spaces.Dict, spaces.Tuple)):
@@ -96,10 +133,15 @@ def check_env_spaces(env: SpaceSource) -> None:
                 f"{agent}: Box action space {act_space} has infinite bounds (low={act_space.low}, "
                 f"high={act_space.high}); Gaussian actions are clipped to the bounds, so they must be finite"
             )
+        if masked and not isinstance(act_space, spaces.Discrete):
+            raise ValueError(
+                f"{agent}: the env gives action masks, which need Discrete actions; got {act_space}"
+            )
 
 
-def check_models(models: Mapping[str, PPO], env: SpaceSource) -> None:
-    """Check that ``models`` has one supported PPO per agent of ``env`` with matching spaces.
+def check_models(models: Mapping[str, Agent], env: SpaceSource) -> None:
+    """Check that ``models`` has one supported model per agent of ``env`` with matching spaces:
+    ``MaskablePPO`` where the env gives action masks (:func:`env_has_action_masks`), else ``PPO``.
 
     Raises ``TypeError``/``ValueError`` naming the agent and the problem.
     """
@@ -112,22 +154,40 @@ def check_models(models: Mapping[str, PPO], env: SpaceSource) -> None:
         raise ValueError(
             f"models must have exactly the agents {agents}; missing: {missing}, unknown: {extra}"
         )
+    masked = env_has_action_masks(env)
     for agent in agents:
-        _check_model(agent, models[agent], env.observation_space(agent), env.action_space(agent))
+        _check_model(agent, models[agent], env.observation_space(agent), env.action_space(agent), masked)
 
 
-def _check_model(agent: str, model: Any, obs_space: spaces.Space, act_space: spaces.Space) -> None:
+def _check_model(
+    agent: str, model: Any, obs_space: spaces.Space, act_space: spaces.Space, masked: bool
+) -> None:
     names = f"{type(model).__name__} {type(getattr(model, 'policy', None)).__name__}"
     if "Recurrent" in names or hasattr(getattr(model, "policy", None), "lstm_actor"):
         raise ValueError(
             f"{agent}: recurrent policies ({names}) are not supported; use stable_baselines3.PPO"
         )
-    if "Maskable" in names:
-        raise ValueError(f"{agent}: maskable policies ({names}) are not supported; use stable_baselines3.PPO")
-    if not isinstance(model, PPO):
-        raise TypeError(f"{agent}: expected a stable_baselines3.PPO model, got {type(model).__name__}")
-    if not isinstance(model.policy, ActorCriticPolicy):
-        raise TypeError(f"{agent}: expected an ActorCriticPolicy, got {type(model.policy).__name__}")
+    if masked:
+        if not isinstance(model, MaskablePPO):
+            raise ValueError(
+                f"{agent}: the env gives action masks, so every agent must be an sb3_contrib.MaskablePPO "
+                f"model (masked sampling and updates), got {type(model).__name__}; agent_models(env) "
+                "builds them"
+            )
+        if not isinstance(model.policy, MaskableActorCriticPolicy):
+            raise TypeError(
+                f"{agent}: expected a MaskableActorCriticPolicy, got {type(model.policy).__name__}"
+            )
+    else:
+        if "Maskable" in names:
+            raise ValueError(
+                f"{agent}: maskable policies ({names}) need an env that gives action masks and this one "
+                "gives none; use stable_baselines3.PPO"
+            )
+        if not isinstance(model, PPO):
+            raise TypeError(f"{agent}: expected a stable_baselines3.PPO model, got {type(model).__name__}")
+        if not isinstance(model.policy, ActorCriticPolicy):
+            raise TypeError(f"{agent}: expected an ActorCriticPolicy, got {type(model.policy).__name__}")
     if model.use_sde:
         raise ValueError(f"{agent}: use_sde=True (gSDE) is not supported; build the PPO with use_sde=False")
     problem = _obs_mismatch(model.observation_space, obs_space)
@@ -169,7 +229,7 @@ def _action_mismatch(model_space: spaces.Space, env_space: spaces.Space) -> str:
     return ""
 
 
-def shared_hyperparameters(models: Mapping[str, PPO], **overrides: float | int | None) -> dict[str, Any]:
+def shared_hyperparameters(models: Mapping[str, Agent], **overrides: float | int | None) -> dict[str, Any]:
     """Resolve the hyperparameters all agents must share (``gamma``, ``gae_lambda``, ``n_steps``).
 
     A non-None override wins and is written into every model (so saved zips agree); otherwise the
@@ -192,7 +252,7 @@ def shared_hyperparameters(models: Mapping[str, PPO], **overrides: float | int |
     return resolved
 
 
-def clone_models(models: Mapping[str, PPO]) -> dict[str, PPO]:
+def clone_models(models: Mapping[str, Agent]) -> dict[str, Agent]:
     """Independent copies of the agents' policies and optimizer states (hyperparameters included).
 
     The env, logger and SB3's own rollout buffer are shared with the originals, never copied.
@@ -210,6 +270,24 @@ def clone_models(models: Mapping[str, PPO]) -> dict[str, PPO]:
         memo = {id(getattr(model, name)): getattr(model, name) for name in shared if hasattr(model, name)}
         clones[agent] = copy.deepcopy(model, memo)
     return clones
+
+
+def action_distribution(model: Agent, obs: th.Tensor, mask: th.Tensor | None = None) -> Any:
+    """The agent's SB3 action distribution on ``obs`` (N, ...); with ``mask`` (N, A) bool (MaskablePPO
+    agents) masked-out actions get probability 0."""
+    if mask is None:
+        return model.policy.get_distribution(obs)
+    return model.policy.get_distribution(obs, action_masks=mask)
+
+
+def evaluate_actions(
+    model: Agent, obs: th.Tensor, actions: th.Tensor, mask: th.Tensor | None = None
+) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
+    """``policy.evaluate_actions`` (values, log-probs, entropy), under ``mask`` as in
+    :func:`action_distribution`."""
+    if mask is None:
+        return model.policy.evaluate_actions(obs, actions)
+    return model.policy.evaluate_actions(obs, actions, action_masks=mask)
 
 
 def _as_space_source(env: str | SpaceSource) -> SpaceSource:

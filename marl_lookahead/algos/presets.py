@@ -12,7 +12,7 @@ from torch import nn
 
 from marl_lookahead.algos.update import ALGOS
 
-CONFIG_FILES = ("mamujoco.yaml", "toy.yaml")
+CONFIG_FILES = ("mamujoco.yaml", "toy.yaml", "discrete.yaml")
 _ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
 

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3 import PPO
 
+from marl_lookahead.algos.policies import Agent, action_distribution
 from marl_lookahead.envs.vector import VecParallelEnv, make_vec
 
 
@@ -21,7 +21,8 @@ class AgentBatch:
     :param next_obs: ``(T, n, *obs_shape)`` observation after the step (the ended episode's last one).
     :param actions: ``(T, n, *act_shape)`` raw sampled actions (Box: unclipped float32, Discrete: int64).
     :param log_prob: ``(T, n)`` log-probability of ``actions`` under the behaviour policy mu.
-    :param action_mask: reserved for per-agent action masks (discrete tasks); None here.
+    :param action_mask: ``(T, n, A)`` bool, the action mask in force when ``actions`` were sampled
+        (envs with action masks; the behaviour log-probs are under it); None for unmasked envs.
     """
 
     obs: np.ndarray
@@ -73,23 +74,29 @@ class RolloutBatch:
 
 @th.no_grad()
 def sample_actions(
-    models: Mapping[str, PPO], obs: Mapping[str, np.ndarray], deterministic: bool = False
+    models: Mapping[str, Agent],
+    obs: Mapping[str, np.ndarray],
+    deterministic: bool = False,
+    masks: Mapping[str, np.ndarray] | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """Each agent's raw action and its log-probability on a batch of observations ``{agent: (n, ...)}``.
 
+    :param masks: ``{agent: (n, A) bool}`` action masks (MaskablePPO agents): masked-out actions are
+        never sampled (nor chosen when ``deterministic``) and the log-probs are under the mask.
     :return: ``(actions {agent: (n, *act_shape)}, log_probs {agent: (n,)})``.
     """
     actions, log_probs = {}, {}
     for agent, model in models.items():
         policy = model.policy
-        dist = policy.get_distribution(th.as_tensor(obs[agent], device=policy.device))
+        mask = None if masks is None else th.as_tensor(masks[agent], device=policy.device)
+        dist = action_distribution(model, th.as_tensor(obs[agent], device=policy.device), mask)
         action = dist.get_actions(deterministic=deterministic)
         log_probs[agent] = dist.log_prob(action).cpu().numpy()
         actions[agent] = action.cpu().numpy().reshape(len(log_probs[agent]), *model.action_space.shape)
     return actions, log_probs
 
 
-def env_actions(models: Mapping[str, PPO], actions: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+def env_actions(models: Mapping[str, Agent], actions: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The actions the env receives: Box actions clipped to the agent's bounds, Discrete as is."""
     out = {}
     for agent, action in actions.items():
@@ -101,10 +108,10 @@ def env_actions(models: Mapping[str, PPO], actions: Mapping[str, np.ndarray]) ->
 class RolloutCollector:
     """Steps a :class:`VecParallelEnv` with the agents' policies and records :class:`RolloutBatch` es.
 
-    Keeps the envs' current observations between calls (episodes continue across rollouts) and
-    the returns and lengths of the episodes in progress. With a vector env that resets copies on
-    NaN/inf (``on_non_finite="reset"``), those steps are marked invalid in the batch and the
-    episodes they cut short are not reported.
+    Keeps the envs' current observations (and action masks, on masked envs) between calls (episodes
+    continue across rollouts) and the returns and lengths of the episodes in progress. With a vector
+    env that resets copies on NaN/inf (``on_non_finite="reset"``), those steps are marked invalid in the
+    batch and the episodes they cut short are not reported.
     """
 
     def __init__(self, vec_env: VecParallelEnv, seed: int | None = None) -> None:
@@ -115,13 +122,16 @@ class RolloutCollector:
         """Reset every env (copy ``i`` seeded with ``seed + i``) and the episode counters."""
         self.obs, info = self.vec_env.reset(seed=seed)
         self.state = info["state"]
+        self.masks: dict[str, np.ndarray] | None = info.get("action_masks")
         self.episode_return = np.zeros(self.vec_env.num_envs)
         self.episode_length = np.zeros(self.vec_env.num_envs, dtype=np.int64)
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """Copies of what the next :meth:`collect` continues from: ``obs/<agent>`` (n, ...), ``state``
-        (n, S) and the running ``episode_return`` / ``episode_length`` (n,)."""
+        (n, S), the running ``episode_return`` / ``episode_length`` (n,) and, on masked envs,
+        ``mask/<agent>`` (n, A)."""
         arrays = {f"obs/{agent}": value for agent, value in self.obs.items()}
+        arrays.update({f"mask/{agent}": value for agent, value in (self.masks or {}).items()})
         arrays.update(
             state=self.state, episode_return=self.episode_return, episode_length=self.episode_length
         )
@@ -130,31 +140,37 @@ class RolloutCollector:
     def load_state_dict(self, arrays: Mapping[str, np.ndarray]) -> None:
         """Continue from a :meth:`state_dict` (the envs themselves are restored separately)."""
         self.obs = {agent: np.array(arrays[f"obs/{agent}"]) for agent in self.obs}
+        if self.masks is not None:
+            self.masks = {agent: np.array(arrays[f"mask/{agent}"]) for agent in self.masks}
         self.state = np.array(arrays["state"])
         self.episode_return = np.array(arrays["episode_return"])
         self.episode_length = np.array(arrays["episode_length"])
 
     def collect(
-        self, behaviour: Mapping[str, PPO], n_steps: int
-    ) -> tuple[RolloutBatch, list[tuple[float, int]]]:
-        """Run ``n_steps`` steps of every env with the behaviour policies mu.
+        self, behaviour: Mapping[str, Agent], n_steps: int
+    ) -> tuple[RolloutBatch, list[tuple[float, int]], list[float]]:
+        """Run ``n_steps`` steps of every env with the behaviour policies mu (under the envs' action
+        masks, where they give them).
 
-        :return: the batch and the ``(return, length)`` of every episode that ended in it.
+        :return: the batch, the ``(return, length)`` of every episode that ended in it and the success
+            flags (0.0 / 1.0) of those of them whose env reported one (``info["episode_success"]``).
         """
         for model in behaviour.values():
             model.policy.set_training_mode(False)
         drop_non_finite = getattr(self.vec_env, "on_non_finite", None) == "reset"
-        steps, episodes = [], []
+        steps, episodes, successes = [], [], []
         for _ in range(n_steps):
-            actions, log_prob = sample_actions(behaviour, self.obs)
+            actions, log_prob = sample_actions(behaviour, self.obs, masks=self.masks)
             obs, reward, terminated, truncated, info = self.vec_env.step(env_actions(behaviour, actions))
             valid = ~info["non_finite"] if drop_non_finite else np.ones(len(reward), dtype=bool)
+            success = info.get("episode_success")
             steps.append(
                 dict(
                     obs=self.obs,
                     next_obs=info["final_obs"],
                     actions=actions,
                     log_prob=log_prob,
+                    action_mask=self.masks,
                     state=self.state,
                     next_state=info["final_state"],
                     reward=reward,
@@ -168,17 +184,19 @@ class RolloutCollector:
             for i in np.flatnonzero(info["done"]):
                 if valid[i]:
                     episodes.append((float(self.episode_return[i]), int(self.episode_length[i])))
+                    if success is not None and not np.isnan(success[i]):
+                        successes.append(float(success[i]))
                 self.episode_return[i], self.episode_length[i] = 0.0, 0
-            self.obs, self.state = obs, info["state"]
+            self.obs, self.state, self.masks = obs, info["state"], info.get("action_masks")
 
         def stack(key: str, agent: str | None = None) -> np.ndarray:
             return np.stack([step[key] if agent is None else step[key][agent] for step in steps])
 
+        keys = ("obs", "next_obs", "actions", "log_prob")
+        if steps[0]["action_mask"] is not None:
+            keys += ("action_mask",)
         batch = RolloutBatch(
-            agents={
-                a: AgentBatch(*(stack(k, a) for k in ("obs", "next_obs", "actions", "log_prob")))
-                for a in behaviour
-            },
+            agents={a: AgentBatch(*(stack(k, a) for k in keys)) for a in behaviour},
             state=stack("state"),
             next_state=stack("next_state"),
             reward=stack("reward").astype(np.float64),
@@ -186,11 +204,11 @@ class RolloutCollector:
             truncated=stack("truncated").astype(bool),
             valid=stack("valid"),
         )
-        return batch, episodes
+        return batch, episodes, successes
 
 
 def evaluate_policies(
-    models: Mapping[str, PPO],
+    models: Mapping[str, Agent],
     env_id: str,
     n_episodes: int,
     deterministic: bool = True,
@@ -200,32 +218,46 @@ def evaluate_policies(
 ) -> dict[str, object]:
     """Play ``n_episodes`` full episodes (at most ``max_envs`` at once) and report their returns.
 
-    Episode ``k`` runs in an env seeded with ``seed + k``. Global torch RNG state is left untouched.
+    Episode ``k`` runs in an env seeded with ``seed + k``. Global torch RNG state is left untouched. Every
+    batch has the same number of env copies (a jitted native vector env compiles once); the copies of the
+    last batch beyond ``n_episodes`` are not counted.
+    Actions are chosen under the env's action masks where it gives them.
 
-    :return: ``{"mean_return", "std_return", "returns", "mean_length", "lengths"}``.
+    :return: ``{"mean_return", "std_return", "returns", "mean_length", "lengths"}``, plus
+        ``"success_rate"`` (over the episodes that report one) when the env reports success.
     """
     returns: list[float] = []
     lengths: list[int] = []
+    successes: list[float] = []
     with th.random.fork_rng(devices=[]):
+        n = min(max_envs, n_episodes)
         while len(returns) < n_episodes:
-            n = min(max_envs, n_episodes - len(returns))
+            counted = min(n, n_episodes - len(returns))
             first = None if seed is None else seed + len(returns)
             with make_vec(env_id, n, seed=first, **env_kwargs) as vec_env:
-                obs, _ = vec_env.reset(seed=first)
+                obs, info = vec_env.reset(seed=first)
                 total, length = np.zeros(n), np.zeros(n, dtype=np.int64)
-                running = np.ones(n, dtype=bool)  # only each env's first episode counts
+                success = np.full(n, np.nan)
+                running = np.arange(n) < counted  # only each counted env's first episode counts
                 while running.any():
-                    actions, _ = sample_actions(models, obs, deterministic=deterministic)
+                    masks = info.get("action_masks")
+                    actions, _ = sample_actions(models, obs, deterministic=deterministic, masks=masks)
                     obs, reward, _, _, info = vec_env.step(env_actions(models, actions))
                     total += np.where(running, reward, 0.0)
                     length += running
+                    ending = running & info["done"]
+                    success[ending] = info["episode_success"][ending]
                     running &= ~info["done"]
-            returns += total.tolist()
-            lengths += length.tolist()
-    return {
+            returns += total[:counted].tolist()
+            lengths += length[:counted].tolist()
+            successes += success[:counted][~np.isnan(success[:counted])].tolist()
+    result = {
         "mean_return": float(np.mean(returns)),
         "std_return": float(np.std(returns)),
         "returns": returns,
         "mean_length": float(np.mean(lengths)),
         "lengths": lengths,
     }
+    if successes:
+        result["success_rate"] = float(np.mean(successes))
+    return result

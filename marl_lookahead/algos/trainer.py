@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from sb3_contrib import MaskablePPO
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.logger import HumanOutputFormat, Logger, make_output_format
@@ -32,19 +33,22 @@ from tqdm.auto import tqdm
 from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.lookahead import Lookahead, LookaheadConfig, action_distributions
 from marl_lookahead.algos.policies import (
+    Agent,
     agent_models,
     check_env_spaces,
     check_models,
     clone_models,
+    env_has_action_masks,
     shared_hyperparameters,
 )
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
 from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update
 from marl_lookahead.algos.utils import check_positive, from_json, timed, to_json
 from marl_lookahead.checkpoint import verify_checkpoint, write_checkpoint
-from marl_lookahead.envs.vector import BACKENDS, NonFiniteEnvError, VecParallelEnv, make_vec
+from marl_lookahead.envs.vector import MAKE_VEC_BACKENDS, NonFiniteEnvError, VecParallelEnv, make_vec
 
 CHECKPOINT_VERSION = 1
+AGENT_CLASSES = {"PPO": PPO, "MaskablePPO": MaskablePPO}
 CONFIG_FILE, RNG_FILE, CRITIC_FILE = "trainer.json", "rng.pt", "critic.pt"
 COLLECTOR_FILE, ENV_STATES_FILE = "collector.npz", "env_states.json"
 LOG_FORMATS = ("stdout", "csv", "tensorboard", "json", "log")
@@ -57,9 +61,14 @@ class Trainer:
     """Train one SB3 ``PPO`` per agent of a cooperative env as IPPO, MAPPO or HAPPO, with or without
     teammate lookahead.
 
+    Envs with per-agent action masks (``infos[agent]["action_mask"]``) take ``sb3_contrib.MaskablePPO``
+    agents instead: actions are sampled, updated and evaluated under the mask of each step, and the
+    lookahead's model rollouts under the twin's masks. Envs that report ``infos[agent]["success"]`` at
+    episode ends get ``rollout/success_rate`` in the logs and ``"success_rate"`` in :meth:`evaluate`.
+
     :param env: a registered env id, e.g. ``"mamujoco/HalfCheetah-2x3-v0"``.
-    :param models: ``{agent: PPO}`` (any per-agent spaces, Box or Discrete actions); default:
-        :func:`agent_models` with SB3's defaults.
+    :param models: ``{agent: PPO}`` (any per-agent spaces, Box or Discrete actions; ``MaskablePPO`` on
+        masked envs); default: :func:`agent_models` with SB3's defaults.
     :param algo: ``"ippo"`` (each agent's SB3 value head on its local obs), ``"mappo"`` (simultaneous
         update, centralized critic) or ``"happo"`` (sequential update with the factor M).
     :param n_envs: parallel envs; one iteration collects ``n_steps * n_envs`` env steps.
@@ -72,7 +81,8 @@ class Trainer:
         ``lookahead_steps=0`` training is exactly plain.
     :param critic_kwargs: arguments of :class:`CentralCritic` (``net_arch``, ``learning_rate``, ...).
     :param env_kwargs: passed to :func:`marl_lookahead.make` for every env copy (JSON-serializable).
-    :param vec_backend: ``"sync"`` or ``"async"`` (subprocesses).
+    :param vec_backend: ``None`` (the env's default: its native vector env where it registers one, such
+        as SMAX's jitted one, else ``"sync"``), ``"sync"``, ``"async"`` (subprocesses) or ``"native"``.
     :param step_timeout: seconds an async env worker may take to answer before training stops with
         ``EnvTimeoutError`` (None: wait forever; needs ``vec_backend="async"``).
     :param on_non_finite: what a NaN/inf obs, state or reward from an env does: ``"raise"`` stops
@@ -84,7 +94,8 @@ class Trainer:
     :param log_dir: folder of the csv / tensorboard logs.
     :param log_formats: SB3 logger formats, from ``("stdout", "csv", "tensorboard", "json", "log")``.
     :param verbose: 0 silences stdout logging.
-    :param stats_window_size: episodes averaged in ``rollout/ep_rew_mean`` and ``ep_len_mean``.
+    :param stats_window_size: episodes averaged in ``rollout/ep_rew_mean``, ``ep_len_mean`` and
+        ``success_rate``.
     :param nan_checkpoint: where the last good state is saved when a loss, parameter or (with
         ``on_non_finite="raise"``) env output becomes non-finite (default:
         ``<log_dir or cwd>/nan_checkpoint``).
@@ -94,7 +105,7 @@ class Trainer:
     def __init__(
         self,
         env: str,
-        models: Mapping[str, PPO] | None = None,
+        models: Mapping[str, Agent] | None = None,
         algo: str = "mappo",
         *,
         n_envs: int = 1,
@@ -105,7 +116,7 @@ class Trainer:
         lookahead: bool | LookaheadConfig | Mapping[str, Any] = False,
         critic_kwargs: dict[str, Any] | None = None,
         env_kwargs: dict[str, Any] | None = None,
-        vec_backend: str = "sync",
+        vec_backend: str | None = None,
         step_timeout: float | None = None,
         on_non_finite: str = "raise",
         seed: int | None = None,
@@ -120,8 +131,10 @@ class Trainer:
             raise TypeError(f"env must be a registered env id (str), got {type(env).__name__}")
         if algo not in ALGOS:
             raise ValueError(f"algo={algo!r} is not allowed; use one of {ALGOS}")
-        if vec_backend not in BACKENDS:
-            raise ValueError(f"vec_backend={vec_backend!r} is not allowed; use one of {BACKENDS}")
+        if vec_backend is not None and vec_backend not in MAKE_VEC_BACKENDS:
+            raise ValueError(
+                f"vec_backend={vec_backend!r} is not allowed; use None or one of {MAKE_VEC_BACKENDS}"
+            )
         check_positive("n_envs", n_envs, integer=True)
         check_positive("stats_window_size", stats_window_size, integer=True)
         if n_steps is not None:
@@ -140,9 +153,12 @@ class Trainer:
             on_non_finite=on_non_finite, **self.env_kwargs,
         )  # fmt: skip
         try:
-            check_env_spaces(self.vec_env)
-            self.models: dict[str, PPO] = (
-                dict(models) if models is not None else agent_models(env, seed=seed, device=device)
+            masked = env_has_action_masks(self.vec_env)
+            check_env_spaces(self.vec_env, masked)
+            self.models: dict[str, Agent] = (
+                dict(models)
+                if models is not None
+                else agent_models(env, seed=seed, device=device, masked=masked)
             )
             check_models(self.models, self.vec_env)
             shared = shared_hyperparameters(self.models, gamma=gamma, gae_lambda=gae_lambda, n_steps=n_steps)
@@ -163,6 +179,7 @@ class Trainer:
         self.times: dict[str, float] = {}  # wall time of each phase of the last iteration
         self.num_timesteps, self.iteration = 0, 0
         self.episodes: deque[tuple[float, int]] = deque(maxlen=stats_window_size)
+        self.successes: deque[float] = deque(maxlen=stats_window_size)  # of episodes that report one
         self.nan_checkpoint = nan_checkpoint
 
     def _build_critic(self, critic_kwargs: dict[str, Any], device: str) -> CentralCritic:
@@ -260,9 +277,10 @@ class Trainer:
             config = self.lookahead_update_config
         callback.on_rollout_start()
         with timed(self.times, "real_rollout"):
-            batch, episodes = self.collector.collect(behaviour, self.n_steps)  # line 6: sample with mu
+            batch, episodes, successes = self.collector.collect(behaviour, self.n_steps)  # line 6: mu
         self.num_timesteps += batch.size
         self.episodes.extend(episodes)
+        self.successes.extend(successes)
         callback.update_locals(locals())
         callback.on_rollout_end()
         start = action_distributions(self.models, batch) if active else None
@@ -306,6 +324,8 @@ class Trainer:
         if self.episodes:
             log("rollout/ep_rew_mean", self._ep_rew_mean())
             log("rollout/ep_len_mean", float(np.mean([n for _, n in self.episodes])))
+        if self.successes:
+            log("rollout/success_rate", float(np.mean(self.successes)))
         for agent, part in batch.agents.items():  # the env receives Box actions clipped to the bounds
             space = self.models[agent].action_space
             if isinstance(space, spaces.Box):
@@ -339,7 +359,8 @@ class Trainer:
         """Play ``n_episodes`` fresh episodes with the current policies (training is not disturbed).
 
         :param seed: episode ``k`` is seeded ``seed + k`` (default: the trainer's seed).
-        :return: ``{"mean_return", "std_return", "returns", "mean_length", "lengths"}``.
+        :return: ``{"mean_return", "std_return", "returns", "mean_length", "lengths"}``, plus
+            ``"success_rate"`` when the env reports success.
         """
         check_positive("n_episodes", n_episodes, integer=True)
         seed = self.seed if seed is None else seed
@@ -394,9 +415,11 @@ class Trainer:
             version=CHECKPOINT_VERSION,
             config=self._config(),
             agents=list(self.models),
+            agent_classes={agent: type(model).__name__ for agent, model in self.models.items()},
             num_timesteps=self.num_timesteps,
             iteration=self.iteration,
             episodes=list(self.episodes),
+            successes=list(self.successes),
         )
         try:
             text = json.dumps(state, indent=2)
@@ -446,7 +469,11 @@ class Trainer:
             raise ValueError(f"{path}: checkpoint version {state.get('version')} is not {CHECKPOINT_VERSION}")
         config = {**state["config"], **overrides}
         config["lookahead"] = config.get("lookahead") or False
-        models = {agent: PPO.load(path / f"{agent}.zip", device=device) for agent in state["agents"]}
+        classes = state.get("agent_classes", {})
+        models = {
+            agent: AGENT_CLASSES[classes.get(agent, "PPO")].load(path / f"{agent}.zip", device=device)
+            for agent in state["agents"]
+        }
         try:
             trainer = cls(config.pop("env"), models, device=device, **config)
         except (ValueError, TypeError) as error:
@@ -459,6 +486,7 @@ class Trainer:
             trainer.lookahead.load(path)
         trainer.num_timesteps, trainer.iteration = state["num_timesteps"], state["iteration"]
         trainer.episodes.extend(tuple(e) for e in state["episodes"])
+        trainer.successes.extend(state.get("successes", []))
         envs = json.loads((path / ENV_STATES_FILE).read_text())
         with np.load(path / COLLECTOR_FILE, allow_pickle=False) as collector:
             resume = {
@@ -509,6 +537,7 @@ class Trainer:
                 num_timesteps=self.num_timesteps,
                 iteration=self.iteration,
                 episodes=list(self.episodes),
+                successes=list(self.successes),
             )
         )
 
@@ -531,6 +560,8 @@ class Trainer:
         self.num_timesteps, self.iteration = last_good["num_timesteps"], last_good["iteration"]
         self.episodes.clear()
         self.episodes.extend(last_good["episodes"])
+        self.successes.clear()
+        self.successes.extend(last_good["successes"])
         target = self.nan_checkpoint or os.path.join(self.log_dir or os.getcwd(), "nan_checkpoint")
         self.save(target)
         failed = self.iteration + 1  # 1-based, like time/iterations

@@ -14,7 +14,9 @@ ratio rho = prod_i start_i / mu_i. Together ``w_i r_i = pi_i / mu_i``: each agen
 reweighted from mu to pi_i while its teammates' actions stay mu's, the paper's J(pi, mu) (eq. 11).
 ``clip_around="behaviour"`` instead uses r_i = pi_i / mu_i and w_i = 1.
 The centralized critic (MAPPO / HAPPO) is then fitted on the V-trace targets; IPPO trains each agent's own
-SB3 value head on its local observations.
+SB3 value head on its local observations. On envs with action masks every probability above (pi_i,
+start_i and, at sampling time, mu_i) is the masked one, under the mask stored with the step
+(``AgentBatch.action_mask``).
 """
 
 from __future__ import annotations
@@ -26,10 +28,11 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from stable_baselines3 import PPO
+from sb3_contrib import MaskablePPO
 from stable_baselines3.common.utils import explained_variance, update_learning_rate
 
 from marl_lookahead.algos.critic import CentralCritic
+from marl_lookahead.algos.policies import Agent, action_distribution, evaluate_actions
 from marl_lookahead.algos.returns import ADVANTAGE_MODES, vtrace
 from marl_lookahead.algos.rollout import RolloutBatch
 from marl_lookahead.algos.utils import check_fraction, check_positive, minibatches
@@ -111,13 +114,13 @@ class UpdateStats:
 
 
 def update(
-    start_policies: Mapping[str, PPO],
+    start_policies: Mapping[str, Agent],
     critic: CentralCritic | None,
     batch: RolloutBatch,
     config: UpdateConfig,
     rng: np.random.Generator,
     train_critic: bool = True,
-) -> tuple[dict[str, PPO], UpdateStats]:
+) -> tuple[dict[str, Agent], UpdateStats]:
     """psi(mu, pi^k): update ``start_policies`` (pi^k, changed in place) on ``batch`` sampled by mu.
 
     mu enters only through ``batch.agents[i].log_prob``. Each agent's SB3 hyperparameters are honoured
@@ -135,7 +138,10 @@ def update(
     _check_inputs(start_policies, critic, batch, config)
     data = {agent: _agent_tensors(start_policies[agent], batch, agent) for agent in agents}
     mu_logp = {agent: data[agent][2] for agent in agents}
-    start_logp = {agent: _log_prob(start_policies[agent], *data[agent][:2]) for agent in agents}
+    start_logp = {
+        agent: _log_prob(start_policies[agent], data[agent][0], data[agent][1], data[agent][3])
+        for agent in agents
+    }
 
     # V-trace of pi^k from data of mu, with the joint ratio rho = prod_i start_i / mu_i
     log_rho = sum((start_logp[a] - mu_logp[a]).double().cpu().numpy() for a in agents)
@@ -157,7 +163,7 @@ def update(
     factor = th.ones(batch.size, dtype=th.float64)  # M: prod over agents updated so far of new_j / mu_j
     for agent in order:
         model = start_policies[agent]
-        obs, actions, logp_mu = data[agent]
+        obs, actions, logp_mu, mask = data[agent]
         if config.clip_around == "start":  # r_i = pi_i / start_i,  w_i = start_i / mu_i (<= is_clip)
             ref_logp = start_logp[agent]
             weight = th.exp(start_logp[agent] - logp_mu)
@@ -172,9 +178,9 @@ def update(
             value_head = (rows(_flat(targets, model)), rows(_flat(values[agent], model)))
         stats.agents[agent] = _train_actor(
             agent, model, rows(obs), rows(actions), rows(ref_logp), rows(weight), rows(m.to(ref_logp)),
-            rows(_flat(advantages, model)), rng, value_head,
+            rows(_flat(advantages, model)), rng, value_head, None if mask is None else rows(mask),
         )  # fmt: skip
-        new_logp = _log_prob(model, obs, actions)
+        new_logp = _log_prob(model, obs, actions, mask)
         d = (new_logp - start_logp[agent]).double()
         stats.agents[agent].update(
             approx_kl=float(((th.exp(d) - 1) - d).mean()),  # KL(start || new), estimated on the batch
@@ -192,7 +198,10 @@ def update(
 
 
 def _check_inputs(
-    start_policies: Mapping[str, PPO], critic: CentralCritic | None, batch: RolloutBatch, config: UpdateConfig
+    start_policies: Mapping[str, Agent],
+    critic: CentralCritic | None,
+    batch: RolloutBatch,
+    config: UpdateConfig,
 ) -> None:
     if (critic is None) != (config.algo == "ippo"):
         raise ValueError(f"algo={config.algo!r} needs {'no critic' if config.algo == 'ippo' else 'a critic'}")
@@ -201,8 +210,19 @@ def _check_inputs(
             f"batch agents {sorted(batch.agents)} differ from the policies' {sorted(start_policies)}"
         )
     for agent, part in batch.agents.items():
+        maskable = isinstance(start_policies[agent], MaskablePPO)
+        if maskable != (part.action_mask is not None):
+            raise ValueError(
+                f"{agent}: a {type(start_policies[agent]).__name__} model needs a batch "
+                f"{'with' if maskable else 'without'} action masks (AgentBatch.action_mask), got "
+                f"{'none' if part.action_mask is None else 'one'}"
+            )
         if part.action_mask is not None:
-            raise ValueError(f"{agent}: action masks are not supported by this update yet")
+            expected = (*batch.reward.shape, start_policies[agent].action_space.n)
+            if part.action_mask.shape != expected:
+                raise ValueError(
+                    f"{agent}: action_mask must have shape {expected} (T, n, A), got {part.action_mask.shape}"
+                )
     if not batch.valid.any():
         raise ValueError(
             f"all {batch.size} steps of the batch are marked invalid (every one was reset for non-finite "
@@ -211,7 +231,7 @@ def _check_inputs(
 
 
 def _value_estimates(
-    start_policies: Mapping[str, PPO],
+    start_policies: Mapping[str, Agent],
     critic: CentralCritic | None,
     batch: RolloutBatch,
     log_rho: np.ndarray,
@@ -265,7 +285,7 @@ def _fit_values(
 
 def _train_actor(
     agent: str,
-    model: PPO,
+    model: Agent,
     obs: th.Tensor,
     actions: th.Tensor,
     ref_logp: th.Tensor,
@@ -274,8 +294,10 @@ def _train_actor(
     advantages: th.Tensor,
     rng: np.random.Generator,
     value_targets: tuple[th.Tensor, th.Tensor] | None,
+    mask: th.Tensor | None = None,
 ) -> dict[str, float]:
-    """Minibatch epochs of one agent's clipped surrogate (plus its value head for IPPO)."""
+    """Minibatch epochs of one agent's clipped surrogate (plus its value head for IPPO); ``mask``
+    (N, A) bool: the distributions are masked by each step's stored action mask."""
     policy = model.policy
     policy.set_training_mode(True)
     progress = model._current_progress_remaining
@@ -289,11 +311,12 @@ def _train_actor(
     for _ in range(model.n_epochs):
         for idx in minibatches(len(advantages), model.batch_size, rng):
             idx = th.as_tensor(idx, device=advantages.device)
+            mask_idx = None if mask is None else mask[idx]
             if value_targets is None:
-                dist = policy.get_distribution(obs[idx])
+                dist = action_distribution(model, obs[idx], mask_idx)
                 logp, entropy = dist.log_prob(actions[idx]), dist.entropy()
             else:
-                values, logp, entropy = policy.evaluate_actions(obs[idx], actions[idx])
+                values, logp, entropy = evaluate_actions(model, obs[idx], actions[idx], mask_idx)
             log_ratio = logp - ref_logp[idx]
             ratio = th.exp(log_ratio)
             adv = advantages[idx]
@@ -339,31 +362,37 @@ def _train_actor(
     return stats
 
 
-def _agent_tensors(model: PPO, batch: RolloutBatch, agent: str) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
-    """Flat ``(N, ...)`` tensors of one agent's observations, actions and behaviour log-probs."""
+def _agent_tensors(
+    model: Agent, batch: RolloutBatch, agent: str
+) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | None]:
+    """Flat ``(N, ...)`` tensors of one agent's observations, actions, behaviour log-probs and action
+    masks (``(N, A)`` bool, None on unmasked envs)."""
     part, n, device = batch.agents[agent], batch.size, model.policy.device
     obs = th.as_tensor(part.obs.reshape(n, *part.obs.shape[2:]), device=device)
     actions = th.as_tensor(part.actions.reshape(n, *part.actions.shape[2:]), device=device)
     if isinstance(model.action_space, spaces.Discrete):
         actions = actions.long()
     logp = th.as_tensor(part.log_prob.reshape(n), device=device, dtype=th.float32)
-    return obs, actions, logp
+    mask = None
+    if part.action_mask is not None:
+        mask = th.as_tensor(part.action_mask.reshape(n, -1), device=device, dtype=th.bool)
+    return obs, actions, logp, mask
 
 
 @th.no_grad()
-def _log_prob(model: PPO, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-    return model.policy.get_distribution(obs).log_prob(actions)
+def _log_prob(model: Agent, obs: th.Tensor, actions: th.Tensor, mask: th.Tensor | None) -> th.Tensor:
+    return action_distribution(model, obs, mask).log_prob(actions)
 
 
 @th.no_grad()
-def _predict_values(model: PPO, obs: np.ndarray) -> np.ndarray:
+def _predict_values(model: Agent, obs: np.ndarray) -> np.ndarray:
     """The agent's own SB3 value head on ``(T, n, *obs_shape)`` -> ``(T, n)`` float64."""
     t, n = obs.shape[:2]
     flat = th.as_tensor(obs.reshape(t * n, *obs.shape[2:]), device=model.policy.device)
     return model.policy.predict_values(flat).double().cpu().numpy().reshape(t, n)
 
 
-def _flat(array: np.ndarray, model: PPO) -> th.Tensor:
+def _flat(array: np.ndarray, model: Agent) -> th.Tensor:
     return th.as_tensor(array.ravel(), dtype=th.float32, device=model.policy.device)
 
 

@@ -35,3 +35,7 @@ defaults:
 tasks:
   toy/TwoVariable-v0: {}
   toy/CookPurchaser-v0: {}
+  # Two-step episodes with per-step action masks: MaskablePPO agents (agent_models picks them).
+  toy/MaskedLanes-v0:
+    ppo: {n_steps: 2}
+    lookahead: {model_horizon: 2, start_window: 128}

@@ -24,7 +24,9 @@ from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
 from gymnasium.vector.async_vector_env import AsyncState
 from pettingzoo import ParallelEnv
 
-BACKENDS = ("sync", "async")
+BACKENDS = ("sync", "async")  # the backends of VecParallelEnv (Python-level copies)
+NATIVE_BACKEND = "native"  # an env's own vector env, registered as its spec's vector_entry_point
+MAKE_VEC_BACKENDS = (*BACKENDS, NATIVE_BACKEND)
 ON_NON_FINITE = ("ignore", "reset", "raise")
 
 
@@ -166,6 +168,14 @@ class VecParallelEnv:
     infos arrive batched by gymnasium under ``info["team"]`` (one info dict shared by all agents) or
     ``info["agents"][agent]`` (see :class:`JointEnv`).
 
+    Action masks: when the env's reset infos carry ``infos[agent]["action_mask"]`` (decided once, on a
+    probe copy at construction: :attr:`has_action_masks`), reset and step add
+    ``info["action_masks"] = {agent: (n, A) bool}``, the masks for the returned obs (a new episode's
+    after an auto-reset). Every copy must give every agent a mask that allows some action, else
+    ``ValueError``. Success: step adds ``info["episode_success"]``, float ``(n,)``: the ``success`` flag
+    of the step that ended a copy's episode (gymnasium keeps that step's infos under
+    ``info["final_info"]``), NaN where no episode ended or the env reports no success.
+
     Faults: bad actions raise ``ValueError`` before any copy sees them. An exception in a copy raises
     :class:`EnvWorkerError` (env index, original exception); on the async backend a dead worker does
     too, and a worker that does not answer a reset/step/snapshot within ``step_timeout`` seconds raises
@@ -211,7 +221,10 @@ class VecParallelEnv:
         self.state_space = probe.state_space
         self._env_name = type(probe).__name__
         self._snapshots = callable(getattr(probe, "get_env_state", None))
-        probe.close()
+        try:
+            self.has_action_masks = infos_have_action_masks(probe.reset(seed=seed)[1], self.possible_agents)
+        finally:
+            probe.close()
         self.backend, self.step_timeout, self.on_non_finite = backend, step_timeout, on_non_finite
         joint_fns = [_JointFactory(fn, i, in_worker=backend == "async") for i, fn in enumerate(env_fns)]
         vector_cls = SyncVectorEnv if backend == "sync" else _AsyncVectorEnv
@@ -236,6 +249,8 @@ class VecParallelEnv:
         if bad and self.on_non_finite != "ignore":
             self._raise_non_finite(bad, "reset")
         info.update(state=state, non_finite=mask)
+        if self.has_action_masks:
+            info["action_masks"] = self._action_masks(info)
         return obs, info
 
     def step(self, actions: dict[str, np.ndarray]):
@@ -253,13 +268,22 @@ class VecParallelEnv:
         mask = self._count(bad)
         if bad and self.on_non_finite == "raise":
             self._raise_non_finite(bad, "step")
+        success = self._episode_success(info, done)
+        masks = self._action_masks(info) if self.has_action_masks else None
         if bad and self.on_non_finite == "reset":
-            self._reset_copies(mask, obs, state)
+            reset_info = self._reset_copies(mask, obs, state)
             for array in (rewards, final_state, *final_obs.values()):
                 array[mask] = np.nan_to_num(array[mask], nan=0.0, posinf=0.0, neginf=0.0)
             terminated[mask], truncated[mask] = False, True
             done = terminated | truncated
-        info.update(state=state, final_obs=final_obs, final_state=final_state, done=done, non_finite=mask)
+            success[mask] = np.nan  # the episode was cut, not played to its end
+            if masks is not None:
+                for agent, fresh in self._action_masks(reset_info, mask).items():
+                    masks[agent][mask] = fresh[mask]
+        info.update(state=state, final_obs=final_obs, final_state=final_state, done=done, non_finite=mask,
+                    episode_success=success)
+        if masks is not None:
+            info["action_masks"] = masks
         return obs, rewards, terminated, truncated, info
 
     def get_env_states(self) -> list[dict[str, Any]]:
@@ -386,15 +410,69 @@ class VecParallelEnv:
             f"(on_non_finite={self.on_non_finite!r}{hint})", index, parts,
         )
 
-    def _reset_copies(self, mask: np.ndarray, obs: dict[str, np.ndarray], state: np.ndarray) -> None:
-        """Reset the copies in ``mask`` and write their new first obs/state into ``obs``/``state``."""
-        observation, _ = self._call("reset", options={"reset_mask": mask})
+    def _reset_copies(
+        self, mask: np.ndarray, obs: dict[str, np.ndarray], state: np.ndarray
+    ) -> dict[str, Any]:
+        """Reset the copies in ``mask``, write their new first obs/state into ``obs``/``state`` and
+        return the reset's batched info (valid in the ``mask`` rows)."""
+        observation, info = self._call("reset", options={"reset_mask": mask})
         for agent in self.possible_agents:
             obs[agent][mask] = observation["obs"][agent][mask]
         state[mask] = observation["state"][mask]
         still = {i: w for i, w in self._non_finite(obs, state).items() if mask[i]}
         if still:
             self._raise_non_finite(still, "reset")
+        return info
+
+    # ------------------------------------------------------------------ masks and success
+    def _action_masks(self, info: dict[str, Any], rows: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """``{agent: (n, A) bool}`` from the batched env infos; ``ValueError`` naming the copy and agent
+        when a copy in ``rows`` (bool ``(n,)``, default all) gives no mask or one that allows nothing."""
+        wanted = np.ones(self.num_envs, dtype=bool) if rows is None else rows
+        per_agent = info.get("agents")
+        masks = {}
+        for agent in self.possible_agents:
+            part = info.get("team", {}) if per_agent is None else per_agent.get(agent, {})
+            present = part.get("_action_mask", np.zeros(self.num_envs, dtype=bool))
+            missing = np.flatnonzero(wanted & ~present)
+            if missing.size:
+                raise ValueError(
+                    f"env {missing[0]} gave no infos[{agent!r}]['action_mask'] although the env provides "
+                    "action masks; every reset and step must give one per agent"
+                )
+            mask = part["action_mask"].astype(bool)
+            empty = np.flatnonzero(wanted & ~mask.any(axis=1))
+            if empty.size:
+                raise ValueError(
+                    f"env {empty[0]} gave {agent!r} an action mask that allows no action: "
+                    f"{mask[empty[0]].astype(int).tolist()}"
+                )
+            masks[agent] = mask
+        return masks
+
+    def _episode_success(self, info: dict[str, Any], done: np.ndarray) -> np.ndarray:
+        """``(n,)`` float: the ``success`` flag in the ending step's infos where ``done``, else NaN."""
+        success = np.full(self.num_envs, np.nan)
+        final = info.get("final_info")
+        if final is None:
+            return success
+        parts = [final.get("team", {})] + [final.get("agents", {}).get(a, {}) for a in self.possible_agents]
+        for part in parts:  # the shared info, else the first agent that reports one
+            if "success" in part:
+                rows = done & part["_success"] & np.isnan(success)
+                success[rows] = part["success"][rows]
+        return success
+
+
+def infos_have_action_masks(infos: Mapping[str, Mapping[str, Any]], agents: list[str]) -> bool:
+    """Whether one env's reset infos ``{agent: info}`` carry ``"action_mask"``; some agents with and
+    some without raise ``ValueError`` (masks are per agent, for all of them)."""
+    flags = {agent: "action_mask" in infos.get(agent, {}) for agent in agents}
+    if any(flags.values()) and not all(flags.values()):
+        raise ValueError(
+            f"the env's reset infos carry 'action_mask' for some agents only ({flags}); give every agent one"
+        )
+    return all(flags.values())
 
 
 def _batch_action(agent: str, action: Any, space: spaces.Space, n: int) -> np.ndarray:
@@ -499,24 +577,39 @@ class _RegisteredEnvFactory:
 def make_vec(
     env_id: str,
     n_envs: int,
-    backend: str = "sync",
+    backend: str | None = None,
     seed: int | None = None,
     *,
     step_timeout: float | None = None,
     on_non_finite: str = "ignore",
     **env_kwargs: Any,
 ) -> VecParallelEnv:
-    """``n_envs`` copies of the registered env ``env_id`` on the ``"sync"`` or ``"async"`` backend.
+    """``n_envs`` copies of the registered env ``env_id``, stepped together.
+
+    ``backend``: ``"sync"`` (copies stepped in this process), ``"async"`` (one worker process per
+    copy), ``"native"`` (the env's own vector env, e.g. SMAX's one jitted, vmapped call; only for
+    envs registered with a ``vector_entry_point``) or None: ``"native"`` where the env has one, else
+    ``"sync"``. Every backend returns the :class:`VecParallelEnv` duck type.
 
     ``seed`` seeds copy ``i`` with ``seed + i`` at the first :meth:`VecParallelEnv.reset`;
-    ``step_timeout`` and ``on_non_finite`` are described at :class:`VecParallelEnv`; ``env_kwargs``
-    go to :func:`marl_lookahead.make`.
+    ``step_timeout`` (async only) and ``on_non_finite`` are described at :class:`VecParallelEnv`;
+    ``env_kwargs`` go to :func:`marl_lookahead.make` (or to the native vector env).
     """
     if not isinstance(n_envs, (int, np.integer)) or isinstance(n_envs, bool) or n_envs < 1:
         raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
     from marl_lookahead.envs.registry import spec
 
-    spec(env_id)  # unknown ids fail here, in the caller's process, with the close matches
+    env_spec = spec(env_id)  # unknown ids fail here, in the caller's process, with the close matches
+    allowed = MAKE_VEC_BACKENDS if env_spec.vector_entry_point is not None else BACKENDS
+    if backend is None:
+        backend = NATIVE_BACKEND if env_spec.vector_entry_point is not None else "sync"
+    if backend not in allowed:
+        raise ValueError(f"backend must be None or one of {allowed} for {env_id!r}, got {backend!r}"
+                         + ("" if backend != NATIVE_BACKEND else " (this env has no native vector env)"))
+    if backend == NATIVE_BACKEND:
+        if step_timeout is not None:
+            raise ValueError(f"step_timeout={step_timeout!r} needs backend='async', got backend='native'")
+        return env_spec.make_vec(int(n_envs), seed=seed, on_non_finite=on_non_finite, **env_kwargs)
     factory = _RegisteredEnvFactory(env_id, env_kwargs)
     return VecParallelEnv([factory] * int(n_envs), backend=backend, seed=seed, step_timeout=step_timeout,
                           on_non_finite=on_non_finite)

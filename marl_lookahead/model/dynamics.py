@@ -12,6 +12,25 @@ The ``elites`` members with the lowest holdout MSE are used for prediction. For 
 ``is_terminal`` an ensemble of termination classifiers on the next state is fitted with it (binary
 cross-entropy on the terminated flag), and for envs without ``obs_indices`` a :class:`ProjectionNet`
 (eq. 18).
+
+The reward has two heads (``reward_head``):
+
+- ``"gaussian"`` (default): the reward is the last dim of the Gaussian above, as in the paper.
+- ``"twohot"``: for sparse rewards (GRF's scoring reward is +1 on a goal and 0 on almost every
+  step). The Gaussian collapses there: a rare +1 costs little NLL once its variance is inflated,
+  the shared holdout NLL that drives early stopping is dominated by the state dims, and the mean
+  stays near the base rate. A Gaussian on ``symlog(r)`` with its own early stopping collapses as
+  well (on the sparse task of tests/test_model_reward_head.py, mean prediction on the held-out
+  scoring rows: Gaussian head 0.23, a prototype symlog Gaussian below 0.06, two-hot 0.79). So this
+  head is a separate ensemble of classifiers (:class:`~marl_lookahead.model.layers.TwoHotEnsemble`:
+  two-hot cross-entropy over fixed symlog bins, the DreamerV3 recipe), fitted after the Gaussian
+  (which then models Delta s only) with its own holdout early stopping. A classifier's loss on a
+  rare class does not shrink with an inflated variance, and the fixed bins need no normalizer that
+  a mostly-zero reward would degenerate and stay valid across refits, unlike a classifier over the
+  distinct reward values seen, whose classes would change as new values appear. Its prediction
+  ``symexp(E[symlog r])`` is below the mean for an uncertain outcome (for a goal with probability
+  p: ``2^p - 1``) and exact for a certain one. It doubles the network cost of a model step (the
+  classifiers use ``hidden`` too).
 """
 
 from __future__ import annotations
@@ -26,10 +45,18 @@ from torch import nn
 from torch.nn import functional as F
 
 from marl_lookahead.model.buffer import ReplayBuffer
-from marl_lookahead.model.layers import EnsembleMLP, GaussianEnsemble, Normalizer, gaussian_nll
+from marl_lookahead.model.layers import (
+    EnsembleMLP,
+    GaussianEnsemble,
+    Normalizer,
+    TwoHotEnsemble,
+    gaussian_nll,
+)
 from marl_lookahead.model.projection import ProjectionNet, ProjectionReport
 from marl_lookahead.model.signature import EnvSignature, env_method
 from marl_lookahead.model.training import Trainable, split_indices, train_members
+
+REWARD_HEADS = ("gaussian", "twohot")
 
 
 @dataclass
@@ -42,6 +69,11 @@ class FitReport:
     normalized target units (``state_mse``: the elite-mean prediction of Delta s, averaged over state
     dims; 1.0 means no better than predicting the mean); ``reward_r2`` is on raw rewards;
     ``termination_accuracy`` is the holdout accuracy of the termination classifiers, when learned.
+    For sparse rewards, on the holdout rows with a nonzero reward (``reward_nonzero_rows`` of them):
+    ``reward_nonzero_mean`` is the mean predicted reward, ``reward_nonzero_recall`` the fraction
+    predicted with the right sign and at least half the true magnitude (both NaN without such rows);
+    ``reward_zero_mean`` is the mean predicted reward on the zero-reward rows (NaN without any).
+    Predictions are the elites' mean (``sample=False``).
     """
 
     epochs: int
@@ -53,6 +85,10 @@ class FitReport:
     elites: list[int]
     state_mse: float
     reward_r2: float
+    reward_nonzero_rows: int
+    reward_nonzero_mean: float
+    reward_nonzero_recall: float
+    reward_zero_mean: float
     termination_accuracy: float | None
     projection: ProjectionReport | None
     stopped_early: bool
@@ -76,18 +112,22 @@ class _DynamicsModule(nn.Module):
         elites: int,
         hidden: Sequence[int],
         termination_hidden: Sequence[int] | None,
+        reward_head: str,
         generator: torch.Generator,
     ) -> None:
         super().__init__()
         s = signature.state_dim
         in_dim = s + signature.action_input_dim
-        self.gaussian = GaussianEnsemble(members, in_dim, s + 1, hidden, generator)
+        targets = s + 1 if reward_head == "gaussian" else s  # Delta s, and r for the Gaussian head
+        self.gaussian = GaussianEnsemble(members, in_dim, targets, hidden, generator)
         self.termination = (
             None if termination_hidden is None else EnsembleMLP(members, s, 1, termination_hidden, generator)
         )
+        two_hot = reward_head == "twohot"
+        self.reward = TwoHotEnsemble(members, in_dim, hidden, generator) if two_hot else None
         self.input_norm = Normalizer((in_dim,))
         self.state_norm = Normalizer((s,))
-        self.target_norm = Normalizer((s + 1,), constant_scale=1e-6)
+        self.target_norm = Normalizer((targets,), constant_scale=1e-6)
         for name in ("state_low", "state_high"):
             self.register_buffer(name, torch.zeros(s))
         self.register_buffer("elites", torch.arange(elites))
@@ -97,7 +137,9 @@ class _DynamicsModule(nn.Module):
 class DynamicsEnsemble(Trainable):
     """``members`` Gaussian MLPs (s, a) -> (Delta s, r); predictions use the ``elites`` best members.
 
-    Disagreement is the root mean over target dims of the elite means' variance, in normalized units.
+    ``reward_head``: ``"gaussian"`` or ``"twohot"`` (sparse rewards), see the module docstring.
+    Disagreement is the root mean over the Gaussian's target dims (Delta s, and r with the Gaussian
+    reward head) of the elite means' variance, in normalized units.
     """
 
     def __init__(
@@ -112,8 +154,11 @@ class DynamicsEnsemble(Trainable):
         weight_decay: float = 1e-5,
         bound_reg: float = 0.01,
         nll_beta: float = 0.5,
+        reward_head: str = "gaussian",
         seed: int = 0,
     ) -> None:
+        if reward_head not in REWARD_HEADS:
+            raise ValueError(f"reward_head={reward_head!r} is not allowed; use one of {REWARD_HEADS}")
         if not isinstance(members, int) or members < 1:
             raise ValueError(f"members must be a positive integer, got {members!r}")
         if not isinstance(elites, int) or not 1 <= elites <= members:
@@ -129,11 +174,14 @@ class DynamicsEnsemble(Trainable):
             "weight_decay": weight_decay,
             "bound_reg": bound_reg,
             "nll_beta": nll_beta,
+            "reward_head": reward_head,
             "seed": seed,
         }
         self.signature = signature
         self.generator = torch.Generator().manual_seed(seed)
-        self.net = _DynamicsModule(signature, members, elites, hidden, termination_hidden, self.generator)
+        self.net = _DynamicsModule(
+            signature, members, elites, hidden, termination_hidden, reward_head, self.generator
+        )
         self.optimizer = torch.optim.AdamW(self.net.parameters(), lr=lr, weight_decay=weight_decay)
         self.projection = (
             None
@@ -178,8 +226,8 @@ class DynamicsEnsemble(Trainable):
         batch_size: int = 256,
         patience: int = 5,
     ) -> FitReport:
-        """Fit on every transition in ``buffer``, then the termination classifiers and the projection
-        net, if any, likewise.
+        """Fit on every transition in ``buffer``, then the two-hot reward classifiers, the termination
+        classifiers and the projection net, if any, likewise.
 
         Without limits training runs until early stopping; ``max_epochs`` / ``max_steps`` bound each
         part (use them for the incremental refits between trainer iterations: later calls continue
@@ -191,8 +239,11 @@ class DynamicsEnsemble(Trainable):
         data = buffer.all()
         states, next_states = torch.as_tensor(data.state), torch.as_tensor(data.next_state)
         inputs = torch.cat([states, self.signature.encode_actions(data.actions, len(data))], dim=1)
-        targets = torch.cat([next_states - states, torch.as_tensor(data.reward)[:, None]], dim=1)
+        true_rewards = torch.as_tensor(data.reward)
         net = self.net
+        targets = next_states - states
+        if net.reward is None:
+            targets = torch.cat([targets, true_rewards[:, None]], dim=1)
         net.input_norm.fit(inputs)
         net.target_norm.fit(targets)
         seen = torch.cat([states, next_states])
@@ -225,9 +276,11 @@ class DynamicsEnsemble(Trainable):
             prediction = mean[elites].mean(0)
             s = self.signature.state_dim
             state_mse = float(((prediction[:, :s] - y[hold, :s]) ** 2).mean())
-            rewards, true_rewards = net.target_norm.inverse(prediction)[:, s], targets[hold, s]
-            spread = ((true_rewards - true_rewards.mean()) ** 2).sum().clamp_min(1e-12)
-            reward_r2 = float(1 - ((rewards - true_rewards) ** 2).sum() / spread)
+        if net.reward is None:
+            rewards = net.target_norm.inverse(prediction)[:, s]
+        else:
+            rewards = self._fit_reward(x, true_rewards, train, hold, budget)
+        reward_quality = _reward_quality(rewards, true_rewards[hold])
         accuracy = None
         if net.termination is not None:
             accuracy = self._fit_termination(
@@ -240,19 +293,42 @@ class DynamicsEnsemble(Trainable):
                 buffer, max_epochs, max_steps, holdout, max_holdout, batch_size, patience
             )
         return FitReport(
-            result.epochs,
-            result.steps,
-            time.perf_counter() - started,
-            result.train_loss,
-            result.holdout_loss,
-            member_mse.tolist(),
-            sorted(elites.tolist()),
-            state_mse,
-            reward_r2,
-            accuracy,
-            projection,
-            result.stopped_early,
+            epochs=result.epochs,
+            steps=result.steps,
+            seconds=time.perf_counter() - started,
+            train_loss=result.train_loss,
+            holdout_loss=result.holdout_loss,
+            holdout_mse=member_mse.tolist(),
+            elites=sorted(elites.tolist()),
+            state_mse=state_mse,
+            **reward_quality,
+            termination_accuracy=accuracy,
+            projection=projection,
+            stopped_early=result.stopped_early,
         )
+
+    def _fit_reward(
+        self, x: torch.Tensor, rewards: torch.Tensor, train: torch.Tensor, hold: torch.Tensor, budget: tuple
+    ) -> torch.Tensor:
+        """Fit the two-hot reward classifiers on normalized inputs ``x`` (N, in) and raw rewards (N,);
+        returns the elites' mean prediction on the holdout rows (H,)."""
+        head, members = self.net.reward, self.net.gaussian.members
+        targets = head.two_hot(rewards)
+
+        def cross_entropy(rows: torch.Tensor) -> torch.Tensor:
+            batch = x[rows] if rows.dim() == 2 else x[rows].expand(members, -1, -1)
+            return head.cross_entropy(head(batch), targets[rows])
+
+        train_members(
+            list(head.parameters()),
+            self.optimizer,
+            lambda idx: cross_entropy(train[idx]),
+            lambda: cross_entropy(hold),
+            *budget,
+        )
+        with torch.no_grad():
+            elites = self.net.elites
+            return head.expected(head(x[hold].expand(len(elites), -1, -1), elites)).mean(0)
 
     def _fit_termination(
         self,
@@ -288,24 +364,31 @@ class DynamicsEnsemble(Trainable):
     ) -> ModelStep:
         """Predict one step from states (B, S) and encoded joint actions (B, A) (see
         :meth:`EnvSignature.encode_actions`). ``sample=True``: each row uses one elite drawn at random
-        and a draw from its Gaussian; ``sample=False``: the mean of the elites' means. Outputs may be
+        and a draw from its Gaussian (the two-hot reward head: that elite's expected reward);
+        ``sample=False``: the mean of the elites' means. Outputs may be
         non-finite if the network is; callers must check (the model envs do)."""
         self.require_fitted()
         net = self.net
         elites = net.elites
         x = net.input_norm(torch.cat([states.to(torch.float32), actions], dim=1))
-        mean, logvar = net.gaussian(x.expand(len(elites), -1, -1), elites)
+        members = x.expand(len(elites), -1, -1)
+        mean, logvar = net.gaussian(members, elites)
+        # two-hot head: each elite's expected reward (E', B)
+        expected = None if net.reward is None else net.reward.expected(net.reward(members, elites))
         if sample:
             rows = torch.arange(len(x))
             pick = torch.randint(len(elites), (len(x),), generator=generator)
             noise = torch.randn(mean.shape[1:], generator=generator)
             z = mean[pick, rows] + torch.exp(0.5 * logvar[pick, rows]) * noise
+            rewards = None if expected is None else expected[pick, rows]
         else:
             z = mean.mean(0)
+            rewards = None if expected is None else expected.mean(0)
         disagreement = ((mean - mean.mean(0)) ** 2).mean(dim=(0, 2)).sqrt()  # torch.var is slow on CPU here
         delta = net.target_norm.inverse(z)
         s = self.signature.state_dim
-        return ModelStep(states + delta[:, :s].to(states.dtype), delta[:, s], disagreement)
+        rewards = delta[:, s] if rewards is None else rewards
+        return ModelStep(states + delta[:, :s].to(states.dtype), rewards, disagreement)
 
     @torch.no_grad()
     def is_terminal(self, states: torch.Tensor) -> torch.Tensor:
@@ -345,6 +428,23 @@ class DynamicsEnsemble(Trainable):
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict`, also one saved before ``reward_head`` existed (a Gaussian one)."""
+        state = {**state, "config": {"reward_head": "gaussian", **state["config"]}}
         super().load_state_dict(state)
         if self.projection is not None:
             self.projection.load_state_dict(state["projection"])
+
+
+def _reward_quality(predicted: torch.Tensor, true: torch.Tensor) -> dict[str, Any]:
+    """The reward fields of :class:`FitReport` for predicted and true holdout rewards (H,)."""
+    spread = ((true - true.mean()) ** 2).sum().clamp_min(1e-12)
+    nonzero = true != 0
+    hits = (torch.sign(predicted) == torch.sign(true)) & (predicted.abs() >= 0.5 * true.abs())
+    nan = float("nan")
+    return {
+        "reward_r2": float(1 - ((predicted - true) ** 2).sum() / spread),
+        "reward_nonzero_rows": int(nonzero.sum()),
+        "reward_nonzero_mean": float(predicted[nonzero].mean()) if bool(nonzero.any()) else nan,
+        "reward_nonzero_recall": float(hits[nonzero].float().mean()) if bool(nonzero.any()) else nan,
+        "reward_zero_mean": float(predicted[~nonzero].mean()) if bool((~nonzero).any()) else nan,
+    }

@@ -1,4 +1,5 @@
-"""Building blocks of the learned models: ensemble layers, Gaussian heads, normalizers, the NLL.
+"""Building blocks of the learned models: ensemble layers, Gaussian and two-hot heads, normalizers,
+the NLL.
 
 An ensemble of ``E`` MLPs is evaluated in one batched matrix product per layer: weights have shape
 ``(E, in, out)`` and inputs ``(E, B, in)``. Every parameter has the member axis first, so per-member
@@ -81,6 +82,62 @@ class GaussianEnsemble(nn.Module):
     def bound_penalty(self) -> torch.Tensor:
         """Per-member ``sum(max_logvar) - sum(min_logvar)``: (E,)."""
         return (self.max_logvar - self.min_logvar).sum(dim=(1, 2))
+
+
+class TwoHotEnsemble(nn.Module):
+    """``E`` MLP classifiers of a scalar reward over ``bins`` fixed bins, two-hot encoded in symlog space.
+
+    The recipe of DreamerV3 (Hafner et al., 2023): 255 bins evenly spaced over ``[-20, 20]`` in
+    ``symlog(r) = sign(r) log(1 + |r|)``; a target ``r`` puts weight on the two bins around
+    ``symlog(r)``, linearly interpolated; the loss is the cross-entropy against that two-hot vector;
+    the prediction is ``symexp(sum_k p_k b_k)``. The output layer starts at zero, so an unfitted head
+    predicts exactly 0. No normalization statistics are involved: the fixed bins serve every reward
+    scale (rewards beyond ``+-symexp(20)`` are clipped to the outer bins) and stay valid across
+    incremental refits.
+    """
+
+    def __init__(
+        self, members: int, in_dim: int, hidden: Sequence[int], generator: torch.Generator, bins: int = 255
+    ) -> None:
+        super().__init__()
+        self.mlp = EnsembleMLP(members, in_dim, bins, hidden, generator)
+        with torch.no_grad():
+            self.mlp.layers[-1].weight.zero_()
+            self.mlp.layers[-1].bias.zero_()
+        self.register_buffer("bins", torch.linspace(-20.0, 20.0, bins), persistent=False)
+
+    def forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
+        """``x`` (E', B, in) for all members or the ``members`` subset -> logits (E', B, bins)."""
+        return self.mlp(x, members)
+
+    def two_hot(self, rewards: torch.Tensor) -> torch.Tensor:
+        """Rewards (B,) -> two-hot targets (B, bins) whose bin-weighted mean is ``symlog(r)``."""
+        y = symlog(rewards.to(torch.float32)).clamp(float(self.bins[0]), float(self.bins[-1]))
+        upper = torch.searchsorted(self.bins, y).clamp(1, len(self.bins) - 1)
+        low, high = self.bins[upper - 1], self.bins[upper]
+        weight = ((y - low) / (high - low))[:, None]
+        target = torch.zeros(len(y), len(self.bins))
+        target.scatter_(1, (upper - 1)[:, None], 1.0 - weight)
+        target.scatter_add_(1, upper[:, None], weight)
+        return target
+
+    def cross_entropy(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Per-member mean cross-entropy of logits (E, B, bins) against targets (B or E x B, bins): (E,)."""
+        return -(target * F.log_softmax(logits, dim=-1)).sum(-1).mean(-1)
+
+    def expected(self, logits: torch.Tensor) -> torch.Tensor:
+        """Logits (..., bins) -> predicted rewards (...): ``symexp`` of the expected bin."""
+        return symexp((F.softmax(logits, dim=-1) * self.bins).sum(-1))
+
+
+def symlog(x: torch.Tensor) -> torch.Tensor:
+    """``sign(x) log(1 + |x|)``, elementwise."""
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x: torch.Tensor) -> torch.Tensor:
+    """The inverse of :func:`symlog`: ``sign(x) (exp(|x|) - 1)``, elementwise."""
+    return torch.sign(x) * torch.expm1(x.abs())
 
 
 def gaussian_nll(

@@ -12,7 +12,10 @@ Both start model trajectories from real states in the replay buffer and step the
 * a trajectory is truncated at ``horizon`` steps, and optionally when the ensemble disagreement
   exceeds ``max_disagreement`` (``info["cut_by_disagreement"]``);
 * local observations are exact gathers ``state[obs_indices(agent)]`` where the env has
-  ``obs_indices``, else the projection net's mean.
+  ``obs_indices``, else the projection net's mean;
+* action masks (envs that give them): the env's ``action_mask_from_state(agent, states)`` where it
+  exists, else a fitted :class:`~marl_lookahead.model.masks.MaskClassifier` (see ``model/masks.py``),
+  for every returned state (a restarted row's new start state after an episode end).
 
 Running totals of these events are kept in ``counts``.
 """
@@ -29,6 +32,7 @@ from pettingzoo import ParallelEnv
 from marl_lookahead.envs.validation import check_actions
 from marl_lookahead.model.buffer import ReplayBuffer
 from marl_lookahead.model.dynamics import DynamicsEnsemble
+from marl_lookahead.model.masks import MaskClassifier, rule_masks
 from marl_lookahead.model.signature import EnvSignature, env_method
 
 COUNTERS = ("steps", "episodes", "terminated", "truncated", "cut_by_disagreement", "non_finite", "clipped")
@@ -45,6 +49,11 @@ class BatchedModelEnv:
     ``info["final_obs"]`` hold the last state / obs of the ended trajectories (for bootstrapping);
     ``info["done"]``, ``info["disagreement"]``, ``info["non_finite"]``, ``info["clipped"]`` and
     ``info["cut_by_disagreement"]`` are (B,). The start pool is re-read from the buffer at each reset.
+
+    Action masks: for an env with ``action_mask_from_state`` (its rule is used) or whose buffer stores
+    masks (then ``mask_model``, a fitted :class:`MaskClassifier`, predicts them), :attr:`action_masks`
+    and ``info["action_masks"]`` are ``{agent: (B, A) bool}`` for the returned states after every
+    reset and step; otherwise :attr:`action_masks` is None and the key is absent.
     """
 
     def __init__(
@@ -60,6 +69,7 @@ class BatchedModelEnv:
         clip_margin: float = 0.1,
         dtype: torch.dtype = torch.float32,
         seed: int | None = None,
+        mask_model: MaskClassifier | None = None,
     ) -> None:
         signature = EnvSignature.from_env(env)
         signature.require_same(dynamics.signature, "the dynamics ensemble", "the env")
@@ -86,6 +96,14 @@ class BatchedModelEnv:
                 "build it with DynamicsEnsemble.for_env(env) or projection_hidden=(...)"
             )
         self.indices = None if obs_indices is None else _gather_indices(signature, obs_indices)
+        self.mask_rule = env_method(env, "action_mask_from_state")
+        if self.mask_rule is None and buffer.has_masks and mask_model is None:
+            raise ValueError(
+                "the buffer stores action masks but the env has no action_mask_from_state(agent, states); "
+                "pass mask_model=MaskClassifier(signature) fitted on the buffer"
+            )
+        self.mask_model = None if self.mask_rule is not None or not buffer.has_masks else mask_model
+        self.action_masks: dict[str, torch.Tensor] | None = None
         self.signature, self.dynamics, self.buffer = signature, dynamics, buffer
         self.horizon, self.num_envs, self.start_window = int(horizon), int(batch_size), start_window
         self.sample, self.max_disagreement, self.clip_margin, self.dtype = (
@@ -141,7 +159,9 @@ class BatchedModelEnv:
                 raise ValueError("start_states contains NaN or inf")
         self._states = states
         self._steps.zero_()
-        return self._observe(states), {"state": states.clone()}
+        info = {"state": states.clone()}
+        self._set_masks(states, info)
+        return self._observe(states), info
 
     def step(self, actions: dict[str, Any]):
         """Advance every row one model step (see the class docstring for the returned layout)."""
@@ -192,7 +212,27 @@ class BatchedModelEnv:
             "non_finite": ~finite,
             "clipped": clipped,
         }
+        self._set_masks(states, info)
         return obs, rewards, terminated, truncated, info
+
+    @property
+    def masked(self) -> bool:
+        """Whether this twin gives action masks."""
+        return self.mask_rule is not None or self.mask_model is not None
+
+    def masks_of(self, states: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``{agent: (B, A) bool}`` action masks of ``states`` (B, S): the env's rule, else the
+        classifier's prediction."""
+        if self.mask_rule is not None:
+            return rule_masks(self.mask_rule, self.signature, states)
+        if self.mask_model is None:
+            raise ValueError("this twin has no action masks (the env gives none)")
+        return self.mask_model.predict(states)
+
+    def _set_masks(self, states: torch.Tensor, info: dict[str, Any]) -> None:
+        if self.masked:
+            self.action_masks = self.masks_of(states)
+            info["action_masks"] = {agent: mask.clone() for agent, mask in self.action_masks.items()}
 
     def _draw(self, k: int) -> torch.Tensor:
         return self._pool[torch.randint(len(self._pool), (k,), generator=self.generator)]
@@ -226,7 +266,8 @@ class ModelParallelEnv(ParallelEnv):
     ``reset(seed, options={"state": s})`` starts from the global state ``s`` instead of a buffer
     state. Built on a one-row :class:`BatchedModelEnv` (so it follows exactly the same rules and, for
     the same seed and actions, the same trajectory); infos carry each step's ``disagreement``,
-    ``cut_by_disagreement``, ``non_finite`` and ``clipped``.
+    ``cut_by_disagreement``, ``non_finite`` and ``clipped``, and on a masked twin every agent's
+    ``action_mask`` (int8 (A,), 1 = allowed) for the returned state (reset and step).
     """
 
     metadata = {"name": "model_twin", "render_modes": [], "is_parallelizable": True}
@@ -242,11 +283,13 @@ class ModelParallelEnv(ParallelEnv):
         max_disagreement: float | None = None,
         clip_margin: float = 0.1,
         seed: int | None = None,
+        mask_model: MaskClassifier | None = None,
     ) -> None:
         dtype = torch.float64 if np.dtype(env.state_space.dtype) == np.float64 else torch.float32
         self.batched = BatchedModelEnv(
             env, dynamics, buffer, horizon=horizon, batch_size=1, start_window=start_window, sample=sample,
             max_disagreement=max_disagreement, clip_margin=clip_margin, dtype=dtype, seed=seed,
+            mask_model=mask_model,
         )  # fmt: skip
         self.possible_agents = list(self.batched.possible_agents)
         self.agents: list[str] = []
@@ -256,8 +299,9 @@ class ModelParallelEnv(ParallelEnv):
             "name": f"model_twin({getattr(env, 'metadata', {}).get('name', type(env).__name__)})",
         }
         self._state: np.ndarray | None = None
-        # the next episode's first obs, drawn by the batched env in the step that ended the last one
+        # the next episode's first obs and masks, drawn by the batched env in the step that ended the last one
         self._pending: dict[str, torch.Tensor] | None = None
+        self._pending_masks: dict[str, torch.Tensor] | None = None
 
     @property
     def counts(self) -> dict[str, int]:
@@ -277,14 +321,17 @@ class ModelParallelEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None):
         start = (options or {}).get("state")
         if start is None and seed is None and self._pending is not None:
-            obs = self._pending
+            obs, masks = self._pending, self._pending_masks
         else:
             start = None if start is None else np.asarray(start)[None]
             obs, _ = self.batched.reset(seed=seed, start_states=start)
-        self._pending = None
+            masks = self.batched.action_masks
+        self._pending = self._pending_masks = None
         self._state = self._numpy_state()
         self.agents = list(self.possible_agents)
-        return self._numpy_obs(obs), {agent: {} for agent in self.agents}
+        infos: dict[str, dict[str, Any]] = {agent: {} for agent in self.agents}
+        self._add_masks(infos, masks)
+        return self._numpy_obs(obs), infos
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
@@ -296,20 +343,30 @@ class ModelParallelEnv(ParallelEnv):
             {a: v[None] for a, v in checked.items()}
         )
         self._state = info["final_state"][0].numpy().astype(self.state_space.dtype)
-        agents = self.agents
+        agents, masks = self.agents, self.batched.action_masks
         if bool(info["done"][0]):
-            self._pending, self.agents = obs, []
+            self._pending, self._pending_masks, self.agents = obs, masks, []
+            masks = self.batched.masks_of(info["final_state"]) if self.batched.masked else None
         step_info = {
             key: info[key][0].item()
             for key in ("disagreement", "cut_by_disagreement", "non_finite", "clipped")
         }
+        infos = {agent: dict(step_info) for agent in agents}
+        self._add_masks(infos, masks)
         return (
             self._numpy_obs(info["final_obs"]),
             {agent: float(rewards[0]) for agent in agents},
             {agent: bool(terminated[0]) for agent in agents},
             {agent: bool(truncated[0]) for agent in agents},
-            {agent: dict(step_info) for agent in agents},
+            infos,
         )
+
+    @staticmethod
+    def _add_masks(infos: dict[str, dict[str, Any]], masks: dict[str, torch.Tensor] | None) -> None:
+        """Put each agent's one-row mask into its info as ``action_mask`` (int8, 1 = allowed)."""
+        if masks is not None:
+            for agent, info in infos.items():
+                info["action_mask"] = masks[agent][0].numpy().astype(np.int8)
 
     def _numpy_state(self) -> np.ndarray:
         return self.batched.state()[0].numpy().astype(self.state_space.dtype)
