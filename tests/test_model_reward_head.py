@@ -1,6 +1,8 @@
 """The two-hot reward head of DynamicsEnsemble on a sparse reward, and that the default Gaussian head
 is unchanged."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -151,3 +153,13 @@ def test_bad_reward_head_is_reported_clearly():
     allowed = r"use one of \('gaussian', 'twohot'\)"
     with pytest.raises(ValueError, match=rf"reward_head='symlog' is not allowed; {allowed}"):
         DynamicsEnsemble(SIGNATURE, members=2, elites=1, hidden=(8,), reward_head="symlog")
+
+
+def test_reward_r2_is_nan_when_every_holdout_reward_is_the_same():
+    from marl_lookahead.model.dynamics import _reward_quality
+
+    quality = _reward_quality(torch.tensor([0.01, -0.02, 0.0]), torch.zeros(3))
+    assert math.isnan(quality["reward_r2"])
+    assert quality["reward_nonzero_rows"] == 0 and math.isnan(quality["reward_nonzero_mean"])
+    assert quality["reward_zero_mean"] == pytest.approx(-0.01 / 3)
+    assert _reward_quality(torch.tensor([1.0, 0.0]), torch.tensor([1.0, 0.0]))["reward_r2"] == 1.0

@@ -67,7 +67,8 @@ class FitReport:
     NLL); ``train_loss`` is the per-epoch mean training objective (beta-weighted NLL + bound penalty).
     ``holdout_mse`` (per member) and ``state_mse`` are in
     normalized target units (``state_mse``: the elite-mean prediction of Delta s, averaged over state
-    dims; 1.0 means no better than predicting the mean); ``reward_r2`` is on raw rewards;
+    dims; 1.0 means no better than predicting the mean); ``reward_r2`` is on raw rewards (NaN when
+    every holdout reward is the same, where R^2 is undefined);
     ``termination_accuracy`` is the holdout accuracy of the termination classifiers, when learned.
     For sparse rewards, on the holdout rows with a nonzero reward (``reward_nonzero_rows`` of them):
     ``reward_nonzero_mean`` is the mean predicted reward, ``reward_nonzero_recall`` the fraction
@@ -437,12 +438,12 @@ class DynamicsEnsemble(Trainable):
 
 def _reward_quality(predicted: torch.Tensor, true: torch.Tensor) -> dict[str, Any]:
     """The reward fields of :class:`FitReport` for predicted and true holdout rewards (H,)."""
-    spread = ((true - true.mean()) ** 2).sum().clamp_min(1e-12)
+    spread = float(((true - true.mean()) ** 2).sum())
     nonzero = true != 0
     hits = (torch.sign(predicted) == torch.sign(true)) & (predicted.abs() >= 0.5 * true.abs())
     nan = float("nan")
     return {
-        "reward_r2": float(1 - ((predicted - true) ** 2).sum() / spread),
+        "reward_r2": float(1 - ((predicted - true) ** 2).sum() / spread) if spread > 1e-12 else nan,
         "reward_nonzero_rows": int(nonzero.sum()),
         "reward_nonzero_mean": float(predicted[nonzero].mean()) if bool(nonzero.any()) else nan,
         "reward_nonzero_recall": float(hits[nonzero].float().mean()) if bool(nonzero.any()) else nan,
