@@ -157,7 +157,51 @@ def _no_snapshots(env_name: str, name: str) -> ValueError:
     )
 
 
-class VecParallelEnv:
+class NonFiniteChecks:
+    """NaN/inf detection shared by the vector envs; needs ``possible_agents``, ``num_envs``,
+    ``on_non_finite`` and a ``non_finite_count`` attribute."""
+
+    possible_agents: list[str]
+    num_envs: int
+    on_non_finite: str
+    non_finite_count: int
+
+    def _non_finite(self, obs: dict[str, np.ndarray], state: np.ndarray, step: tuple | None = None
+                    ) -> dict[int, list[str]]:
+        """``{copy: [what held NaN/inf]}``; ``step = (rewards, final_obs, final_state, done)`` adds the
+        reward and, where ``done``, the final obs/state."""
+        parts = [("state", state, None)] + [(f"obs of {a}", obs[a], None) for a in self.possible_agents]
+        if step is not None:
+            rewards, final_obs, final_state, done = step
+            parts += [("reward", rewards, None), ("final state", final_state, done)]
+            parts += [(f"final obs of {a}", final_obs[a], done) for a in self.possible_agents]
+        bad: dict[int, list[str]] = {}
+        for what, array, where in parts:
+            if not np.issubdtype(array.dtype, np.inexact) or np.isfinite(array).all():
+                continue
+            rows = ~np.isfinite(array.reshape(self.num_envs, -1)).all(axis=1)
+            for i in np.flatnonzero(rows if where is None else rows & where):
+                bad.setdefault(int(i), []).append(what)
+        return dict(sorted(bad.items()))
+
+    def _count(self, bad: dict[int, list[str]]) -> np.ndarray:
+        """Add the flagged copies to :attr:`non_finite_count`; returns them as a bool mask ``(n,)``."""
+        self.non_finite_count += len(bad)
+        mask = np.zeros(self.num_envs, dtype=bool)
+        mask[list(bad)] = True
+        return mask
+
+    def _raise_non_finite(self, bad: dict[int, list[str]], what: str) -> None:
+        index, parts = next(iter(bad.items()))
+        others = f" (also env(s) {list(bad)[1:]})" if len(bad) > 1 else ""
+        hint = "" if what == "reset" else "; on_non_finite='reset' resets such copies instead"
+        raise NonFiniteEnvError(
+            f"env {index} returned NaN/inf in its {', '.join(parts)} after {what}{others} "
+            f"(on_non_finite={self.on_non_finite!r}{hint})", index, parts,
+        )
+
+
+class VecParallelEnv(NonFiniteChecks):
     """``n`` copies of a cooperative ``ParallelEnv`` stepped together.
 
     Shapes: observations ``{agent: (n, *obs_shape)}``, actions ``{agent: (n, *act_shape)}`` (Discrete:
@@ -372,43 +416,9 @@ class VecParallelEnv:
         if unknown:
             raise ValueError(f"actions have unknown agents {unknown}; expected keys {self.possible_agents}")
         return {
-            agent: _batch_action(agent, actions[agent], self._action_spaces[agent], self.num_envs)
+            agent: batch_action(agent, actions[agent], self._action_spaces[agent], self.num_envs)
             for agent in self.possible_agents
         }
-
-    def _non_finite(self, obs: dict[str, np.ndarray], state: np.ndarray, step: tuple | None = None
-                    ) -> dict[int, list[str]]:
-        """``{copy: [what held NaN/inf]}``; ``step = (rewards, final_obs, final_state, done)`` adds the
-        reward and, where ``done``, the final obs/state."""
-        parts = [("state", state, None)] + [(f"obs of {a}", obs[a], None) for a in self.possible_agents]
-        if step is not None:
-            rewards, final_obs, final_state, done = step
-            parts += [("reward", rewards, None), ("final state", final_state, done)]
-            parts += [(f"final obs of {a}", final_obs[a], done) for a in self.possible_agents]
-        bad: dict[int, list[str]] = {}
-        for what, array, where in parts:
-            if not np.issubdtype(array.dtype, np.inexact) or np.isfinite(array).all():
-                continue
-            rows = ~np.isfinite(array.reshape(self.num_envs, -1)).all(axis=1)
-            for i in np.flatnonzero(rows if where is None else rows & where):
-                bad.setdefault(int(i), []).append(what)
-        return dict(sorted(bad.items()))
-
-    def _count(self, bad: dict[int, list[str]]) -> np.ndarray:
-        """Add the flagged copies to :attr:`non_finite_count`; returns them as a bool mask ``(n,)``."""
-        self.non_finite_count += len(bad)
-        mask = np.zeros(self.num_envs, dtype=bool)
-        mask[list(bad)] = True
-        return mask
-
-    def _raise_non_finite(self, bad: dict[int, list[str]], what: str) -> None:
-        index, parts = next(iter(bad.items()))
-        others = f" (also env(s) {list(bad)[1:]})" if len(bad) > 1 else ""
-        hint = "" if what == "reset" else "; on_non_finite='reset' resets such copies instead"
-        raise NonFiniteEnvError(
-            f"env {index} returned NaN/inf in its {', '.join(parts)} after {what}{others} "
-            f"(on_non_finite={self.on_non_finite!r}{hint})", index, parts,
-        )
 
     def _reset_copies(
         self, mask: np.ndarray, obs: dict[str, np.ndarray], state: np.ndarray
@@ -475,7 +485,7 @@ def infos_have_action_masks(infos: Mapping[str, Mapping[str, Any]], agents: list
     return all(flags.values())
 
 
-def _batch_action(agent: str, action: Any, space: spaces.Space, n: int) -> np.ndarray:
+def batch_action(agent: str, action: Any, space: spaces.Space, n: int) -> np.ndarray:
     """One agent's actions for ``n`` copies, checked against its single-env space."""
     try:
         array = np.asarray(action)

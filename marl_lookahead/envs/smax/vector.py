@@ -10,10 +10,10 @@ from gymnasium import spaces
 
 from marl_lookahead.envs.smax.core import MAX_SEED, View, check_seed
 from marl_lookahead.envs.smax.env import SMAXEnv
-from marl_lookahead.envs.vector import ON_NON_FINITE, NonFiniteEnvError, _batch_action
+from marl_lookahead.envs.vector import ON_NON_FINITE, NonFiniteChecks, batch_action
 
 
-class SMAXVecEnv:
+class SMAXVecEnv(NonFiniteChecks):
     """``n_envs`` SMAX battles with the duck type of :class:`marl_lookahead.VecParallelEnv`.
 
     Shapes: observations ``{agent: (n, O)}`` float32, actions ``{agent: (n,)}`` ints, rewards (float64)
@@ -159,7 +159,7 @@ class SMAXVecEnv:
                              f"got {got}")
         columns = []
         for i, agent in enumerate(self.possible_agents):
-            column = _batch_action(agent, actions[agent], self._action_spaces[agent], self.num_envs)
+            column = batch_action(agent, actions[agent], self._action_spaces[agent], self.num_envs)
             allowed = self._view.masks[np.arange(self.num_envs), i, column]
             if not allowed.all():
                 env = int(np.flatnonzero(~allowed)[0])
@@ -169,36 +169,6 @@ class SMAXVecEnv:
                 )
             columns.append(column)
         return np.stack(columns, axis=1).astype(np.int32)
-
-    def _non_finite(self, obs: dict[str, np.ndarray], state: np.ndarray, step: tuple | None = None
-                    ) -> dict[int, list[str]]:
-        """``{copy: [what held NaN/inf]}``; ``step = (rewards, final_obs, final_state, done)`` adds the
-        reward and, where ``done``, the final obs/state."""
-        parts = [("state", state, None)] + [(f"obs of {a}", obs[a], None) for a in self.possible_agents]
-        if step is not None:
-            rewards, final_obs, final_state, done = step
-            parts += [("reward", rewards, None), ("final state", final_state, done)]
-            parts += [(f"final obs of {a}", final_obs[a], done) for a in self.possible_agents]
-        bad: dict[int, list[str]] = {}
-        for what, array, where in parts:
-            rows = ~np.isfinite(array.reshape(self.num_envs, -1)).all(axis=1)
-            for i in np.flatnonzero(rows if where is None else rows & where):
-                bad.setdefault(int(i), []).append(what)
-        return dict(sorted(bad.items()))
-
-    def _count(self, bad: dict[int, list[str]]) -> np.ndarray:
-        self.non_finite_count += len(bad)
-        mask = np.zeros(self.num_envs, dtype=bool)
-        mask[list(bad)] = True
-        return mask
-
-    def _raise_non_finite(self, bad: dict[int, list[str]], what: str) -> None:
-        index, parts = next(iter(bad.items()))
-        others = f" (also env(s) {list(bad)[1:]})" if len(bad) > 1 else ""
-        raise NonFiniteEnvError(
-            f"env {index} returned NaN/inf in its {', '.join(parts)} after {what}{others} "
-            f"(on_non_finite={self.on_non_finite!r})", index, parts,
-        )
 
     def _reset_copies(self, mask: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
         """Reset the copies in ``mask`` (new episodes from their own keys); the new obs and states."""
