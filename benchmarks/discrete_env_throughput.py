@@ -20,24 +20,12 @@ import argparse
 import os
 import platform
 import time
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 import marl_lookahead as ml
-
-POOL = 1000  # distinct random joint actions, cycled
-
-
-def _time_parallel(env: Any, actions: list[dict[str, int]], steps: int) -> float:
-    """Steps/s of a PettingZoo ParallelEnv (ours or mpe2's)."""
-    env.reset(seed=0)
-    start = time.perf_counter()
-    for i in range(steps):
-        _, _, terminations, truncations, _ = env.step(actions[i % POOL])
-        if any(terminations.values()) or any(truncations.values()):
-            env.reset()
-    return steps / (time.perf_counter() - start)
+from env_throughput import POOL, best_of, time_parallel  # run as a script from benchmarks/
 
 
 def _time_gym(env: Any, actions: np.ndarray, steps: int) -> float:
@@ -48,14 +36,6 @@ def _time_gym(env: Any, actions: np.ndarray, steps: int) -> float:
         if env.step(actions[i % POOL])[2]:
             env.reset()
     return steps / (time.perf_counter() - start)
-
-
-def _best_of(columns: dict[str, Callable[[], float]], rounds: int) -> dict[str, float]:
-    samples: dict[str, list[float]] = {name: [] for name in columns}
-    for _ in range(rounds):
-        for name, run in columns.items():
-            samples[name].append(run())
-    return {name: max(values) for name, values in samples.items()}
 
 
 def _actions(agents: list[str], n_actions: int) -> tuple[list[dict[str, int]], np.ndarray]:
@@ -69,8 +49,8 @@ def measure_mpe(steps: int, rounds: int) -> dict[str, float]:
 
     ours, direct = ml.make("mpe/simple_spread-v3"), simple_spread_v3.parallel_env()
     per_agent, _ = _actions(ours.possible_agents, 5)
-    return _best_of({"ours": lambda: _time_parallel(ours, per_agent, steps),
-                     "direct": lambda: _time_parallel(direct, per_agent, steps)}, rounds)
+    return best_of({"ours": lambda: time_parallel(ours, per_agent, steps),
+                     "direct": lambda: time_parallel(direct, per_agent, steps)}, rounds)
 
 
 def measure_grf(steps: int, rounds: int) -> dict[str, float] | None:
@@ -82,7 +62,7 @@ def measure_grf(steps: int, rounds: int) -> dict[str, float] | None:
     direct = football.create_environment(env_name="academy_3_vs_1_with_keeper", representation="simple115v2",
                                          number_of_left_players_agent_controls=3)
     per_agent, joint = _actions(ours.possible_agents, 19)
-    return _best_of({"ours": lambda: _time_parallel(ours, per_agent, steps),
+    return best_of({"ours": lambda: time_parallel(ours, per_agent, steps),
                      "direct": lambda: _time_gym(direct, joint, steps)}, rounds)
 
 

@@ -53,7 +53,8 @@ def _time_single(env: gymnasium.Env, actions: np.ndarray, steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def _time_parallel(env, actions: list[dict], steps: int) -> float:
+def time_parallel(env, actions: list[dict], steps: int) -> float:
+    """Steps/s of a PettingZoo ParallelEnv stepped through ``actions`` (cycled), resetting at episode ends."""
     env.reset(seed=0)
     start = time.perf_counter()
     for i in range(steps):
@@ -78,13 +79,18 @@ def measure(scenario: str, agent_conf: str, steps: int, rounds: int, upstream: C
     columns: dict[str, Callable[[], float]] = {
         "raw": lambda: _time_single(raw, joint, steps),
         "unwr.": lambda: _time_single(unwrapped, joint, steps),
-        "ours": lambda: _time_parallel(ours, per_agent, steps),
+        "ours": lambda: time_parallel(ours, per_agent, steps),
     }
     if upstream is not None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             theirs = upstream(scenario, agent_conf)
-        columns["g-r"] = lambda: _time_parallel(theirs, per_agent, steps)
+        columns["g-r"] = lambda: time_parallel(theirs, per_agent, steps)
+    return best_of(columns, rounds)
+
+
+def best_of(columns: dict[str, Callable[[], float]], rounds: int) -> dict[str, float]:
+    """Each column's best rate over ``rounds`` interleaved rounds (the least disturbed by other load)."""
     samples: dict[str, list[float]] = {name: [] for name in columns}
     for _ in range(rounds):
         for name, run in columns.items():
