@@ -59,7 +59,7 @@ $(VENV)/.installed-smax: $(VENV)/.installed-test
 smax: $(VENV)/.installed-smax
 
 test-smax: $(VENV)/.installed-smax
-	$(PY) -m pytest -q tests/test_smax.py
+	$(PY) -m pytest -q -m "slow or not slow" tests/test_smax.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -22,9 +22,11 @@ def _direct(engine_seed, rewards="scoring", scenario="academy_3_vs_1_with_keeper
     )
 
 
-def test_pettingzoo_api():
-    parallel_api_test(ml.make(ENV_ID), num_cycles=40)
-    parallel_seed_test(lambda: ml.make(ENV_ID), num_cycles=40)
+@pytest.mark.parametrize("env_id", sorted(ml.list_envs("grf")))
+def test_pettingzoo_api(env_id):
+    assert len(ml.list_envs("grf")) == 3
+    parallel_api_test(ml.make(env_id), num_cycles=40)
+    parallel_seed_test(lambda: ml.make(env_id), num_cycles=40)
 
 
 def test_spaces_and_state():

@@ -12,7 +12,7 @@ pytest.importorskip("jaxmarl", reason="SMAX tests need jaxmarl + jax: pip instal
 from pettingzoo.test import parallel_api_test  # noqa: E402
 
 import marl_lookahead as ml  # noqa: E402
-from marl_lookahead.envs.smax import SMAXEnv, SMAXVecEnv  # noqa: E402
+from marl_lookahead.envs.smax import MAPS, SMAXEnv, SMAXVecEnv  # noqa: E402
 from marl_lookahead.envs.vector import NonFiniteEnvError, VecParallelEnv  # noqa: E402
 
 MAX_STEPS = 16  # random play on 3m ends some episodes by a wipe-out, others at this time limit
@@ -56,7 +56,10 @@ def _focus_fire(infos):
     return actions
 
 
-@pytest.mark.parametrize("map_name", ["3m", "2s3z"])
+@pytest.mark.parametrize(
+    "map_name",
+    ["3m", "2s3z"] + [pytest.param(m, marks=pytest.mark.slow) for m in MAPS if m not in ("3m", "2s3z")],
+)  # every registered map under `make test-smax` (slow ones: a jit compile each)
 def test_parallel_api(map_name, env):
     par_env = env if map_name == "3m" else SMAXEnv(map_name, max_steps=MAX_STEPS)
     for agent in par_env.possible_agents:  # parallel_api_test samples blindly; masked actions raise here
@@ -349,3 +352,7 @@ def test_bad_vector_actions(vec):
     with pytest.raises(ValueError, match=r"actions\['agent_2'\] in env 2 is 6, which is masked out; "
                                          r"allowed actions: \[0, 1, 2, 3, 4\]"):
         vec.step(attack)
+
+
+def test_every_map_is_registered():
+    assert ml.list_envs("smax") == sorted(f"smax/{m}-v0" for m in MAPS)
