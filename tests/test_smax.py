@@ -231,10 +231,13 @@ def test_native_vector_env_matches_single_envs(vec):
     assert 0 < terminations < ended  # auto-resets after both wipe-outs and time limits
 
 
-def test_sync_backend_gives_the_same_numbers(vec):
+@pytest.mark.parametrize("backend", ["sync", "async"])
+def test_python_level_backends_give_the_same_numbers(vec, backend):
     rng = np.random.default_rng(6)
-    with ml.make_vec("smax/3m-v0", N_ENVS, backend="sync", seed=11, max_steps=MAX_STEPS) as sync:
+    with ml.make_vec("smax/3m-v0", N_ENVS, backend=backend, seed=11, max_steps=MAX_STEPS) as sync:
         assert isinstance(sync, VecParallelEnv) and sync.has_action_masks and vec.has_action_masks
+        # jax is loaded here, so async workers must not be forked from this process
+        assert sync.start_method == (None if backend == "sync" else "forkserver")
         runs = [sync.reset(), vec.reset(seed=11)]
         ended = 0
         for _ in range(2 * MAX_STEPS):
@@ -333,11 +336,11 @@ def test_bad_inputs(call, message):
         call()
 
 
-def test_async_backend_fails_clearly_instead_of_deadlocking(monkeypatch):
+def test_forked_process_fails_clearly_instead_of_deadlocking(monkeypatch):
     from marl_lookahead.envs.smax import core
 
     monkeypatch.setattr(core, "_built_in_pid", -1)  # as in a worker forked after jax started
-    with pytest.raises(RuntimeError, match="backend='native' \\(the default\\) or 'sync'"):
+    with pytest.raises(RuntimeError, match="or 'async' with start_method='forkserver' or 'spawn'"):
         SMAXEnv("3m", max_steps=MAX_STEPS)
 
 

@@ -106,6 +106,44 @@ def test_bad_backend_and_id():
         ml.make_vec("toy/TwoVariabl-v0", 2)
 
 
+def test_bad_start_method():
+    with pytest.raises(ValueError, match=r"start_method must be None or one of \(.*'spawn'.*\), got 'thread'"):
+        ml.make_vec("toy/TwoVariable-v0", 2, backend="async", start_method="thread")
+    with pytest.raises(ValueError, match="start_method='spawn' needs backend='async', got backend='sync'"):
+        ml.make_vec("toy/TwoVariable-v0", 2, start_method="spawn")
+
+
+def test_spawned_workers_match_sync():
+    rng = np.random.default_rng(3)
+    with ml.make_vec("toy/TwoVariable-v0", 2, backend="async", seed=4, start_method="spawn") as spawned, \
+            ml.make_vec("toy/TwoVariable-v0", 2, seed=4) as local:
+        assert spawned.start_method == "spawn" and local.start_method is None
+        spawned.reset(), local.reset()
+        for _ in range(6):
+            actions = _random_actions(local, rng)
+            for ours, theirs in zip(spawned.step(actions)[:4], local.step(actions)[:4]):
+                if isinstance(ours, dict):
+                    for agent in ours:
+                        np.testing.assert_array_equal(ours[agent], theirs[agent])
+                else:
+                    np.testing.assert_array_equal(ours, theirs)
+
+
+def test_workers_are_not_forked_once_jax_is_loaded(monkeypatch):
+    import multiprocessing
+    import sys
+    import types
+
+    if multiprocessing.get_context().get_start_method() != "fork":
+        pytest.skip("this platform does not fork by default")
+    with ml.make_vec("toy/TwoVariable-v0", 1, backend="async") as vec:
+        assert vec.start_method == "fork"
+    monkeypatch.setitem(sys.modules, "jax", types.ModuleType("jax"))
+    with ml.make_vec("toy/TwoVariable-v0", 1, backend="async") as vec:
+        assert vec.start_method == "forkserver"
+        vec.reset(seed=0)
+
+
 def test_missing_agent_in_vector_step():
     with ml.make_vec("toy/CookPurchaser-v0", 2) as vec:
         vec.reset()

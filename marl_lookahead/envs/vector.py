@@ -13,6 +13,7 @@ from __future__ import annotations
 import multiprocessing
 import queue
 import signal
+import sys
 import time
 from collections.abc import Mapping
 from typing import Any, Callable
@@ -225,6 +226,12 @@ class VecParallelEnv(NonFiniteChecks):
     too, and a worker that does not answer a reset/step/snapshot within ``step_timeout`` seconds raises
     :class:`EnvTimeoutError`. Either closes the vector env, worker processes included.
 
+    Worker processes (async): ``start_method`` is the multiprocessing start method (gymnasium's
+    ``context``): ``"fork"``, ``"forkserver"`` or ``"spawn"`` where the platform has them. None picks
+    ``"forkserver"`` when jax is loaded in this process and the platform would fork (jax is
+    multithreaded and deadlocks in a forked child), else the platform default;
+    :attr:`start_method` is the one used (None for sync).
+
     Non-finite numbers: ``info["non_finite"]`` (bool ``(n,)``) marks the copies whose obs, state or
     reward (or final obs/state) held NaN/inf in this step, and :attr:`non_finite_count` counts them.
     ``on_non_finite="ignore"`` (default) passes the numbers on; ``"reset"`` resets those copies, so
@@ -242,6 +249,7 @@ class VecParallelEnv(NonFiniteChecks):
         *,
         step_timeout: float | None = None,
         on_non_finite: str = "ignore",
+        start_method: str | None = None,
     ):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -258,6 +266,7 @@ class VecParallelEnv(NonFiniteChecks):
                     f"step_timeout={step_timeout!r} needs backend='async' (an env stepped in this "
                     "process cannot be interrupted), got backend='sync'"
                 )
+        self.start_method = _worker_start_method(start_method, backend)
         probe = env_fns[0]()
         self.possible_agents = list(probe.possible_agents)
         self._observation_spaces = {a: probe.observation_space(a) for a in self.possible_agents}
@@ -271,8 +280,12 @@ class VecParallelEnv(NonFiniteChecks):
             probe.close()
         self.backend, self.step_timeout, self.on_non_finite = backend, step_timeout, on_non_finite
         joint_fns = [_JointFactory(fn, i, in_worker=backend == "async") for i, fn in enumerate(env_fns)]
-        vector_cls = SyncVectorEnv if backend == "sync" else _AsyncVectorEnv
-        self._vec = vector_cls(joint_fns, autoreset_mode=AutoresetMode.SAME_STEP)
+        if backend == "sync":
+            self._vec = SyncVectorEnv(joint_fns, autoreset_mode=AutoresetMode.SAME_STEP)
+        else:
+            self._vec = _AsyncVectorEnv(
+                joint_fns, autoreset_mode=AutoresetMode.SAME_STEP, context=self.start_method
+            )
         self.num_envs = len(env_fns)
         self._seed = seed
         self.non_finite_count = 0
@@ -526,6 +539,23 @@ def _exit_reason(code: int | None) -> str:
     return f"exit code {code}"
 
 
+def _worker_start_method(start_method: str | None, backend: str) -> str | None:
+    """The checked start method of the async workers (see :class:`VecParallelEnv`); None for sync."""
+    allowed = tuple(multiprocessing.get_all_start_methods())
+    if start_method is not None:
+        if backend != "async":
+            raise ValueError(f"start_method={start_method!r} needs backend='async', got backend={backend!r}")
+        if start_method not in allowed:
+            raise ValueError(f"start_method must be None or one of {allowed}, got {start_method!r}")
+        return start_method
+    if backend != "async":
+        return None
+    default = multiprocessing.get_context().get_start_method()
+    if "jax" in sys.modules and default == "fork":
+        return "forkserver" if "forkserver" in allowed else "spawn"
+    return default
+
+
 class _AsyncVectorEnv(AsyncVectorEnv):
     """``AsyncVectorEnv`` whose worker errors keep the env index and the worker's traceback."""
 
@@ -592,6 +622,7 @@ def make_vec(
     *,
     step_timeout: float | None = None,
     on_non_finite: str = "ignore",
+    start_method: str | None = None,
     **env_kwargs: Any,
 ) -> VecParallelEnv:
     """``n_envs`` copies of the registered env ``env_id``, stepped together.
@@ -602,7 +633,8 @@ def make_vec(
     ``"sync"``. Every backend returns the :class:`VecParallelEnv` duck type.
 
     ``seed`` seeds copy ``i`` with ``seed + i`` at the first :meth:`VecParallelEnv.reset`;
-    ``step_timeout`` (async only) and ``on_non_finite`` are described at :class:`VecParallelEnv`;
+    ``step_timeout`` and ``start_method`` (async only) and ``on_non_finite`` are described at
+    :class:`VecParallelEnv`;
     ``env_kwargs`` go to :func:`marl_lookahead.make` (or to the native vector env).
     """
     if not isinstance(n_envs, (int, np.integer)) or isinstance(n_envs, bool) or n_envs < 1:
@@ -617,9 +649,10 @@ def make_vec(
         raise ValueError(f"backend must be None or one of {allowed} for {env_id!r}, got {backend!r}"
                          + ("" if backend != NATIVE_BACKEND else " (this env has no native vector env)"))
     if backend == NATIVE_BACKEND:
-        if step_timeout is not None:
-            raise ValueError(f"step_timeout={step_timeout!r} needs backend='async', got backend='native'")
+        for name, value in (("step_timeout", step_timeout), ("start_method", start_method)):
+            if value is not None:
+                raise ValueError(f"{name}={value!r} needs backend='async', got backend='native'")
         return env_spec.make_vec(int(n_envs), seed=seed, on_non_finite=on_non_finite, **env_kwargs)
     factory = _RegisteredEnvFactory(env_id, env_kwargs)
     return VecParallelEnv([factory] * int(n_envs), backend=backend, seed=seed, step_timeout=step_timeout,
-                          on_non_finite=on_non_finite)
+                          on_non_finite=on_non_finite, start_method=start_method)

@@ -257,13 +257,15 @@ def smax_core(map_name: str, **options: Any) -> SMAXCore:
     """The (cached, so compiled once per process) :class:`SMAXCore` of ``map_name`` with ``options``.
 
     Raises ``RuntimeError`` in a process forked from one that had built a core: jax is multithreaded
-    and deadlocks after ``fork`` (this is what ``make_vec(..., backend="async")`` would do).
+    and deadlocks after ``fork`` (``make_vec(..., backend="async")`` therefore starts its workers with
+    ``"forkserver"`` once jax is loaded; ``start_method="fork"`` would hit this).
     """
     global _built_in_pid
     if _built_in_pid is not None and _built_in_pid != os.getpid():
         raise RuntimeError(
             "an SMAX env cannot be built in a process forked after jax started (jax deadlocks after "
-            "fork), e.g. by make_vec(..., backend='async'); use backend='native' (the default) or 'sync'"
+            "fork), e.g. by make_vec(..., backend='async', start_method='fork'); use backend='native' "
+            "(the default), 'sync', or 'async' with start_method='forkserver' or 'spawn'"
         )
     if map_name not in MAPS:
         raise ValueError(f"map_name must be one of {MAPS}, got {map_name!r}")
