@@ -1,5 +1,7 @@
 """Small shared test helpers."""
 
+import numpy as np
+
 
 class Spaces:
     """Per-agent spaces without an env."""
@@ -13,3 +15,17 @@ class Spaces:
 
     def action_space(self, agent):
         return self._act[agent]
+
+
+def assert_copy_matches(step, i, agents, reference):
+    """Copy ``i`` of a vector env's ``step`` (obs, rewards, terminated, truncated, info) equals the
+    hand-stepped single env's ``reference`` (obs, state, reward, terminated, truncated, final_obs,
+    final_state)."""
+    obs, rewards, terminated, truncated, info = step
+    o, state, r, te, tr, final_obs, final_state = reference
+    assert rewards[i] == r and terminated[i] == te and truncated[i] == tr
+    np.testing.assert_array_equal(info["state"][i], state)
+    np.testing.assert_array_equal(info["final_state"][i], final_state)
+    for agent in agents:
+        np.testing.assert_array_equal(obs[agent][i], o[agent])
+        np.testing.assert_array_equal(info["final_obs"][agent][i], final_obs[agent])

@@ -14,6 +14,7 @@ from pettingzoo.test import parallel_api_test  # noqa: E402
 import marl_lookahead as ml  # noqa: E402
 from marl_lookahead.envs.smax import MAPS, SMAXEnv, SMAXVecEnv  # noqa: E402
 from marl_lookahead.envs.vector import NonFiniteEnvError, VecParallelEnv  # noqa: E402
+from stubs import assert_copy_matches  # noqa: E402
 
 MAX_STEPS = 16  # random play on 3m ends some episodes by a wipe-out, others at this time limit
 N_ENVS = 3
@@ -212,15 +213,13 @@ def test_native_vector_env_matches_single_envs(vec):
         masks = records[-1][4]["action_masks"]
     expected = _single_reference(11, actions_seq)
     ended, terminations = 0, 0
-    for (obs, rewards, terminated, truncated, info), reference in zip(records, expected):
+    for step, reference in zip(records, expected):
+        _, _, terminated, truncated, info = step
         np.testing.assert_array_equal(info["done"], terminated | truncated)
-        for i, (o, state, r, te, tr, final_obs, final_state, mask, success) in enumerate(reference):
-            assert rewards[i] == r and terminated[i] == te and truncated[i] == tr
-            np.testing.assert_array_equal(info["state"][i], state)
-            np.testing.assert_array_equal(info["final_state"][i], final_state)
+        for i, (*single, mask, success) in enumerate(reference):
+            assert_copy_matches(step, i, vec.possible_agents, single)
+            te, tr = single[3:5]
             for agent in vec.possible_agents:
-                np.testing.assert_array_equal(obs[agent][i], o[agent])
-                np.testing.assert_array_equal(info["final_obs"][agent][i], final_obs[agent])
                 np.testing.assert_array_equal(info["action_masks"][agent][i], mask[agent])
             if success is None:
                 assert np.isnan(info["episode_success"][i])

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 import marl_lookahead as ml
+from stubs import assert_copy_matches
 
 
 def _random_actions(vec, rng):
@@ -49,17 +50,13 @@ def test_vector_env_matches_single_envs(backend, env_id, kwargs):
         expected = _step_by_hand(env_id, n_envs, seed, actions_seq, **kwargs)
         ended = 0
         for actions, reference in zip(actions_seq, expected):
-            obs, rewards, terminated, truncated, info = vec.step(actions)
+            step = vec.step(actions)
+            obs, rewards, terminated, truncated, info = step
             assert rewards.shape == terminated.shape == truncated.shape == (n_envs,)
             np.testing.assert_array_equal(info["done"], terminated | truncated)
-            for i, (o, state, r, te, tr, final_obs, final_state) in enumerate(reference):
-                assert rewards[i] == r and terminated[i] == te and truncated[i] == tr
-                np.testing.assert_array_equal(info["state"][i], state)
-                np.testing.assert_array_equal(info["final_state"][i], final_state)
-                for agent in vec.possible_agents:
-                    np.testing.assert_array_equal(obs[agent][i], o[agent])
-                    np.testing.assert_array_equal(info["final_obs"][agent][i], final_obs[agent])
-                ended += te or tr
+            for i, copy_reference in enumerate(reference):
+                assert_copy_matches(step, i, vec.possible_agents, copy_reference)
+                ended += copy_reference[3] or copy_reference[4]
         assert ended > 0  # the auto-reset path was exercised
 
 
