@@ -1,0 +1,375 @@
+"""The lookahead study (issue 14): HAPPO against lookahead-HAPPO with each lever of LookaheadConfig.
+
+    nohup .venv/bin/python benchmarks/lookahead_study.py > benchmarks/out/lookahead-study.log 2>&1 &
+    .venv/bin/python benchmarks/lookahead_study.py --arms happo,lookahead,scale-auto --seeds 3
+    .venv/bin/python benchmarks/lookahead_study.py --summarize-only      # rewrite the tables, train nothing
+
+One command runs the whole screen (default: every arm of ``ARMS`` on ``mamujoco/HalfCheetah-2x3-v0``,
+300k steps x 3 seeds, seed-major so that all arms' seed 0 finish first, two runs at a time). It is
+resumable: each run checkpoints (``Trainer.save``) at every evaluation into ``<out>/runs/<steps>/<arm>/seed<k>/``
+and writes ``result.json`` when it finishes; a restarted study skips finished runs and resumes
+unfinished ones from their last checkpoint. Arms whose levers the code does not have yet are
+skipped with a message, so a restart picks them up once they exist.
+
+Every run uses the code of one git commit (``--commit``, default HEAD), exported with ``git archive``
+into ``<out>/code/<commit>/`` and put first on the worker's ``sys.path``: uncommitted edits in the
+working tree never leak into a run, and each run records its commit(s).
+
+An arm is ``{"lookahead": bool, "regime": preset regime or None, "config": LookaheadConfig overrides}``;
+``--extra-arms`` JSON adds arms (e.g. the best combination). Every run, plain HAPPO included, runs the
+noise-floor diagnostics every ``--diagnostic-every`` iterations (plain HAPPO: ``lookahead_steps=0``,
+which trains exactly as plain HAPPO and only adds the diagnostics).
+
+After every finished run it rewrites ``benchmarks/results/lookahead-study.csv`` (one row per arm and
+budget: final deterministic return, mean over evaluations = AUC, mean kl_gain and its floor, mean
+step_cosine and its floor, training wall time per real step relative to the plain arm of the same
+regime, over the seeds both finished), ``benchmarks/results/lookahead-study-curves.csv`` (every
+evaluation of every run), ``benchmarks/results/lookahead-study.png`` and
+``<out>/iterations.csv`` (every iteration's ``lookahead/`` logs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from learning import mean_and_stderr, write_csv  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+PLAIN = {"lookahead_steps": 0}
+ARMS: dict[str, dict] = {
+    "happo": {"lookahead": False, "regime": None, "config": {}},
+    "lookahead": {"lookahead": True, "regime": None, "config": {}},
+    "alpha-0.25": {"lookahead": True, "regime": None, "config": {"lookahead_scale": 0.25}},
+    "alpha-0.5": {"lookahead": True, "regime": None, "config": {"lookahead_scale": 0.5}},
+    "ensemble-4": {"lookahead": True, "regime": None, "config": {"lookahead_ensemble": 4}},
+    "rollouts-10x": {"lookahead": True, "regime": None, "config": {"lookahead_rollouts": 10.0}},
+    "shared-order": {
+        "lookahead": True, "regime": None, "config": {"shared_order": True, "first_agent": "start"}
+    },
+    "critic-copy": {"lookahead": True, "regime": None, "config": {"lookahead_critic": "copy"}},
+    "epochs-3": {"lookahead": True, "regime": None, "config": {"lookahead_epochs": 3}},
+    "scale-auto": {"lookahead": True, "regime": None, "config": {"lookahead_scale": "auto"}},
+    "happo-grl2": {"lookahead": False, "regime": "grl2", "config": {}},
+    "lookahead-grl2": {"lookahead": True, "regime": "grl2", "config": {}},
+}  # fmt: skip
+COLUMNS = (
+    "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain", "kl_gain_floor",
+    "step_cosine", "step_cosine_floor", "time_per_step_ratio",
+)  # fmt: skip
+DIAGNOSTICS = ("kl_gain", "kl_gain_floor", "step_cosine", "step_cosine_floor", "scale")
+
+
+# ---------------------------------------------------------------------------------------- code snapshot
+def export_code(commit: str, out: Path) -> tuple[str, Path]:
+    """``git archive`` of ``commit``'s ``marl_lookahead`` package into ``out/code/<full hash>/``."""
+    full = subprocess.check_output(["git", "rev-parse", commit], cwd=ROOT, text=True).strip()
+    target = out / "code" / full
+    if not (target / "marl_lookahead" / "__init__.py").is_file():
+        staging = out / "code" / f".{full}.tmp"
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
+        archive = subprocess.check_output(["git", "archive", full, "marl_lookahead"], cwd=ROOT)
+        subprocess.run(["tar", "-x", "-C", str(staging)], input=archive, check=True)
+        shutil.rmtree(target, ignore_errors=True)
+        staging.rename(target)
+    return full, target
+
+
+def use_code(code: Path) -> None:
+    """Put a code snapshot first on ``sys.path`` (before any ``marl_lookahead`` import)."""
+    if str(code) not in sys.path:
+        sys.path.insert(0, str(code))
+    import marl_lookahead
+
+    if Path(marl_lookahead.__file__).resolve().parent != (code / "marl_lookahead").resolve():
+        raise RuntimeError(f"marl_lookahead was imported from {marl_lookahead.__file__}, not from {code}")
+
+
+def missing_fields(arm: dict, code: Path) -> list[str]:
+    """The arm's LookaheadConfig fields (and preset regime) this code snapshot lacks, checked in a
+    subprocess so the study's own process imports no snapshot."""
+    probe = (
+        "import dataclasses, json, sys; sys.path.insert(0, sys.argv[1]);"
+        "from marl_lookahead.algos import LookaheadConfig, presets;"
+        "names = {f.name for f in dataclasses.fields(LookaheadConfig)};"
+        "arm = json.loads(sys.argv[2]); miss = [k for k in arm['config'] if k not in names];"
+        "miss += [] if arm['regime'] is None or 'regime' in presets.__code__.co_varnames else ['regime'];"
+        "print(json.dumps(miss))"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", probe, str(code), json.dumps(arm)], capture_output=True, text=True, check=True
+    )
+    return json.loads(result.stdout)
+
+
+# ---------------------------------------------------------------------------------------- one run
+def run_dir(out: Path, steps: int, arm: str, seed: int) -> Path:
+    return out / "runs" / str(steps) / arm / f"seed{seed}"
+
+
+def build_trainer(arm: dict, env: str, seed: int, diagnostic_every: int):
+    """A fresh Trainer for ``arm``: the env's preset (with the arm's regime) and its LookaheadConfig."""
+    import dataclasses
+
+    from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, presets
+
+    cfg = presets(env, "happo", regime=arm["regime"]) if arm["regime"] else presets(env, "happo")
+    names = {f.name for f in dataclasses.fields(LookaheadConfig)}
+    lookahead = {**cfg["lookahead"], **arm["config"]}
+    if not arm["lookahead"]:
+        lookahead = {**lookahead, **PLAIN}
+    if "diagnostic_every" in names:
+        lookahead["diagnostic_every"] = diagnostic_every
+    elif not arm["lookahead"]:
+        lookahead = False  # code without diagnostics: plain HAPPO as before
+    return Trainer(
+        env,
+        agent_models(env, seed=seed, **cfg["ppo"]),
+        seed=seed,
+        verbose=0,
+        lookahead=lookahead if lookahead is False else LookaheadConfig(**lookahead),
+        **cfg["trainer"],
+    )
+
+
+def iteration_logs(trainer) -> dict[str, float]:
+    """This iteration's ``lookahead/`` values (the trainer's ``lookahead_logs`` where it has them)."""
+    logs = getattr(trainer, "lookahead_logs", None)
+    if logs is None:
+        logs = {} if trainer.lookahead is None else trainer.lookahead.logs
+    return {k: float(v) for k, v in logs.items() if "/" not in k}  # agent-level keys left out
+
+
+def run_one(
+    arm_name: str, arm: dict, env: str, seed: int, steps: int, eval_every: int, eval_episodes: int,
+    diagnostic_every: int, out: str, commit: str, code: str,
+) -> tuple[str, int, str]:  # fmt: skip
+    """Train (or resume) one run; returns ``(arm, seed, status message)``. Writes ``result.json``."""
+    use_code(Path(code))
+    import torch as th
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from marl_lookahead.algos import Trainer
+
+    th.set_num_threads(1)
+    folder = run_dir(Path(out), steps, arm_name, seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    progress_file, checkpoint = folder / "progress.json", folder / "checkpoint"
+    trainer = None
+    if progress_file.is_file() and checkpoint.is_dir():
+        progress = json.loads(progress_file.read_text())
+        trainer = Trainer.load(checkpoint, verbose=0)
+        if trainer.num_timesteps == progress["curve"][-1]["steps"]:
+            progress["commits"] += [] if commit in progress["commits"] else [commit]
+            resumed = f"resumed at {trainer.num_timesteps} steps"
+        else:  # killed between the checkpoint and the progress file: start over
+            trainer.close()
+            trainer = None
+    if trainer is None:
+        trainer = build_trainer(arm, env, seed, diagnostic_every)
+        progress = {"arm": arm_name, "arm_spec": arm, "env": env, "seed": seed, "commits": [commit],
+                    "curve": [], "iterations": []}  # fmt: skip
+        resumed = "fresh"
+
+    class Recorder(BaseCallback):
+        def _on_step(self) -> bool:
+            progress["iterations"].append({"steps": trainer.num_timesteps, **iteration_logs(trainer),
+                                           **{f"time_{k}": v for k, v in trainer.times.items()}})  # fmt: skip
+            return True
+
+    iteration = trainer.n_envs * trainer.n_steps
+    eval_every = iteration * math.ceil(eval_every / iteration)
+    def evaluate(wall: float) -> None:
+        result = trainer.evaluate(eval_episodes, seed=10_000 + seed)
+        progress["curve"].append({"steps": trainer.num_timesteps, "eval_return": result["mean_return"],
+                                  "wall_s": round(wall, 3)})  # fmt: skip
+        print(f"{arm_name} seed {seed}: {trainer.num_timesteps} steps, return {result['mean_return']:.1f}",
+              flush=True)  # fmt: skip
+
+    try:
+        if not progress["curve"]:
+            evaluate(0.0)
+        while trainer.num_timesteps < steps:
+            tic = time.perf_counter()
+            trainer.learn(eval_every, callback=Recorder())
+            evaluate(progress["curve"][-1]["wall_s"] + time.perf_counter() - tic)  # training time only
+            trainer.save(checkpoint)  # then the progress file: both at the same step count
+            atomic_write(progress_file, json.dumps(progress))
+    finally:
+        trainer.close()
+    atomic_write(folder / "result.json", json.dumps(progress))
+    shutil.rmtree(checkpoint, ignore_errors=True)
+    return arm_name, seed, f"finished ({resumed})"
+
+
+def atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------------------- summaries
+def finished_runs(out: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*/*/seed*/result.json"))]
+
+
+def plain_arm(arm: dict) -> str | None:
+    """The arm whose wall time per step is the reference: plain HAPPO of the same regime."""
+    matches = [n for n, a in ARMS.items() if not a["lookahead"] and a["regime"] == arm["regime"]]
+    return matches[0] if matches else None
+
+
+def summarize(runs: list[dict], env: str, steps: int) -> list[dict]:
+    """One row of ``COLUMNS`` per arm (runs of ``env`` that reached ``steps``)."""
+    runs = [r for r in runs if r["env"] == env and r["curve"][-1]["steps"] >= steps]
+    by_arm: dict[str, dict[int, dict]] = {}
+    for r in runs:
+        by_arm.setdefault(r["arm"], {})[r["seed"]] = r
+    per_step = {arm: {s: r["curve"][-1]["wall_s"] / r["curve"][-1]["steps"] for s, r in seeds.items()}
+                for arm, seeds in by_arm.items()}  # fmt: skip
+    rows = []
+    for arm, seeds in by_arm.items():
+        finals = [r["curve"][-1]["eval_return"] for r in seeds.values()]
+        aucs = [np.mean([c["eval_return"] for c in r["curve"]]) for r in seeds.values()]
+        row = dict(env=env, arm=arm, steps=steps, seeds=len(seeds))
+        row.update(zip(("final_mean", "final_se"), mean_and_stderr(finals)))
+        row.update(zip(("auc_mean", "auc_se"), mean_and_stderr(aucs)))
+        for key in ("kl_gain", "kl_gain_floor", "step_cosine", "step_cosine_floor"):
+            values = [it[key] for r in seeds.values() for it in r["iterations"] if key in it]
+            row[key] = float(np.mean(values)) if values else math.nan
+        ref = plain_arm(next(iter(seeds.values()))["arm_spec"])
+        both = sorted(set(seeds) & set(per_step.get(ref, {})))
+        row["time_per_step_ratio"] = (
+            float(np.mean([per_step[arm][s] for s in both]) / np.mean([per_step[ref][s] for s in both]))
+            if both else math.nan
+        )  # fmt: skip
+        rows.append(row)
+    return rows
+
+
+def write_outputs(out: Path, results: Path, env: str, steps: int) -> list[dict]:
+    runs = finished_runs(out)
+    if not runs:
+        return []
+    rows = summarize(runs, env, steps)
+    results.mkdir(parents=True, exist_ok=True)
+    with open(results / "lookahead-study.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+    curves = [dict(env=r["env"], arm=r["arm"], seed=r["seed"], commit=r["commits"][-1][:12], **c)
+              for r in runs for c in r["curve"]]  # fmt: skip
+    write_csv(results / "lookahead-study-curves.csv", curves)
+    iterations = [dict(arm=r["arm"], seed=r["seed"], **{k: it.get(k, "") for k in ("steps", "active", *DIAGNOSTICS)})
+                  for r in runs for it in r["iterations"]]  # fmt: skip
+    if iterations:
+        write_csv(out / "iterations.csv", iterations)
+    plot(runs, env, results / "lookahead-study.png")
+    return rows
+
+
+def plot(runs: list[dict], env: str, path: Path) -> None:
+    """Mean evaluation curve of each arm over its finished seeds, one standard error shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 5.5))
+    colors = plt.get_cmap("tab20").colors
+    arms = list(dict.fromkeys(r["arm"] for r in runs if r["env"] == env))
+    for i, arm in enumerate(arms):
+        curves = [r["curve"] for r in runs if r["arm"] == arm and r["env"] == env]
+        n = min(len(c) for c in curves)
+        x = np.array([c[k]["steps"] for k in range(n) for c in curves[:1]])
+        y = np.array([[c[k]["eval_return"] for c in curves] for k in range(n)])
+        mean = y.mean(1)
+        se = y.std(1, ddof=1) / np.sqrt(y.shape[1]) if y.shape[1] > 1 else np.zeros(n)
+        ax.plot(x, mean, color=colors[i % 20], label=f"{arm} (n={len(curves)})",
+                ls="--" if ARMS.get(arm, {}).get("lookahead") is False else "-")  # fmt: skip
+        ax.fill_between(x, mean - se, mean + se, color=colors[i % 20], alpha=0.15)
+    ax.set(xlabel="env steps", ylabel="deterministic evaluation return", title=f"{env}: lookahead study")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------- main
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--env", default="mamujoco/HalfCheetah-2x3-v0")
+    parser.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated, from {list(ARMS)} and --extra-arms")
+    parser.add_argument("--extra-arms", type=json.loads, default={},
+                        help='JSON {"name": {"lookahead": true, "regime": null, "config": {...}}}')  # fmt: skip
+    parser.add_argument("--steps", type=int, default=300_000)
+    parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1")
+    parser.add_argument("--eval-every", type=int, default=None, help="default: steps / 20")
+    parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument("--diagnostic-every", type=int, default=4, help="iterations between noise-floor diagnostics")
+    parser.add_argument("--workers", type=int, default=2, help="runs at a time (one core each)")
+    parser.add_argument("--commit", default="HEAD", help="git commit whose marl_lookahead the runs use")
+    parser.add_argument("--out", default="benchmarks/out/lookahead-study")
+    parser.add_argument("--results", default="benchmarks/results")
+    parser.add_argument("--summarize-only", action="store_true")
+    args = parser.parse_args()
+    ARMS.update(args.extra_arms)
+    names = args.arms.split(",")
+    unknown = [n for n in names if n not in ARMS]
+    if unknown:
+        parser.error(f"--arms {unknown} are not arms; use {list(ARMS)} or define them with --extra-arms")
+    out, results = Path(args.out), Path(args.results)
+    if args.summarize_only:
+        for row in write_outputs(out, results, args.env, args.steps):
+            print(row)
+        return
+    commit, code = export_code(args.commit, out)
+    print(f"code: {commit} ({code})", flush=True)
+    available = []
+    for name in names:
+        missing = missing_fields(ARMS[name], code)
+        if missing:
+            print(f"arm {name}: skipped, commit {commit[:12]} lacks {missing}", flush=True)
+        else:
+            available.append(name)
+    eval_every = args.eval_every or max(1, args.steps // 20)
+    jobs = [
+        (name, ARMS[name], args.env, seed, args.steps, eval_every, args.eval_episodes, args.diagnostic_every,
+         str(out), commit, str(code))
+        for seed in range(args.seeds) for name in available
+        if not (run_dir(out, args.steps, name, seed) / "result.json").is_file()
+    ]  # fmt: skip
+    print(f"{len(jobs)} runs to do: " + ", ".join(f"{j[0]}/{j[3]}" for j in jobs), flush=True)
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")  # a fresh interpreter per run, importing the snapshot
+    with ProcessPoolExecutor(args.workers, mp_context=context, max_tasks_per_child=1) as pool:
+        futures = {pool.submit(run_one, *job): job for job in jobs}
+        for future in as_completed(futures):
+            name, seed = futures[future][0], futures[future][3]
+            try:
+                print(f"{name} seed {seed}: {future.result()[2]}", flush=True)
+            except Exception:  # the run stays unfinished; a restart resumes it
+                print(f"{name} seed {seed}: FAILED\n{traceback.format_exc()}", flush=True)
+            write_outputs(out, results, args.env, args.steps)
+    for row in write_outputs(out, results, args.env, args.steps):
+        print(", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
+
+
+if __name__ == "__main__":
+    main()
