@@ -18,6 +18,7 @@ from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, gae, pr
 from marl_lookahead.envs import register
 
 trainer_module = importlib.import_module("marl_lookahead.algos.trainer")
+lookahead_module = importlib.import_module("marl_lookahead.algos.lookahead")
 update_module = importlib.import_module("marl_lookahead.algos.update")  # the package exports update()
 th.set_num_threads(1)
 TARGET = {"toy/TwoVariable-v0": 3.8, "toy/CookPurchaser-v0": 1.0}
@@ -100,16 +101,18 @@ def record_updates(monkeypatch):
     calls = []
     original = trainer_module.update
 
-    def wrapped(start, critic, batch, config, rng, train_critic=True):
-        call = dict(batch=copy.deepcopy(batch), config=config, train_critic=train_critic)
+    def wrapped(start, critic, batch, config, rng, train_critic=True, order=None):
+        call = dict(batch=copy.deepcopy(batch), config=config, train_critic=train_critic, order=order)
         call["start"] = {a: copy.deepcopy(m.policy) for a, m in start.items()}
         call["values"] = (critic.predict(batch.state), critic.predict(batch.next_state))
-        new, stats = original(start, critic, batch, config, rng, train_critic)
+        new, stats = original(start, critic, batch, config, rng, train_critic, order)
         call["new"] = {a: copy.deepcopy(m.policy) for a, m in new.items()}
+        call["order"] = stats.order
         calls.append(call)
         return new, stats
 
-    monkeypatch.setattr(trainer_module, "update", wrapped)
+    monkeypatch.setattr(trainer_module, "update", wrapped)  # the real pass
+    monkeypatch.setattr(lookahead_module, "update", wrapped)  # the lookahead pass
     return calls
 
 
@@ -232,15 +235,16 @@ def test_lookahead_copy_never_changes_real_actors_critic_or_optimizers(monkeypat
     checks = []
     with toy_trainer("toy/TwoVariable-v0", algo, lookahead=True) as trainer:
 
-        def wrapped(start, critic, batch, config, rng, train_critic=True):
+        def wrapped(start, critic, batch, config, rng, train_critic=True, order=None):
             before = digest(trainer)
-            result = original(start, critic, batch, config, rng, train_critic)
+            result = original(start, critic, batch, config, rng, train_critic, order)
             if not train_critic:  # the model phase: its start policies are copies
                 assert all(start[a] is not trainer.models[a] for a in start)
                 checks.append(before == digest(trainer))
             return result
 
         monkeypatch.setattr(trainer_module, "update", wrapped)
+        monkeypatch.setattr(lookahead_module, "update", wrapped)
         trainer.learn(3 * trainer.n_envs)
     assert checks == [True, True]
 

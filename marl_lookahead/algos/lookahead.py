@@ -14,9 +14,12 @@ the dynamics) and pi^k is rolled out and updated in the twin under them.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import json
+import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,18 +27,24 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from marl_lookahead.algos.policies import Agent, action_distribution, env_has_action_masks
+from stable_baselines3.common.utils import ConstantSchedule
+
+from marl_lookahead.algos.critic import CentralCritic
+from marl_lookahead.algos.policies import Agent, action_distribution, clone_models, env_has_action_masks
 from marl_lookahead.algos.returns import ADVANTAGE_MODES
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, env_actions
-from marl_lookahead.algos.update import CLIP_AROUND, UpdateConfig, UpdateStats
-from marl_lookahead.algos.utils import check_positive
+from marl_lookahead.algos.update import CLIP_AROUND, UpdateConfig, UpdateStats, fit_critic, update
+from marl_lookahead.algos.utils import check_positive, timed
 from marl_lookahead.envs.vector import make_vec
 from marl_lookahead.model import BatchedModelEnv, DynamicsEnsemble, FitReport, ReplayBuffer
 from marl_lookahead.model.masks import MaskClassifier
 from marl_lookahead.model.signature import env_method
 
 MODELS = ("learned", "oracle")
+FIRST_AGENT = ("lookahead", "start")
+LOOKAHEAD_CRITIC = ("real", "copy")
 BUFFER_FILE, DYNAMICS_FILE, TWIN_FILE, MASKS_FILE = "buffer.npz", "dynamics.pt", "twin.pt", "mask_model.pt"
+SCALE_FILE = "lookahead_scale.json"
 MASK_FIRST_FIT_STEPS = 500  # gradient steps of the mask classifier's first fit (then fit_steps each)
 _SIZES = (
     "model_rollouts", "model_horizon", "start_window", "buffer_size", "fit_steps", "fit_batch_size",
@@ -82,6 +91,41 @@ class LookaheadConfig:
     :param rho_bar: V-trace truncation of the joint ratio prod_i pi^k_i / mu_i in the TD term.
     :param c_bar: V-trace truncation of the joint ratio in the trace.
     :param advantage: ``"action"`` or ``"lambda"``, see :func:`~marl_lookahead.algos.returns.vtrace`.
+
+    Levers that denoise pi~ (beyond the paper, issue 14; each default is the paper's setting, so
+    :meth:`paper` and the defaults agree until a study measures better ones):
+
+    :param lookahead_rollouts: twin data per lookahead round as a multiple of the real batch
+        (``n_envs * n_steps``): ``ceil(lookahead_rollouts * real batch / model_horizon)`` model
+        trajectories, and the lookahead minibatches grow by the same factor so the lookahead takes the
+        real update's number of gradient steps on less noisy gradients; None: ``model_rollouts``.
+    :param lookahead_epochs: epochs of the lookahead update (None: each agent's ``n_epochs``).
+    :param lookahead_learning_rate: constant learning rate of the lookahead update (None: the agent's).
+    :param lookahead_clip_range: constant PPO clip of the lookahead update (None: the agent's).
+    :param lookahead_ensemble: K >= 1 lookahead policies, each from pi^k on its own twin batch, averaged
+        in parameter space (every policy parameter, log_std included) into pi~.
+    :param lookahead_scale: alpha > 0: the behaviour is mu = pi^k + alpha (pi~ - pi^k) in parameter
+        space (1: mu = pi~, the paper); ``"auto"``: alpha is the bias-corrected EMA (weight
+        ``scale_ema`` on the past) of the measured alpha* = <Delta, Delta~> / |Delta~|^2 (Delta the real
+        step, Delta~ the lookahead step, in pi^k's local KL metric), each measurement clipped to [0, 1];
+        1 until the first measurement. Logged as ``lookahead/scale`` (alpha* as ``scale_star``).
+    :param scale_ema: the EMA's weight on the past for ``lookahead_scale="auto"``, in [0, 1).
+    :param shared_order: HAPPO only: one agent order per iteration, drawn before the lookahead and used
+        by both psi passes (the paper's Algorithm 2); False: each pass draws its own (the paper's
+        pseudo-code is silent; this library's earlier behaviour).
+    :param first_agent: HAPPO only, needs ``shared_order``: ``"start"`` makes the first agent of the
+        order act with pi^k in the real rollout (its lookahead would inform no teammate: agents after
+        it see it through the factor M); ``"lookahead"``: it acts with pi~ like the others.
+    :param lookahead_critic: ``"real"``: pi~'s update reads the real critic; ``"copy"``: a throw-away
+        copy of the critic is first fitted on the twin batch's targets and pi~'s update reads it
+        (MAPPO / HAPPO; the real critic is never changed by the lookahead).
+    :param diagnostic_every: every this many iterations log the noise floor (``lookahead/
+        kl_gain_floor``, ``step_cosine_floor``: two throw-away copies of the real update on the two
+        halves of the real batch, split by env copy; see :mod:`~marl_lookahead.algos.diagnostics`);
+        0 (default, as they cost about one extra actor update): never. They use their own RNG, so
+        training is unchanged; they need ``n_envs >= 2``. With ``lookahead_steps=0`` training is plain
+        and only these diagnostics run. ``step_cosine`` and ``scale_star`` (alpha*) are cheap and logged
+        in every lookahead iteration.
     """
 
     lookahead_steps: int = 1
@@ -106,13 +150,27 @@ class LookaheadConfig:
     rho_bar: float = 1.0
     c_bar: float = 1.0
     advantage: str = "action"
+    lookahead_rollouts: float | None = None
+    lookahead_epochs: int | None = None
+    lookahead_learning_rate: float | None = None
+    lookahead_clip_range: float | None = None
+    lookahead_ensemble: int = 1
+    lookahead_scale: float | str = 1.0
+    scale_ema: float = 0.9
+    shared_order: bool = False
+    first_agent: str = "lookahead"
+    lookahead_critic: str = "real"
+    diagnostic_every: int = 0
 
     def __post_init__(self) -> None:
-        choices = (("model", MODELS), ("clip_around", CLIP_AROUND), ("advantage", ADVANTAGE_MODES))
+        choices = (
+            ("model", MODELS), ("clip_around", CLIP_AROUND), ("advantage", ADVANTAGE_MODES),
+            ("first_agent", FIRST_AGENT), ("lookahead_critic", LOOKAHEAD_CRITIC),
+        )  # fmt: skip
         for name, allowed in choices:
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}={getattr(self, name)!r} is not allowed; use one of {allowed}")
-        for name in ("lookahead_steps", "warmup_steps"):
+        for name in ("lookahead_steps", "warmup_steps", "diagnostic_every"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
                 raise ValueError(f"{name}={value!r} is not allowed; it must be an int >= 0")
@@ -122,12 +180,47 @@ class LookaheadConfig:
             check_positive("first_fit_epochs", self.first_fit_epochs, integer=True)
         if self.max_disagreement is not None:
             check_positive("max_disagreement", self.max_disagreement)
+        for name in ("lookahead_rollouts", "lookahead_learning_rate", "lookahead_clip_range"):
+            if getattr(self, name) is not None:
+                check_positive(name, getattr(self, name))
+        if self.lookahead_epochs is not None:
+            check_positive("lookahead_epochs", self.lookahead_epochs, integer=True)
+        check_positive("lookahead_ensemble", self.lookahead_ensemble, integer=True)
+        if isinstance(self.lookahead_scale, str) and self.lookahead_scale != "auto":
+            raise ValueError(f"lookahead_scale={self.lookahead_scale!r} is not allowed; use a number > 0 or 'auto'")
+        if self.lookahead_scale != "auto":
+            check_positive("lookahead_scale", self.lookahead_scale)
+        if isinstance(self.scale_ema, bool) or not isinstance(self.scale_ema, (int, float)) or not (
+            0 <= self.scale_ema < 1
+        ):
+            raise ValueError(f"scale_ema={self.scale_ema!r} is not allowed; it must be a number in [0, 1)")
+        if not isinstance(self.shared_order, bool):
+            raise ValueError(f"shared_order={self.shared_order!r} is not allowed; use True or False")
+        if self.first_agent == "start" and not self.shared_order:
+            raise ValueError(
+                "first_agent='start' is not allowed with shared_order=False: the first agent of the order is "
+                "only known before the real rollout when one order serves both passes; set shared_order=True"
+            )
         if not isinstance(self.model_kwargs, Mapping):
             raise TypeError(
                 f"model_kwargs={self.model_kwargs!r} is not allowed; use a dict of "
                 "DynamicsEnsemble.for_env arguments"
             )
         self.update_config(UpdateConfig())  # checks is_clip, factor_clip, rho_bar and c_bar
+
+    @classmethod
+    def paper(cls, env_id: str | None = None, **overrides: Any) -> "LookaheadConfig":
+        """The paper's faithful lookahead (Algorithms 1-2): ``env_id``'s preset (class defaults
+        without one) with every denoising lever off: one pi~ on ``model_rollouts`` twin trajectories
+        with the real update's epochs, learning rate and clip, mu = pi~ for every agent, an order
+        per psi pass, the real critic; then ``overrides``."""
+        faithful = dict(
+            lookahead_rollouts=None, lookahead_epochs=None, lookahead_learning_rate=None,
+            lookahead_clip_range=None, lookahead_ensemble=1, lookahead_scale=1.0, shared_order=False,
+            first_agent="lookahead", lookahead_critic="real",
+        )  # fmt: skip
+        base = cls.for_env(env_id) if env_id is not None else cls()
+        return dataclasses.replace(base, **{**faithful, **overrides})
 
     @classmethod
     def for_env(cls, env_id: str, **overrides: Any) -> "LookaheadConfig":
@@ -180,22 +273,36 @@ class Lookahead:
     :param env_id: the trainer's env (a fresh copy serves as the twin's template).
     :param env_kwargs: its keyword arguments.
     :param seed: seeds the dynamics ensemble, the twin's sampling and the oracle copies.
+    :param real_batch_size: real steps per iteration (``n_envs * n_steps``), the unit of
+        ``lookahead_rollouts``.
     """
 
     def __init__(
-        self, config: LookaheadConfig, env_id: str, env_kwargs: dict[str, Any], seed: int | None
+        self,
+        config: LookaheadConfig,
+        env_id: str,
+        env_kwargs: dict[str, Any],
+        seed: int | None,
+        real_batch_size: int | None = None,
     ) -> None:
         from marl_lookahead.envs.registry import make
 
         self.config = config
         self.logs: dict[str, float] = {}
+        self.n_rollouts = config.model_rollouts  # model trajectories per twin batch
+        if config.lookahead_rollouts is not None:
+            if real_batch_size is None:
+                raise ValueError("lookahead_rollouts needs the real batch size (real_batch_size=)")
+            self.n_rollouts = math.ceil(config.lookahead_rollouts * real_batch_size / config.model_horizon)
+        self.real_batch_size = real_batch_size
+        self.scale_state = {"ema": 0.0, "count": 0}  # lookahead_scale="auto": EMA of the measured alpha*
         self.buffer: ReplayBuffer | None = None
         self.dynamics: DynamicsEnsemble | None = None
         self._warned = False
         base_seed = 0 if seed is None else seed
         if config.model == "oracle":
             self.twin = None
-            oracle = make_vec(env_id, config.model_rollouts, seed=base_seed + 1, **env_kwargs)
+            oracle = make_vec(env_id, self.n_rollouts, seed=base_seed + 1, **env_kwargs)
             self.collector: RolloutCollector | None = RolloutCollector(oracle)
             return
         template = make(env_id, **env_kwargs)
@@ -210,7 +317,7 @@ class Lookahead:
             self.dynamics,
             self.buffer,
             horizon=config.model_horizon,
-            batch_size=config.model_rollouts,
+            batch_size=self.n_rollouts,
             start_window=config.start_window,
             sample=config.sample_model,
             max_disagreement=config.max_disagreement,
@@ -247,7 +354,7 @@ class Lookahead:
     def rollout(
         self, policies: Mapping[str, Agent], real: RolloutCollector, rng: np.random.Generator
     ) -> RolloutBatch:
-        """``model_rollouts`` x ``model_horizon`` steps of ``policies`` in the twin, from the newest real
+        """``n_rollouts`` x ``model_horizon`` steps of ``policies`` in the twin, from the newest real
         states (learned: buffer states; oracle: the real envs' current states, when they can be
         copied; ``rng`` seeds the oracle's resets). Records the rollout diagnostics in ``logs``."""
         cfg = self.config
@@ -272,6 +379,81 @@ class Lookahead:
                 clipped_state_fraction=done["clipped"] / batch.size,
             )
         return batch
+
+    def lookahead_policies(
+        self,
+        start: Mapping[str, Agent],
+        critic: CentralCritic | None,
+        real: RolloutCollector,
+        rng: np.random.Generator,
+        config: UpdateConfig,
+        order: Sequence[str] | None,
+        times: dict[str, float],
+    ) -> tuple[dict[str, Agent], UpdateStats]:
+        """One round of pi~ = psi(start, start) on twin data, on throw-away copies of ``start``
+        (``lookahead_epochs``, ``_learning_rate``, ``_clip_range`` and the minibatch size set on the
+        copies); with ``lookahead_ensemble=K`` K copies, each on its own twin batch, averaged in
+        parameter space; with ``lookahead_critic="copy"`` each reads a critic copy first fitted on
+        its batch. ``order``: HAPPO's shared order (None: psi draws one). Returns ``(pi~, the first
+        member's stats)``; adds the phases' wall times to ``times``."""
+        cfg = self.config
+        members, stats = [], None
+        for _ in range(cfg.lookahead_ensemble):
+            with timed(times, "model_rollout"):
+                batch = self.rollout(start, real, rng)
+            with timed(times, "lookahead_update"):
+                reader = critic
+                if cfg.lookahead_critic == "copy":
+                    reader = copy.deepcopy(critic)
+                    self.logs["lookahead_critic_loss"] = fit_critic(start, reader, batch, config, rng)["loss"]
+                clones = self._clones(start, batch.size)
+                member, member_stats = update(clones, reader, batch, config, rng, train_critic=False, order=order)
+            members.append(member)
+            stats = stats or member_stats
+        return average_policies(members), stats
+
+    def _clones(self, start: Mapping[str, Agent], model_batch_size: int) -> dict[str, Agent]:
+        """Throw-away copies of ``start`` with the lookahead update's hyperparameters."""
+        cfg = self.config
+        clones = clone_models(start)
+        for model in clones.values():
+            if cfg.lookahead_epochs is not None:
+                model.n_epochs = cfg.lookahead_epochs
+            if cfg.lookahead_learning_rate is not None:
+                model.lr_schedule = ConstantSchedule(cfg.lookahead_learning_rate)
+            if cfg.lookahead_clip_range is not None:
+                model.clip_range = ConstantSchedule(cfg.lookahead_clip_range)
+            if cfg.lookahead_rollouts is not None:  # as many minibatches as the real update
+                model.batch_size = math.ceil(model.batch_size * model_batch_size / self.real_batch_size)
+        return clones
+
+    @property
+    def scale(self) -> float:
+        """alpha of mu = pi^k + alpha (pi~ - pi^k): ``lookahead_scale``, or its "auto" estimate."""
+        if self.config.lookahead_scale != "auto":
+            return float(self.config.lookahead_scale)
+        ema, count = self.scale_state["ema"], self.scale_state["count"]
+        return 1.0 if count == 0 else ema / (1 - self.config.scale_ema**count)
+
+    def observe_scale(self, alpha_star: float) -> None:
+        """Record one measurement of alpha* (clipped to [0, 1]; NaN ignored) in the "auto" EMA."""
+        if math.isnan(alpha_star):
+            return
+        beta = self.config.scale_ema
+        self.scale_state["ema"] = beta * self.scale_state["ema"] + (1 - beta) * min(1.0, max(0.0, alpha_star))
+        self.scale_state["count"] += 1
+
+    def behaviour(
+        self, start: Mapping[str, Agent], lookahead: Mapping[str, Agent], order: Sequence[str] | None
+    ) -> dict[str, Agent]:
+        """mu for the real rollout: pi^k + alpha (pi~ - pi^k) (pi~ itself at alpha = 1); with
+        ``first_agent="start"`` the order's first agent acts with pi^k."""
+        alpha = self.scale
+        self.logs["scale"] = alpha
+        mu = dict(lookahead) if alpha == 1.0 else interpolate_policies(start, lookahead, alpha)
+        if self.config.first_agent == "start":
+            mu[order[0]] = start[order[0]]
+        return mu
 
     def add(self, batch: RolloutBatch, models: Mapping[str, Agent]) -> None:
         """Add a real batch's valid steps to the buffer, Box actions clipped to what the env received
@@ -352,7 +534,7 @@ class Lookahead:
         after, predicted = action_distributions(new, batch), action_distributions(lookahead, batch)
         gains = []
         for agent in new:
-            to_start, to_lookahead = _kl(after[agent], start[agent]), _kl(after[agent], predicted[agent])
+            to_start, to_lookahead = mean_kl(after[agent], start[agent]), mean_kl(after[agent], predicted[agent])
             gains.append(to_start - to_lookahead)
             self.logs.update({
                 f"{agent}/kl_gain": gains[-1],
@@ -364,7 +546,8 @@ class Lookahead:
     # ------------------------------------------------------------------ checkpoints
     def save(self, path: Path) -> None:
         """Write the buffer (npz), the ensemble, the twin's RNG and the mask classifier, if any
-        (``torch.load(weights_only=True)``)."""
+        (``torch.load(weights_only=True)``), and the "auto" scale's EMA (JSON)."""
+        (path / SCALE_FILE).write_text(json.dumps(self.scale_state))
         if self.buffer is None:
             return
         self.buffer.save(path / BUFFER_FILE)
@@ -374,7 +557,10 @@ class Lookahead:
             th.save(self.mask_model.checkpoint(), path / MASKS_FILE)
 
     def load(self, path: Path) -> None:
-        """Restore :meth:`save`'s files into this (freshly built) lookahead."""
+        """Restore :meth:`save`'s files into this (freshly built) lookahead (a checkpoint from before
+        the "auto" scale existed has no scale file: the EMA starts afresh)."""
+        if (path / SCALE_FILE).is_file():
+            self.scale_state = json.loads((path / SCALE_FILE).read_text())
         if self.buffer is None:
             return
         names = (BUFFER_FILE, DYNAMICS_FILE, TWIN_FILE) + (() if self.mask_model is None else (MASKS_FILE,))
@@ -393,18 +579,21 @@ class Lookahead:
         if self.mask_model is not None:
             self.mask_model.restore(th.load(path / MASKS_FILE, weights_only=True))
 
-    def state_dict(self) -> dict[str, Any] | None:
-        """In-memory copy of the parts an iteration changes before its real update (models and RNG)."""
+    def state_dict(self) -> dict[str, Any]:
+        """In-memory copy of the parts an iteration changes before its real update (models, RNG and
+        the "auto" scale's EMA)."""
         if self.dynamics is None:
-            return None
+            return {"scale": dict(self.scale_state)}
         state = {"dynamics": self.dynamics.state_dict(), "generator": self.twin.generator.get_state()}
+        state["scale"] = dict(self.scale_state)
         if self.mask_model is not None:
             state["mask_model"] = self.mask_model.checkpoint()
         return state
 
-    def load_state_dict(self, state: dict[str, Any] | None) -> None:
+    def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`state_dict`."""
-        if state is not None:
+        self.scale_state = dict(state["scale"])
+        if "dynamics" in state:
             self.dynamics.load_state_dict(state["dynamics"])
             self.twin.generator.set_state(state["generator"])
             if self.mask_model is not None:
@@ -414,6 +603,38 @@ class Lookahead:
         """Close the oracle's env copies."""
         if self.twin is None:
             self.collector.vec_env.close()
+
+
+@th.no_grad()
+def average_policies(members: Sequence[Mapping[str, Agent]]) -> dict[str, Agent]:
+    """The parameter-space mean of K ``{agent: model}`` sets (every floating policy tensor, log_std
+    included), written into the first set's models, which are returned (K = 1: unchanged)."""
+    first = dict(members[0])
+    if len(members) == 1:
+        return first
+    for agent, model in first.items():
+        states = [member[agent].policy.state_dict() for member in members]
+        mean = {
+            key: th.stack([state[key] for state in states]).mean(0) if value.is_floating_point() else value
+            for key, value in states[0].items()
+        }
+        model.policy.load_state_dict(mean)
+    return first
+
+
+@th.no_grad()
+def interpolate_policies(
+    start: Mapping[str, Agent], lookahead: Mapping[str, Agent], alpha: float
+) -> dict[str, Agent]:
+    """Copies of ``lookahead`` whose policy parameters are ``start + alpha (lookahead - start)``."""
+    out = clone_models(lookahead)
+    for agent, model in out.items():
+        begin, end = start[agent].policy.state_dict(), lookahead[agent].policy.state_dict()
+        model.policy.load_state_dict({
+            key: begin[key] + alpha * (end[key] - begin[key]) if end[key].is_floating_point() else end[key]
+            for key in end
+        })  # fmt: skip
+    return out
 
 
 @th.no_grad()
@@ -433,6 +654,7 @@ def action_distributions(
     return out
 
 
-def _kl(p: th.distributions.Distribution, q: th.distributions.Distribution) -> float:
+def mean_kl(p: th.distributions.Distribution, q: th.distributions.Distribution) -> float:
+    """``KL(p || q)`` summed over action dimensions, averaged over the batch."""
     kl = th.distributions.kl_divergence(p, q)
     return float((kl.sum(-1) if kl.dim() > 1 else kl).mean())

@@ -16,9 +16,12 @@ CONFIG_FILES = ("mamujoco.yaml", "toy.yaml", "discrete.yaml")
 _ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
 
-def presets(env_id: str, algo: str = "happo") -> dict[str, dict[str, Any]]:
+def presets(env_id: str, algo: str = "happo", regime: str | None = None) -> dict[str, dict[str, Any]]:
     """The preset for ``env_id``: ``{"ppo": agent_models kwargs, "trainer": Trainer kwargs,
     "lookahead": LookaheadConfig kwargs}``.
+
+    :param regime: a named set of overrides from the preset file's ``regimes`` (e.g. ``"grl2"``, the
+        authors' MA-MuJoCo settings, for plain and lookahead runs alike); None: the task's own preset.
 
     >>> cfg = presets("mamujoco/HalfCheetah-2x3-v0", algo="happo")
     >>> models = agent_models("mamujoco/HalfCheetah-2x3-v0", **cfg["ppo"])
@@ -31,6 +34,11 @@ def presets(env_id: str, algo: str = "happo") -> dict[str, dict[str, Any]]:
     if env_id not in tables:
         raise ValueError(f"no preset for env {env_id!r}; presets exist for {sorted(tables)}")
     preset = copy.deepcopy(tables[env_id])
+    if regime is not None:
+        allowed = _regimes().get(env_id, {})
+        if regime not in allowed:
+            raise ValueError(f"regime={regime!r} is not allowed for {env_id!r}; use None or one of {sorted(allowed)}")
+        preset = _merge(preset, allowed[regime])
     preset["trainer"]["algo"] = algo
     policy_kwargs = preset["ppo"].get("policy_kwargs", {})
     if "activation_fn" in policy_kwargs:
@@ -56,6 +64,17 @@ def _tables() -> dict[str, dict[str, Any]]:
         for env_id, overrides in data["tasks"].items():
             tables[env_id] = _merge(data["defaults"], overrides or {})
     return tables
+
+
+@cache
+def _regimes() -> dict[str, dict[str, dict[str, Any]]]:
+    """``{env_id: {regime: overrides}}``: each file's ``regimes`` apply to every task of that file."""
+    out = {}
+    for name in CONFIG_FILES:
+        data = yaml.safe_load((resources.files("marl_lookahead") / "configs" / name).read_text())
+        for env_id in data["tasks"]:
+            out[env_id] = data.get("regimes", {})
+    return out
 
 
 def _merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:

@@ -31,6 +31,7 @@ from stable_baselines3.common.logger import HumanOutputFormat, Logger, make_outp
 from tqdm.auto import tqdm
 
 from marl_lookahead.algos.critic import CentralCritic
+from marl_lookahead.algos.diagnostics import Diagnostics
 from marl_lookahead.algos.lookahead import Lookahead, LookaheadConfig, action_distributions
 from marl_lookahead.algos.policies import (
     Agent,
@@ -42,7 +43,7 @@ from marl_lookahead.algos.policies import (
     shared_hyperparameters,
 )
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
-from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update
+from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update, update_order
 from marl_lookahead.algos.utils import check_positive, from_json, timed, to_json
 from marl_lookahead.checkpoint import verify_checkpoint, write_checkpoint
 from marl_lookahead.envs.vector import MAKE_VEC_BACKENDS, NonFiniteEnvError, VecParallelEnv, make_vec
@@ -169,9 +170,16 @@ class Trainer:
             self.log_dir, self.log_formats, self.verbose = log_dir, tuple(log_formats), verbose
             self.logger = self._make_logger()
             self.lookahead: Lookahead | None = None
-            if self.lookahead_config is not None and self.lookahead_config.lookahead_steps > 0:
-                self.lookahead = Lookahead(self.lookahead_config, env, self.env_kwargs, seed)
-                self.lookahead_update_config = self.lookahead_config.update_config(self.update_config)
+            self.diagnostics: Diagnostics | None = None  # step diagnostics and the noise floor
+            if self.lookahead_config is not None:
+                self._check_lookahead_algo()
+                if self.lookahead_config.lookahead_steps > 0:
+                    self.lookahead = Lookahead(
+                        self.lookahead_config, env, self.env_kwargs, seed, self.n_envs * self.n_steps
+                    )
+                    self.lookahead_update_config = self.lookahead_config.update_config(self.update_config)
+                if self.lookahead is not None or self.lookahead_config.diagnostic_every > 0:
+                    self.diagnostics = Diagnostics(self.lookahead_config.diagnostic_every, seed)
         except Exception:
             self.vec_env.close()
             raise
@@ -181,6 +189,26 @@ class Trainer:
         self.episodes: deque[tuple[float, int]] = deque(maxlen=stats_window_size)
         self.successes: deque[float] = deque(maxlen=stats_window_size)  # of episodes that report one
         self.nan_checkpoint = nan_checkpoint
+
+    def _check_lookahead_algo(self) -> None:
+        """The lookahead's HAPPO-order options need HAPPO; its critic copy needs a centralized critic."""
+        cfg = self.lookahead_config
+        for name, plain in (("shared_order", False), ("first_agent", "lookahead")):
+            if self.algo != "happo" and getattr(cfg, name) != plain:
+                raise ValueError(
+                    f"lookahead {name}={getattr(cfg, name)!r} is not allowed with algo={self.algo!r}: only "
+                    f"HAPPO updates agents in an order; use {name}={plain!r}"
+                )
+        if cfg.diagnostic_every > 0 and self.n_envs < 2:
+            raise ValueError(
+                f"lookahead diagnostic_every={cfg.diagnostic_every} is not allowed with n_envs={self.n_envs}: the "
+                "noise floor splits the real batch by env copy; use n_envs >= 2 or diagnostic_every=0"
+            )
+        if self.algo == "ippo" and cfg.lookahead_critic == "copy":
+            raise ValueError(
+                "lookahead_critic='copy' is not allowed with algo='ippo': it copies the centralized critic, "
+                "which IPPO does not have; use lookahead_critic='real'"
+            )
 
     def _build_critic(self, critic_kwargs: dict[str, Any], device: str) -> CentralCritic:
         shape = self.vec_env.state_space.shape
@@ -263,17 +291,21 @@ class Trainer:
         active = self.lookahead is not None and self.lookahead.ready(self.num_timesteps)
         if self.lookahead is not None:
             self.lookahead.logs = {"active": float(active)}
+        diagnostics = self.diagnostics
+        if diagnostics is not None:
+            diagnostics.logs = {}
+        order = None  # HAPPO's order, drawn here when the lookahead and the real pass share it
+        if active and self.lookahead_config.shared_order:
+            order = update_order(list(self.models), self.update_config, self.rng)
         if active:
             with timed(self.times, "model_fit"):
                 self.lookahead.fit_model()  # line 4: update the environment model on the buffer
+            lookahead = self.models
             for _ in range(self.lookahead_config.lookahead_steps):  # line 5 (L > 1: paper C.2)
-                with timed(self.times, "model_rollout"):
-                    model_batch = self.lookahead.rollout(behaviour, self.collector, self.rng)
-                with timed(self.times, "lookahead_update"):  # a throw-away copy; the critic is only read
-                    behaviour, lookahead_stats = update(
-                        clone_models(behaviour), self.critic, model_batch, self.update_config, self.rng,
-                        train_critic=False,
-                    )  # fmt: skip
+                lookahead, lookahead_stats = self.lookahead.lookahead_policies(
+                    lookahead, self.critic, self.collector, self.rng, self.update_config, order, self.times
+                )
+            behaviour = self.lookahead.behaviour(self.models, lookahead, order)  # mu (pi~ at scale 1)
             config = self.lookahead_update_config
         callback.on_rollout_start()
         with timed(self.times, "real_rollout"):
@@ -283,16 +315,32 @@ class Trainer:
         self.successes.extend(successes)
         callback.update_locals(locals())
         callback.on_rollout_end()
-        start = action_distributions(self.models, batch) if active else None
+        floor = diagnostics is not None and diagnostics.due(self.iteration)
+        start = action_distributions(self.models, batch) if active or floor else None
+        if floor:
+            with timed(self.times, "diagnostics"):  # throw-away updates on the two halves, own RNG
+                halves = diagnostics.floor_policies(self.models, self.critic, batch, config, order)
         with timed(self.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
-            self.models, stats = update(self.models, self.critic, batch, config, self.rng)
+            self.models, stats = update(self.models, self.critic, batch, config, self.rng, order=order)
         if self.lookahead is not None:
             self.lookahead.add(batch, self.models)  # line 7: add the real trajectories to the buffer
         if active:
             self.lookahead.log_updates(lookahead_stats, stats)
             self.lookahead.log_kl_gain(start, self.models, behaviour, batch)
+            alpha_star = diagnostics.log_steps(start, self.models, lookahead, batch)
+            self.lookahead.observe_scale(alpha_star)  # used by lookahead_scale="auto" from the next one
+        if floor:
+            with timed(self.times, "diagnostics"):
+                diagnostics.log_floor(start, halves, batch)
         self.iteration += 1
         return batch, stats
+
+    @property
+    def lookahead_logs(self) -> dict[str, float]:
+        """The last iteration's ``lookahead/`` values: the lookahead's (twin, kl_gain, scale, ...) and
+        the diagnostics' (step_cosine, scale_star and, when measured, the noise floor)."""
+        logs = {} if self.lookahead is None else dict(self.lookahead.logs)
+        return logs if self.diagnostics is None else {**logs, **self.diagnostics.logs}
 
     def _set_progress(self, end: int) -> None:
         """SB3's schedule clock: progress remaining goes 1 -> 0 over the current ``learn`` call's end."""
@@ -346,9 +394,9 @@ class Trainer:
             log("train/explained_variance", stats.critic["explained_variance"])
         if self.algo == "happo":
             log("train/order", " ".join(stats.order), exclude=("tensorboard", "csv"))
-        if self.lookahead is not None:
-            for key, value in self.lookahead.logs.items():
-                log(f"lookahead/{key}", value)
+        for key, value in self.lookahead_logs.items():
+            log(f"lookahead/{key}", value)
+        if self.lookahead is not None or self.diagnostics is not None:
             for phase, seconds in self.times.items():
                 log(f"lookahead/time_{phase}", seconds)
 
@@ -435,7 +483,10 @@ class Trainer:
                 model.save(folder / f"{agent}.zip")
             if self.critic is not None:
                 th.save(self.critic.checkpoint(), folder / CRITIC_FILE)
-            th.save({"torch": th.get_rng_state(), "numpy": self.rng.bit_generator.state}, folder / RNG_FILE)
+            rngs = {"torch": th.get_rng_state(), "numpy": self.rng.bit_generator.state}
+            if self.diagnostics is not None:
+                rngs["diagnostics"] = self.diagnostics.rng.bit_generator.state
+            th.save(rngs, folder / RNG_FILE)
             np.savez(folder / COLLECTOR_FILE, **resume["collector"])
             envs = None if resume["envs"] is None else [to_json(snapshot) for snapshot in resume["envs"]]
             (folder / ENV_STATES_FILE).write_text(json.dumps(envs))
@@ -496,6 +547,8 @@ class Trainer:
         trainer._restore_resume_state(resume)
         rng_state = th.load(path / RNG_FILE, weights_only=True)
         trainer.rng.bit_generator.state = rng_state["numpy"]
+        if trainer.diagnostics is not None and "diagnostics" in rng_state:
+            trainer.diagnostics.rng.bit_generator.state = rng_state["diagnostics"]
         th.set_rng_state(rng_state["torch"])  # last: PPO.load reseeds the global RNG
         return trainer
 

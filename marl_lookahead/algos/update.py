@@ -21,7 +21,7 @@ start_i and, at sampling time, mu_i) is the masked one, under the mask stored wi
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -120,6 +120,7 @@ def update(
     config: UpdateConfig,
     rng: np.random.Generator,
     train_critic: bool = True,
+    order: Sequence[str] | None = None,
 ) -> tuple[dict[str, Agent], UpdateStats]:
     """psi(mu, pi^k): update ``start_policies`` (pi^k, changed in place) on ``batch`` sampled by mu.
 
@@ -132,20 +133,15 @@ def update(
     :param critic: the centralized critic (MAPPO / HAPPO); None for IPPO.
     :param rng: draws the HAPPO order and the minibatches.
     :param train_critic: fit the critic (IPPO: the value heads) on the V-trace targets.
+    :param order: HAPPO's update order (a permutation of the agents), e.g. one drawn once per iteration
+        and shared by the lookahead and the real pass; None: ``config.fixed_order`` or a fresh random
+        permutation from ``rng``. Only HAPPO has an order (an error otherwise).
     :return: ``(new_policies, stats)``; ``new_policies`` are the ``start_policies`` objects, updated.
     """
     agents = list(start_policies)
-    _check_inputs(start_policies, critic, batch, config)
-    data = {agent: _agent_tensors(start_policies[agent], batch, agent) for agent in agents}
-    mu_logp = {agent: data[agent][2] for agent in agents}
-    start_logp = {
-        agent: _log_prob(start_policies[agent], data[agent][0], data[agent][1], data[agent][3])
-        for agent in agents
-    }
-
+    _check_inputs(start_policies, critic, batch, config, order)
+    data, mu_logp, start_logp, log_rho = _batch_log_probs(start_policies, batch)
     # V-trace of pi^k from data of mu, with the joint ratio rho = prod_i start_i / mu_i
-    log_rho = sum((start_logp[a] - mu_logp[a]).double().cpu().numpy() for a in agents)
-    log_rho = log_rho.reshape(batch.reward.shape)
     values, estimates = _value_estimates(start_policies, critic, batch, log_rho, config)
     rho = np.exp(log_rho)
     stats = UpdateStats(rho={"mean": float(rho.mean()), "max": float(rho.max())})
@@ -156,9 +152,8 @@ def update(
     def rows(x: th.Tensor) -> th.Tensor:
         return x[keep.to(x.device)]
 
-    order = agents
-    if config.algo == "happo" and not config.fixed_order:
-        order = [agents[i] for i in rng.permutation(len(agents))]
+    if order is None:
+        order = update_order(agents, config, rng)
     stats.order = list(order)
     factor = th.ones(batch.size, dtype=th.float64)  # M: prod over agents updated so far of new_j / mu_j
     for agent in order:
@@ -197,12 +192,57 @@ def update(
     return dict(start_policies), stats
 
 
+def update_order(agents: Sequence[str], config: UpdateConfig, rng: np.random.Generator) -> list[str]:
+    """The order psi updates ``agents`` in: a random permutation from ``rng`` for HAPPO (its
+    ``possible_agents`` order with ``fixed_order``); MAPPO / IPPO update all at once (listed as given)."""
+    if config.algo == "happo" and not config.fixed_order:
+        return [agents[i] for i in rng.permutation(len(agents))]
+    return list(agents)
+
+
+def fit_critic(
+    start_policies: Mapping[str, Agent],
+    critic: CentralCritic,
+    batch: RolloutBatch,
+    config: UpdateConfig,
+    rng: np.random.Generator,
+) -> dict[str, float]:
+    """Fit the centralized ``critic`` alone on ``batch``'s V-trace targets of ``start_policies`` (the
+    critic part of psi, e.g. a lookahead copy of the critic fitted on twin data); returns its stats."""
+    if config.algo == "ippo":
+        raise ValueError("fit_critic needs a centralized critic; algo='ippo' trains the agents' value heads")
+    _check_inputs(start_policies, critic, batch, config, None)
+    log_rho = _batch_log_probs(start_policies, batch)[3]
+    values, estimates = _value_estimates(start_policies, critic, batch, log_rho, config)
+    return _fit_values(critic, batch, values, estimates, UpdateStats(), config, rng)
+
+
+def _batch_log_probs(start_policies: Mapping[str, Agent], batch: RolloutBatch) -> tuple[dict, dict, dict, np.ndarray]:
+    """Per agent: the flat tensors of :func:`_agent_tensors`, mu's and pi^k's log-probs of the batch
+    actions; and the ``(T, n)`` log joint ratio log prod_i start_i / mu_i."""
+    agents = list(start_policies)
+    data = {agent: _agent_tensors(start_policies[agent], batch, agent) for agent in agents}
+    mu_logp = {agent: data[agent][2] for agent in agents}
+    start_logp = {
+        agent: _log_prob(start_policies[agent], data[agent][0], data[agent][1], data[agent][3])
+        for agent in agents
+    }
+    log_rho = sum((start_logp[a] - mu_logp[a]).double().cpu().numpy() for a in agents)
+    return data, mu_logp, start_logp, log_rho.reshape(batch.reward.shape)
+
+
 def _check_inputs(
     start_policies: Mapping[str, Agent],
     critic: CentralCritic | None,
     batch: RolloutBatch,
     config: UpdateConfig,
+    order: Sequence[str] | None,
 ) -> None:
+    if order is not None and (config.algo != "happo" or sorted(order) != sorted(start_policies)):
+        raise ValueError(
+            f"order={list(order)!r} is not allowed: it must be a permutation of {sorted(start_policies)} "
+            f"and only HAPPO has an update order (algo={config.algo!r})"
+        )
     if (critic is None) != (config.algo == "ippo"):
         raise ValueError(f"algo={config.algo!r} needs {'no critic' if config.algo == 'ippo' else 'a critic'}")
     if set(batch.agents) != set(start_policies):

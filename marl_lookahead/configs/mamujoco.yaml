@@ -50,3 +50,13 @@ tasks:
   mamujoco/Hopper-3x1-v0:
     ppo: {clip_range: 0.05, n_epochs: 10}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, n_epochs: 10}}
+
+# Named regimes, applied on top of a task's preset with presets(env, algo, regime=...), to plain and
+# lookahead runs alike. grl2: the authors' MA-MuJoCo settings (xlnwel/grl2-jax configs/ma_mujoco.yaml as
+# read): 5 epochs x 40 minibatches (batch_size 100 of the 4000-step iteration), clip 0.2 for actors and
+# critic, 800 x 10 model rollouts, 5 lookahead epochs.
+regimes:
+  grl2:
+    ppo: {n_epochs: 5, batch_size: 100, clip_range: 0.2}
+    trainer: {critic_kwargs: {n_epochs: 5, batch_size: 100, clip_range_vf: 0.2}}
+    lookahead: {model_rollouts: 800, model_horizon: 10, lookahead_epochs: 5}
