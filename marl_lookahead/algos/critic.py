@@ -57,8 +57,9 @@ class CentralCritic(nn.Module):
     :param net_arch: hidden layer sizes.
     :param activation: ``"tanh"`` or ``"relu"``.
     :param learning_rate: Adam step size (constant).
-    :param n_epochs: passes over the batch per update.
-    :param batch_size: minibatch size (the last minibatch of an epoch may be smaller).
+    :param n_epochs: passes over the batch per update (the :class:`Trainer` defaults it to the agents').
+    :param batch_size: minibatch size (the last minibatch of an epoch may be smaller; the
+        :class:`Trainer` defaults it to the agents' ``batch_size``).
     :param max_grad_norm: gradient-norm clip per step.
     :param value_norm: regress targets normalized by their running mean and std.
     :param clip_range_vf: if set, clipped value loss: the prediction may move at most this far (in

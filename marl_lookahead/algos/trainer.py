@@ -81,6 +81,10 @@ class Trainer:
         :class:`LookaheadConfig` or a dict of its fields (overriding those defaults); with
         ``lookahead_steps=0`` training is exactly plain.
     :param critic_kwargs: arguments of :class:`CentralCritic` (``net_arch``, ``learning_rate``, ...).
+        ``n_epochs`` and ``batch_size`` left out follow the agents, as SB3 trains its value head in
+        the policy's own epochs and minibatches: the agents' ``n_epochs`` / ``batch_size`` when they
+        all agree, else the first agent's (in ``possible_agents`` order) with a warning. Which fields
+        were taken from the agents is :attr:`critic_from_agents` and is recorded in checkpoints.
     :param env_kwargs: passed to :func:`marl_lookahead.make` for every env copy (JSON-serializable).
     :param vec_backend: ``None`` (the env's default: its native vector env where it registers one, such
         as SMAX's jitted one, else ``"sync"``), ``"sync"``, ``"async"`` (subprocesses) or ``"native"``.
@@ -166,6 +170,7 @@ class Trainer:
             check_positive("n_steps", shared["n_steps"], integer=True)
             self.n_steps = int(shared["n_steps"])
             self.update_config = UpdateConfig(algo, shared["gamma"], shared["gae_lambda"], self.fixed_order)
+            self.critic_from_agents: dict[str, int] = {}  # critic fields defaulted to the agents' values
             self.critic = None if algo == "ippo" else self._build_critic(critic_kwargs or {}, device)
             self.log_dir, self.log_formats, self.verbose = log_dir, tuple(log_formats), verbose
             self.logger = self._make_logger()
@@ -214,7 +219,8 @@ class Trainer:
         shape = self.vec_env.state_space.shape
         if len(shape) != 1:
             raise ValueError(f"the env's state_space must be flat (S,) for the critic, got shape {shape}")
-        return CentralCritic(shape[0], device=device, **critic_kwargs)
+        self.critic_from_agents = critic_defaults_from_agents(self.models, critic_kwargs)
+        return CentralCritic(shape[0], device=device, **{**critic_kwargs, **self.critic_from_agents})
 
     def _make_logger(self) -> Logger:
         formats = [f for f in self.log_formats if f != "stdout" or self.verbose > 0]
@@ -468,6 +474,7 @@ class Trainer:
             iteration=self.iteration,
             episodes=list(self.episodes),
             successes=list(self.successes),
+            critic_from_agents=self.critic_from_agents,  # record only: config's critic_kwargs hold them
         )
         try:
             text = json.dumps(state, indent=2)
@@ -536,6 +543,7 @@ class Trainer:
         if trainer.lookahead is not None:
             trainer.lookahead.load(path)
         trainer.num_timesteps, trainer.iteration = state["num_timesteps"], state["iteration"]
+        trainer.critic_from_agents = state.get("critic_from_agents", {})  # now explicit in critic_kwargs
         trainer.episodes.extend(tuple(e) for e in state["episodes"])
         trainer.successes.extend(state.get("successes", []))
         envs = json.loads((path / ENV_STATES_FILE).read_text())
@@ -637,6 +645,27 @@ class Trainer:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+CRITIC_FOLLOWS_AGENTS = ("n_epochs", "batch_size")  # CentralCritic fields defaulted to the agents'
+
+
+def critic_defaults_from_agents(models: Mapping[str, Agent], critic_kwargs: Mapping[str, Any]) -> dict[str, int]:
+    """The :class:`CentralCritic` ``n_epochs`` / ``batch_size`` that ``critic_kwargs`` leaves out, taken
+    from the agents (their common value; when they differ, the first agent's, with a warning)."""
+    chosen = {}
+    for name in CRITIC_FOLLOWS_AGENTS:
+        if name in critic_kwargs:
+            continue
+        values = {agent: int(getattr(model, name)) for agent, model in models.items()}
+        first, value = next(iter(values.items()))
+        if len(set(values.values())) > 1:
+            warnings.warn(
+                f"the agents' {name} differ ({values}); the centralized critic uses {first}'s {name}={value} "
+                f"(pass critic_kwargs={{{name!r}: ...}} to choose)", stacklevel=4,
+            )
+        chosen[name] = value
+    return chosen
 
 
 def _lookahead_config(

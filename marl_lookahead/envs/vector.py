@@ -25,7 +25,7 @@ from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
 from gymnasium.vector.async_vector_env import AsyncState
 from pettingzoo import ParallelEnv
 
-BACKENDS = ("sync", "async")  # the backends of VecParallelEnv (Python-level copies)
+BACKENDS = ("sync", "async", "ray")  # the backends of VecParallelEnv (Python-level copies)
 NATIVE_BACKEND = "native"  # an env's own vector env, registered as its spec's vector_entry_point
 MAKE_VEC_BACKENDS = (*BACKENDS, NATIVE_BACKEND)
 ON_NON_FINITE = ("ignore", "reset", "raise")
@@ -34,13 +34,14 @@ ON_NON_FINITE = ("ignore", "reset", "raise")
 class EnvWorkerError(RuntimeError):
     """An env copy raised an exception or its worker process died; the vector env is closed.
 
-    :ivar index: the env copy (None when unknown).
+    :ivar index: the env copy (None when unknown); ``indices``: all the copies concerned.
     :ivar worker_traceback: the traceback text from the worker process (async backend), else None.
     """
 
-    def __init__(self, message: str, index: int | None = None) -> None:
+    def __init__(self, message: str, index: int | None = None, indices: list[int] | None = None) -> None:
         super().__init__(message)
         self.index, self.worker_traceback = index, None
+        self.indices = list(indices) if indices is not None else ([] if index is None else [index])
 
 
 class EnvTimeoutError(TimeoutError):
@@ -232,6 +233,16 @@ class VecParallelEnv(NonFiniteChecks):
     multithreaded and deadlocks in a forked child), else the platform default;
     :attr:`start_method` is the one used (None for sync).
 
+    Ray actors (``backend="ray"``, :mod:`marl_lookahead.envs.ray_vector`): the copies live in Ray
+    actors of ``envs_per_actor`` copies each (default 1), on the running Ray, else the cluster at
+    ``address`` / ``RAY_ADDRESS``, else an embedded one. An actor that dies or hangs past
+    ``step_timeout`` is restarted up to ``max_restarts`` times; with ``on_worker_failure="restart"``
+    its copies are re-created and reset, and the lost step comes back truncated with reward 0 and
+    ``info["worker_restarted"]`` (bool ``(n,)``) True for them (:attr:`worker_restarts` counts the
+    restarts); ``"raise"`` raises :class:`EnvWorkerError` / :class:`EnvTimeoutError` naming the copies.
+    ``start_method`` is that of env worker processes started inside the actors: ``"forkserver"``
+    (default where the platform has it) or ``"spawn"``, never ``"fork"``.
+
     Non-finite numbers: ``info["non_finite"]`` (bool ``(n,)``) marks the copies whose obs, state or
     reward (or final obs/state) held NaN/inf in this step, and :attr:`non_finite_count` counts them.
     ``on_non_finite="ignore"`` (default) passes the numbers on; ``"reset"`` resets those copies, so
@@ -250,6 +261,10 @@ class VecParallelEnv(NonFiniteChecks):
         step_timeout: float | None = None,
         on_non_finite: str = "ignore",
         start_method: str | None = None,
+        envs_per_actor: int | None = None,
+        on_worker_failure: str = "restart",
+        max_restarts: int = 3,
+        address: str | None = None,
     ):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -261,11 +276,12 @@ class VecParallelEnv(NonFiniteChecks):
                 raise ValueError(
                     f"step_timeout must be a positive number of seconds or None, got {step_timeout!r}"
                 )
-            if backend != "async":
+            if backend == "sync":
                 raise ValueError(
-                    f"step_timeout={step_timeout!r} needs backend='async' (an env stepped in this "
+                    f"step_timeout={step_timeout!r} needs backend='async' or 'ray' (an env stepped in this "
                     "process cannot be interrupted), got backend='sync'"
                 )
+        _check_ray_options(backend, envs_per_actor, on_worker_failure, max_restarts, address)
         self.start_method = _worker_start_method(start_method, backend)
         probe = env_fns[0]()
         self.possible_agents = list(probe.possible_agents)
@@ -279,9 +295,17 @@ class VecParallelEnv(NonFiniteChecks):
         finally:
             probe.close()
         self.backend, self.step_timeout, self.on_non_finite = backend, step_timeout, on_non_finite
-        joint_fns = [_JointFactory(fn, i, in_worker=backend == "async") for i, fn in enumerate(env_fns)]
+        joint_fns = [_JointFactory(fn, i, in_worker=backend != "sync") for i, fn in enumerate(env_fns)]
         if backend == "sync":
             self._vec = SyncVectorEnv(joint_fns, autoreset_mode=AutoresetMode.SAME_STEP)
+        elif backend == "ray":
+            from marl_lookahead.envs.ray_vector import RayVectorEnv
+
+            self._vec = RayVectorEnv(
+                joint_fns, envs_per_actor or 1, seed=seed, step_timeout=step_timeout,
+                on_worker_failure=on_worker_failure, max_restarts=max_restarts, address=address,
+                start_method=self.start_method,
+            )
         else:
             self._vec = _AsyncVectorEnv(
                 joint_fns, autoreset_mode=AutoresetMode.SAME_STEP, context=self.start_method
@@ -292,6 +316,11 @@ class VecParallelEnv(NonFiniteChecks):
 
     def observation_space(self, agent: str) -> spaces.Space:
         return self._observation_spaces[agent]
+
+    @property
+    def worker_restarts(self) -> int:
+        """Env actors restarted so far (``backend="ray"``; 0 on the other backends)."""
+        return getattr(self._vec, "worker_restarts", 0)
 
     def action_space(self, agent: str) -> spaces.Space:
         return self._action_spaces[agent]
@@ -391,7 +420,7 @@ class VecParallelEnv(NonFiniteChecks):
             self._shut_down()
             raise
         except (EOFError, OSError) as error:  # a worker's pipe broke: the process died
-            if self.backend == "sync":
+            if self.backend != "async":
                 raise
             dead = self._dead_workers()
             self._shut_down()
@@ -410,28 +439,12 @@ class VecParallelEnv(NonFiniteChecks):
 
     def _shut_down(self) -> None:
         """Close after a fault; on the async backend kill the workers instead of asking them to stop."""
-        if self.backend == "sync":
-            self._vec.close()
-        else:
+        if self.backend == "async":
             self._vec.kill_workers()
 
     # ------------------------------------------------------------------ inputs and numbers
     def _check_actions(self, actions: Any) -> dict[str, np.ndarray]:
-        """The batched actions as arrays; ``ValueError`` naming the agent, env and allowed values."""
-        if not isinstance(actions, Mapping):
-            raise ValueError(
-                f"actions must be a dict {{agent: array (n, ...)}}, got {type(actions).__name__}"
-            )
-        missing = [agent for agent in self.possible_agents if agent not in actions]
-        if missing:
-            raise ValueError(f"actions are missing agents {missing}; expected keys {self.possible_agents}")
-        unknown = [agent for agent in actions if agent not in self._action_spaces]
-        if unknown:
-            raise ValueError(f"actions have unknown agents {unknown}; expected keys {self.possible_agents}")
-        return {
-            agent: batch_action(agent, actions[agent], self._action_spaces[agent], self.num_envs)
-            for agent in self.possible_agents
-        }
+        return batch_actions(actions, self.possible_agents, self._action_spaces, self.num_envs)
 
     def _reset_copies(
         self, mask: np.ndarray, obs: dict[str, np.ndarray], state: np.ndarray
@@ -500,6 +513,21 @@ def infos_have_action_masks(infos: Mapping[str, Mapping[str, Any]], agents: list
 
 def batch_action(agent: str, action: Any, space: spaces.Space, n: int) -> np.ndarray:
     """One agent's actions for ``n`` copies, checked against its single-env space."""
+def batch_actions(actions: Any, agents: list[str], action_spaces: Mapping[str, spaces.Space], n: int
+                  ) -> dict[str, np.ndarray]:
+    """The batched actions ``{agent: (n, ...)}`` as arrays; ``ValueError`` naming the agent, env and
+    allowed values."""
+    if not isinstance(actions, Mapping):
+        raise ValueError(f"actions must be a dict {{agent: array (n, ...)}}, got {type(actions).__name__}")
+    missing = [agent for agent in agents if agent not in actions]
+    if missing:
+        raise ValueError(f"actions are missing agents {missing}; expected keys {agents}")
+    unknown = [agent for agent in actions if agent not in action_spaces]
+    if unknown:
+        raise ValueError(f"actions have unknown agents {unknown}; expected keys {agents}")
+    return {agent: batch_action(agent, actions[agent], action_spaces[agent], n) for agent in agents}
+
+
     try:
         array = np.asarray(action)
     except Exception as error:  # e.g. ragged nested lists
@@ -540,10 +568,37 @@ def _exit_reason(code: int | None) -> str:
 
 
 def _worker_start_method(start_method: str | None, backend: str) -> str | None:
-    """The checked start method of the async workers (see :class:`VecParallelEnv`); None for sync."""
+    """The checked start method of the async workers, or of env worker processes inside Ray actors (see
+    :class:`VecParallelEnv`); None for sync."""
+def _check_ray_options(backend: str, envs_per_actor: int | None, on_worker_failure: str, max_restarts: int,
+                       address: str | None) -> None:
+    """The Ray actor options of :class:`VecParallelEnv` (non-default values need ``backend="ray"``)."""
+    from marl_lookahead.envs.ray_vector import ON_WORKER_FAILURE
+
+    if envs_per_actor is not None and (not isinstance(envs_per_actor, (int, np.integer)) or
+                                       isinstance(envs_per_actor, bool) or envs_per_actor < 1):
+        raise ValueError(f"envs_per_actor must be None or a positive integer, got {envs_per_actor!r}")
+    if on_worker_failure not in ON_WORKER_FAILURE:
+        raise ValueError(f"on_worker_failure must be one of {ON_WORKER_FAILURE}, got {on_worker_failure!r}")
+    if isinstance(max_restarts, bool) or not isinstance(max_restarts, int) or max_restarts < -1:
+        raise ValueError(f"max_restarts must be an integer >= -1 (-1: unlimited), got {max_restarts!r}")
+    if backend != "ray":
+        for name, value, default in (("envs_per_actor", envs_per_actor, None), ("address", address, None),
+                                     ("on_worker_failure", on_worker_failure, "restart"),
+                                     ("max_restarts", max_restarts, 3)):
+            if value != default:
+                raise ValueError(f"{name}={value!r} needs backend='ray', got backend={backend!r}")
+
+
     allowed = tuple(multiprocessing.get_all_start_methods())
     if start_method is not None:
         if backend != "async":
+    if backend == "ray":
+        safe = tuple(m for m in ("forkserver", "spawn") if m in allowed)
+        if start_method is not None and start_method not in safe:
+            raise ValueError(f"start_method for env processes inside Ray actors must be None or one of {safe} "
+                             f"(a forked child of a Ray worker can hang), got {start_method!r}")
+        return start_method or safe[0]
             raise ValueError(f"start_method={start_method!r} needs backend='async', got backend={backend!r}")
         if start_method not in allowed:
             raise ValueError(f"start_method must be None or one of {allowed}, got {start_method!r}")
@@ -603,15 +658,16 @@ class _JointFactory:
 
 
 class _RegisteredEnvFactory:
-    """Picklable ``() -> make(env_id, **kwargs)``."""
+    """Picklable ``() -> make(env_id, **kwargs)``; carries the env's spec, so that an id registered only
+    in this process also builds in worker processes and Ray actors."""
 
     def __init__(self, env_id: str, kwargs: dict[str, Any]) -> None:
         self.env_id, self.kwargs = env_id, kwargs
 
-    def __call__(self) -> ParallelEnv:
-        from marl_lookahead.envs.registry import make
+        self.env_id, self.kwargs, self.spec = env_id, kwargs, spec(env_id)
 
-        return make(self.env_id, **self.kwargs)
+    def __call__(self) -> ParallelEnv:
+        return self.spec.make(**self.kwargs)
 
 
 def make_vec(
@@ -625,15 +681,21 @@ def make_vec(
     start_method: str | None = None,
     **env_kwargs: Any,
 ) -> VecParallelEnv:
+    envs_per_actor: int | None = None,
+    on_worker_failure: str = "restart",
+    max_restarts: int = 3,
+    address: str | None = None,
     """``n_envs`` copies of the registered env ``env_id``, stepped together.
 
     ``backend``: ``"sync"`` (copies stepped in this process), ``"async"`` (one worker process per
-    copy), ``"native"`` (the env's own vector env, e.g. SMAX's one jitted, vmapped call; only for
+    copy), ``"ray"`` (copies in Ray actors of ``envs_per_actor`` copies each, on the running Ray, the
+    cluster at ``address`` / ``RAY_ADDRESS`` or an embedded one), ``"native"`` (the env's own vector env, e.g. SMAX's one jitted, vmapped call; only for
     envs registered with a ``vector_entry_point``) or None: ``"native"`` where the env has one, else
     ``"sync"``. Every backend returns the :class:`VecParallelEnv` duck type.
 
     ``seed`` seeds copy ``i`` with ``seed + i`` at the first :meth:`VecParallelEnv.reset`;
-    ``step_timeout`` and ``start_method`` (async only) and ``on_non_finite`` are described at
+    ``step_timeout``, ``start_method`` (async, ray), ``on_non_finite`` and the Ray actor options
+    ``envs_per_actor``, ``on_worker_failure``, ``max_restarts``, ``address`` are described at
     :class:`VecParallelEnv`;
     ``env_kwargs`` go to :func:`marl_lookahead.make` (or to the native vector env).
     """
@@ -654,5 +716,7 @@ def make_vec(
                 raise ValueError(f"{name}={value!r} needs backend='async', got backend='native'")
         return env_spec.make_vec(int(n_envs), seed=seed, on_non_finite=on_non_finite, **env_kwargs)
     factory = _RegisteredEnvFactory(env_id, env_kwargs)
+        _check_ray_options(NATIVE_BACKEND, envs_per_actor, on_worker_failure, max_restarts, address)
     return VecParallelEnv([factory] * int(n_envs), backend=backend, seed=seed, step_timeout=step_timeout,
-                          on_non_finite=on_non_finite, start_method=start_method)
+                          on_non_finite=on_non_finite, start_method=start_method, envs_per_actor=envs_per_actor,
+                          on_worker_failure=on_worker_failure, max_restarts=max_restarts, address=address)
