@@ -441,6 +441,8 @@ class VecParallelEnv(NonFiniteChecks):
         """Close after a fault; on the async backend kill the workers instead of asking them to stop."""
         if self.backend == "async":
             self._vec.kill_workers()
+        else:
+            self._vec.close()
 
     # ------------------------------------------------------------------ inputs and numbers
     def _check_actions(self, actions: Any) -> dict[str, np.ndarray]:
@@ -511,8 +513,6 @@ def infos_have_action_masks(infos: Mapping[str, Mapping[str, Any]], agents: list
     return all(flags.values())
 
 
-def batch_action(agent: str, action: Any, space: spaces.Space, n: int) -> np.ndarray:
-    """One agent's actions for ``n`` copies, checked against its single-env space."""
 def batch_actions(actions: Any, agents: list[str], action_spaces: Mapping[str, spaces.Space], n: int
                   ) -> dict[str, np.ndarray]:
     """The batched actions ``{agent: (n, ...)}`` as arrays; ``ValueError`` naming the agent, env and
@@ -528,6 +528,8 @@ def batch_actions(actions: Any, agents: list[str], action_spaces: Mapping[str, s
     return {agent: batch_action(agent, actions[agent], action_spaces[agent], n) for agent in agents}
 
 
+def batch_action(agent: str, action: Any, space: spaces.Space, n: int) -> np.ndarray:
+    """One agent's actions for ``n`` copies, checked against its single-env space."""
     try:
         array = np.asarray(action)
     except Exception as error:  # e.g. ragged nested lists
@@ -567,9 +569,6 @@ def _exit_reason(code: int | None) -> str:
     return f"exit code {code}"
 
 
-def _worker_start_method(start_method: str | None, backend: str) -> str | None:
-    """The checked start method of the async workers, or of env worker processes inside Ray actors (see
-    :class:`VecParallelEnv`); None for sync."""
 def _check_ray_options(backend: str, envs_per_actor: int | None, on_worker_failure: str, max_restarts: int,
                        address: str | None) -> None:
     """The Ray actor options of :class:`VecParallelEnv` (non-default values need ``backend="ray"``)."""
@@ -590,15 +589,18 @@ def _check_ray_options(backend: str, envs_per_actor: int | None, on_worker_failu
                 raise ValueError(f"{name}={value!r} needs backend='ray', got backend={backend!r}")
 
 
+def _worker_start_method(start_method: str | None, backend: str) -> str | None:
+    """The checked start method of the async workers, or of env worker processes inside Ray actors (see
+    :class:`VecParallelEnv`); None for sync."""
     allowed = tuple(multiprocessing.get_all_start_methods())
-    if start_method is not None:
-        if backend != "async":
     if backend == "ray":
         safe = tuple(m for m in ("forkserver", "spawn") if m in allowed)
         if start_method is not None and start_method not in safe:
             raise ValueError(f"start_method for env processes inside Ray actors must be None or one of {safe} "
                              f"(a forked child of a Ray worker can hang), got {start_method!r}")
         return start_method or safe[0]
+    if start_method is not None:
+        if backend != "async":
             raise ValueError(f"start_method={start_method!r} needs backend='async', got backend={backend!r}")
         if start_method not in allowed:
             raise ValueError(f"start_method must be None or one of {allowed}, got {start_method!r}")
@@ -662,7 +664,7 @@ class _RegisteredEnvFactory:
     in this process also builds in worker processes and Ray actors."""
 
     def __init__(self, env_id: str, kwargs: dict[str, Any]) -> None:
-        self.env_id, self.kwargs = env_id, kwargs
+        from marl_lookahead.envs.registry import spec
 
         self.env_id, self.kwargs, self.spec = env_id, kwargs, spec(env_id)
 
@@ -679,12 +681,12 @@ def make_vec(
     step_timeout: float | None = None,
     on_non_finite: str = "ignore",
     start_method: str | None = None,
-    **env_kwargs: Any,
-) -> VecParallelEnv:
     envs_per_actor: int | None = None,
     on_worker_failure: str = "restart",
     max_restarts: int = 3,
     address: str | None = None,
+    **env_kwargs: Any,
+) -> VecParallelEnv:
     """``n_envs`` copies of the registered env ``env_id``, stepped together.
 
     ``backend``: ``"sync"`` (copies stepped in this process), ``"async"`` (one worker process per
@@ -714,9 +716,9 @@ def make_vec(
         for name, value in (("step_timeout", step_timeout), ("start_method", start_method)):
             if value is not None:
                 raise ValueError(f"{name}={value!r} needs backend='async', got backend='native'")
+        _check_ray_options(NATIVE_BACKEND, envs_per_actor, on_worker_failure, max_restarts, address)
         return env_spec.make_vec(int(n_envs), seed=seed, on_non_finite=on_non_finite, **env_kwargs)
     factory = _RegisteredEnvFactory(env_id, env_kwargs)
-        _check_ray_options(NATIVE_BACKEND, envs_per_actor, on_worker_failure, max_restarts, address)
     return VecParallelEnv([factory] * int(n_envs), backend=backend, seed=seed, step_timeout=step_timeout,
                           on_non_finite=on_non_finite, start_method=start_method, envs_per_actor=envs_per_actor,
                           on_worker_failure=on_worker_failure, max_restarts=max_restarts, address=address)
