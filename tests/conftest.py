@@ -2,6 +2,8 @@
 
 import os
 
+import pytest
+
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 try:
@@ -10,3 +12,20 @@ try:
     torch.set_num_threads(1)
 except ImportError:  # torch is a dependency; this only keeps env-only test runs importable
     pass
+
+
+@pytest.fixture(scope="session")
+def ray_address():
+    """One embedded Ray for the whole session (2 CPUs, no dashboard); its workers import tests/ray_envs.py
+    and register its envs. Yields the address other drivers join it at."""
+    import ray
+
+    tests = os.path.dirname(os.path.abspath(__file__))
+    path = os.pathsep.join(p for p in (tests, os.environ.get("PYTHONPATH")) if p)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": {"PYTHONPATH": path}, "worker_process_setup_hook": "ray_envs.register"})
+    import ray_envs
+
+    ray_envs.register()
+    yield ray.get_runtime_context().gcs_address
+    ray.shutdown()

@@ -111,7 +111,8 @@ class RolloutCollector:
     Keeps the envs' current observations (and action masks, on masked envs) between calls (episodes
     continue across rollouts) and the returns and lengths of the episodes in progress. With a vector
     env that resets copies on NaN/inf (``on_non_finite="reset"``), those steps are marked invalid in the
-    batch and the episodes they cut short are not reported.
+    batch and the episodes they cut short are not reported; so are the lost steps of restarted env
+    actors (``info["worker_restarted"]``).
     """
 
     def __init__(self, vec_env: VecParallelEnv, seed: int | None = None) -> None:
@@ -163,6 +164,8 @@ class RolloutCollector:
             actions, log_prob = sample_actions(behaviour, self.obs, masks=self.masks)
             obs, reward, terminated, truncated, info = self.vec_env.step(env_actions(behaviour, actions))
             valid = ~info["non_finite"] if drop_non_finite else np.ones(len(reward), dtype=bool)
+            if "worker_restarted" in info:  # a restarted env actor's lost step (backend="ray")
+                valid &= ~info["worker_restarted"]
             success = info.get("episode_success")
             steps.append(
                 dict(

@@ -54,7 +54,8 @@ CONFIG_FILE, RNG_FILE, CRITIC_FILE = "trainer.json", "rng.pt", "critic.pt"
 COLLECTOR_FILE, ENV_STATES_FILE = "collector.npz", "env_states.json"
 LOG_FORMATS = ("stdout", "csv", "tensorboard", "json", "log")
 _LOADABLE_OVERRIDES = (
-    "vec_backend", "log_dir", "log_formats", "verbose", "nan_checkpoint", "step_timeout", "on_non_finite"
+    "vec_backend", "log_dir", "log_formats", "verbose", "nan_checkpoint", "step_timeout", "on_non_finite",
+    "envs_per_actor", "on_worker_failure",
 )
 
 
@@ -87,9 +88,16 @@ class Trainer:
         were taken from the agents is :attr:`critic_from_agents` and is recorded in checkpoints.
     :param env_kwargs: passed to :func:`marl_lookahead.make` for every env copy (JSON-serializable).
     :param vec_backend: ``None`` (the env's default: its native vector env where it registers one, such
-        as SMAX's jitted one, else ``"sync"``), ``"sync"``, ``"async"`` (subprocesses) or ``"native"``.
+        as SMAX's jitted one, else ``"sync"``), ``"sync"``, ``"async"`` (subprocesses), ``"ray"``
+        (Ray actors; see ``envs_per_actor``) or ``"native"``.
     :param step_timeout: seconds an async env worker may take to answer before training stops with
-        ``EnvTimeoutError`` (None: wait forever; needs ``vec_backend="async"``).
+        ``EnvTimeoutError`` (None: wait forever; needs ``vec_backend="async"``); with ``"ray"``, an env
+        actor that takes longer is handled as ``on_worker_failure`` says.
+    :param envs_per_actor: ``vec_backend="ray"``: env copies per Ray actor (None: 1).
+    :param on_worker_failure: ``vec_backend="ray"``: an env actor that dies or hangs is restarted, its
+        copies reset and the lost step left out of training, counted in ``rollout/worker_restarts``
+        (``"restart"``, up to 3 restarts per actor), or training stops with ``EnvWorkerError`` /
+        ``EnvTimeoutError`` naming the copies (``"raise"``).
     :param on_non_finite: what a NaN/inf obs, state or reward from an env does: ``"raise"`` stops
         training like a non-finite loss (checkpoint of the last good state, error naming the env and the
         iteration), ``"reset"`` resets that env copy, leaves the step out of training and counts it
@@ -124,6 +132,8 @@ class Trainer:
         vec_backend: str | None = None,
         step_timeout: float | None = None,
         on_non_finite: str = "raise",
+        envs_per_actor: int | None = None,
+        on_worker_failure: str = "restart",
         seed: int | None = None,
         log_dir: str | None = None,
         log_formats: Sequence[str] = ("stdout",),
@@ -149,13 +159,15 @@ class Trainer:
         self.env_kwargs = dict(env_kwargs or {})
         self.vec_backend, self.fixed_order = vec_backend, bool(fixed_order)
         self.step_timeout, self.on_non_finite = step_timeout, on_non_finite
+        self.envs_per_actor, self.on_worker_failure = envs_per_actor, on_worker_failure
         self.stats_window_size = stats_window_size
         if seed is not None:
             th.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
         self.vec_env: VecParallelEnv = make_vec(
             env, self.n_envs, backend=vec_backend, seed=seed, step_timeout=step_timeout,
-            on_non_finite=on_non_finite, **self.env_kwargs,
+            on_non_finite=on_non_finite, envs_per_actor=envs_per_actor, on_worker_failure=on_worker_failure,
+            **self.env_kwargs,
         )  # fmt: skip
         try:
             masked = env_has_action_masks(self.vec_env)
@@ -386,6 +398,8 @@ class Trainer:
                 outside = (part.actions < space.low) | (part.actions > space.high)
                 log(f"rollout/{agent}/clipped_action_fraction", float(outside.mean()))
         elapsed = max(time.perf_counter() - start_time, 1e-9)
+        if getattr(self.vec_env, "backend", None) == "ray":  # env actors restarted so far (their lost steps are left out)
+            log("rollout/worker_restarts", self.vec_env.worker_restarts)
         if self.on_non_finite == "reset":  # env copies reset in this rollout for NaN/inf numbers
             log("rollout/non_finite_resets", int((~batch.valid).sum()))
         log("time/fps", int((self.num_timesteps - start_steps) / elapsed))
@@ -440,6 +454,8 @@ class Trainer:
             vec_backend=self.vec_backend,
             step_timeout=self.step_timeout,
             on_non_finite=self.on_non_finite,
+            envs_per_actor=self.envs_per_actor,
+            on_worker_failure=self.on_worker_failure,
             seed=self.seed,
             log_dir=self.log_dir,
             log_formats=list(self.log_formats),
@@ -512,7 +528,7 @@ class Trainer:
         cannot resume mid-episode: they are reset (with a warning) and their episodes restart.
 
         :param overrides: any of ``vec_backend``, ``log_dir``, ``log_formats``, ``verbose``,
-            ``nan_checkpoint``, ``step_timeout``, ``on_non_finite``.
+            ``nan_checkpoint``, ``step_timeout``, ``on_non_finite``, ``envs_per_actor``, ``on_worker_failure``.
         :raises CheckpointError: the checkpoint is partial or corrupt (its manifest does not verify).
         """
         path = Path(path)

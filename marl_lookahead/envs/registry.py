@@ -134,7 +134,6 @@ def _register_builtins() -> None:
         register(
             f"mamujoco/{scenario}-{agent_conf}-v0",
             "marl_lookahead.envs.mamujoco:parallel_env",
-            vector_entry_point="marl_lookahead.envs.mamujoco.vector:MaMuJoCoVecEnv",
             scenario=scenario,
             agent_conf=agent_conf,
         )
@@ -150,6 +149,7 @@ def _register_builtins() -> None:
             map_name=map_name,
         )
     register("toy/MaskedLanes-v0", "marl_lookahead.envs.toy:MaskedLanes")
+    register("toy/SlowLanes-v0", "marl_lookahead.envs.toy:SlowLanes")  # 2.5 ms of CPU per step, like GRF
     register("mpe/simple_spread-v3", "marl_lookahead.envs.mpe:SimpleSpread")
     register("mpe/simple_spread-continuous-v3", "marl_lookahead.envs.mpe:SimpleSpread", continuous_actions=True)
     for scenario in ("academy_3_vs_1_with_keeper", "academy_counterattack_hard", "academy_corner"):

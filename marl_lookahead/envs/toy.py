@@ -7,6 +7,7 @@ episode terminates after the first joint action) and pay every agent the same re
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -283,3 +284,21 @@ class MaskedLanes(ParallelEnv):
 
     def _infos(self) -> dict[str, dict[str, Any]]:
         return {agent: {"action_mask": self._mask(i)} for i, agent in enumerate(self.possible_agents)}
+
+
+class SlowLanes(MaskedLanes):
+    """:class:`MaskedLanes` with a fixed compute cost per step: ``step_cost`` seconds (default 2.5 ms,
+    about one Google Research Football step) of busy CPU work, not sleep, before each step. A stand-in for
+    slow envs when measuring vector-env backends (``benchmarks/scaling.py``)."""
+
+    def __init__(self, step_cost: float = 0.0025, illegal_action: str = "raise") -> None:
+        if isinstance(step_cost, bool) or not isinstance(step_cost, (int, float)) or not step_cost >= 0:
+            raise ValueError(f"step_cost must be a number of seconds >= 0, got {step_cost!r}")
+        super().__init__(illegal_action=illegal_action)
+        self.step_cost = float(step_cost)
+
+    def step(self, actions: dict[str, Any]):
+        end = time.perf_counter() + self.step_cost
+        while time.perf_counter() < end:
+            pass
+        return super().step(actions)
