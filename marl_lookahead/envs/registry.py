@@ -134,6 +134,7 @@ def _register_builtins() -> None:
         register(
             f"mamujoco/{scenario}-{agent_conf}-v0",
             "marl_lookahead.envs.mamujoco:parallel_env",
+            vector_entry_point="marl_lookahead.envs.mamujoco.vector:MaMuJoCoVecEnv",
             scenario=scenario,
             agent_conf=agent_conf,
         )

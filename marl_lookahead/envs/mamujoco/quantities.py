@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import mujoco
 import numpy as np
@@ -79,17 +79,30 @@ class QuantityReader:
             for (field, fn, clip, has_minus), members in groups.items()
         ]
 
+    @property
+    def fields(self) -> list[str]:
+        """The ``MjData`` fields the quantities read (``"ten_J"`` as the dense matrix)."""
+        return list(dict.fromkeys(group[0] for group in self._groups))
+
     def read(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
         """The quantities' current values, shape ``(len(quantities),)`` float64."""
-        out = np.empty(self.size)
-        for field, fn, clip, index, minus, positions in self._groups:
-            array = field_array(model, data, field)
-            values = array[index] if minus is None else array[index] - array[minus]
+        return self._gather(lambda field: field_array(model, data, field), np.empty(self.size))
+
+    def read_batch(self, fields: dict[str, np.ndarray]) -> np.ndarray:
+        """The quantities of ``B`` copies, ``(B, len(quantities))``, from ``{field: (B, size)}`` arrays of
+        the flat fields (the same numbers :meth:`read` gives each copy)."""
+        batch = len(next(iter(fields.values())))
+        return self._gather(fields.__getitem__, np.empty((batch, self.size)))
+
+    def _gather(self, field: Callable[[str], np.ndarray], out: np.ndarray) -> np.ndarray:
+        for name, fn, clip, index, minus, positions in self._groups:
+            array = field(name)
+            values = array[..., index] if minus is None else array[..., index] - array[..., minus]
             if fn is not None:
                 values = np.sin(values) if fn == "sin" else np.cos(values)
             if clip is not None:
                 values = np.clip(values, clip[0], clip[1])
-            out[positions] = values
+            out[..., positions] = values
         return out
 
 
