@@ -1,0 +1,377 @@
+"""The lookahead's denoising levers and noise-floor diagnostics (issue 14): shared HAPPO order, first
+agent at pi^k, K-averaging and the scale alpha, the lookahead critic copy, alpha*, the floor, the
+lookahead hyperparameters, validation, ``LookaheadConfig.paper()`` and the grl2 regime."""
+
+import copy
+import importlib
+import math
+
+import numpy as np
+import pytest
+import torch as th
+from test_lookahead import chain_trainer
+from test_trainer import assert_same_state, state_of, toy_trainer
+
+from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, presets
+from marl_lookahead.algos.diagnostics import (
+    Diagnostics,
+    best_scale,
+    cosine,
+    inner,
+    split_by_env,
+    step_rows,
+    steps,
+)
+from marl_lookahead.algos.lookahead import Lookahead, average_policies, interpolate_policies
+from marl_lookahead.algos.policies import clone_models
+from marl_lookahead.algos.rollout import RolloutBatch
+from marl_lookahead.algos.update import _log_prob, _agent_tensors
+
+trainer_module = importlib.import_module("marl_lookahead.algos.trainer")
+lookahead_module = importlib.import_module("marl_lookahead.algos.lookahead")
+th.set_num_threads(1)
+
+
+def record(monkeypatch):
+    """Every psi call of the lookahead pass and the real pass: its role, order, batch, start / result
+    policies (copies), the start models' hyperparameters and the critic it read."""
+    calls = []
+    original = trainer_module.update
+
+    def wrapped(start, critic, batch, config, rng, train_critic=True, order=None):
+        call = dict(lookahead=not train_critic, batch=copy.deepcopy(batch), critic=critic)
+        call["start"] = {a: copy.deepcopy(m.policy) for a, m in start.items()}
+        call["hyper"] = {
+            a: (m.n_epochs, m.batch_size, m.lr_schedule(1.0), m.clip_range(1.0)) for a, m in start.items()
+        }
+        new, stats = original(start, critic, batch, config, rng, train_critic, order)
+        call["new"], call["order"] = {a: copy.deepcopy(m.policy) for a, m in new.items()}, stats.order
+        calls.append(call)
+        return new, stats
+
+    monkeypatch.setattr(trainer_module, "update", wrapped)
+    monkeypatch.setattr(lookahead_module, "update", wrapped)
+    return calls
+
+
+def iterations(calls):
+    """Group the calls into iterations (each ends with its real update)."""
+    out, current = [], []
+    for call in calls:
+        current.append(call)
+        if not call["lookahead"]:
+            out.append(current)
+            current = []
+    return out
+
+
+def behaviour_log_prob(policy, batch, agent):
+    """log mu(a|o) of the batch's actions under ``policy`` (an SB3 policy, wrapped as a model)."""
+
+    class Model:
+        pass
+
+    model = Model()
+    model.policy, model.action_space = policy, policy.action_space
+    obs, actions, _, mask = _agent_tensors(model, batch, agent)
+    return _log_prob(model, obs, actions, mask).numpy()
+
+
+def real_batch_log_prob(batch, agent):
+    return batch.agents[agent].log_prob.reshape(-1)
+
+
+# ------------------------------------------------------------------------------ HAPPO order
+def test_shared_order_is_the_same_in_the_lookahead_and_the_real_pass(monkeypatch):
+    calls = record(monkeypatch)
+    with chain_trainer("happo", shared_order=True) as trainer:
+        trainer.learn(48)
+    active = [it for it in iterations(calls) if len(it) == 2]
+    assert len(active) >= 5
+    assert all(it[0]["order"] == it[1]["order"] for it in active)
+    assert len({tuple(it[0]["order"]) for it in active}) == 2  # still a fresh random order per iteration
+
+
+def test_without_shared_order_the_passes_draw_their_own_orders(monkeypatch):
+    calls = record(monkeypatch)
+    with chain_trainer("happo") as trainer:
+        trainer.learn(48)
+    assert any(it[0]["order"] != it[1]["order"] for it in iterations(calls) if len(it) == 2)
+
+
+def test_first_agent_start_samples_the_first_agent_with_pi_k(monkeypatch):
+    calls = record(monkeypatch)
+    with chain_trainer("happo", shared_order=True, first_agent="start") as trainer:
+        trainer.learn(32)
+    for lookahead, real in (it for it in iterations(calls) if len(it) == 2):
+        first, second = real["order"]
+        batch = real["batch"]
+        np.testing.assert_allclose(  # the first agent acted with pi^k, the real pass's start
+            real_batch_log_prob(batch, first), behaviour_log_prob(real["start"][first], batch, first), atol=1e-6
+        )
+        np.testing.assert_allclose(  # the others with pi~, the lookahead pass's result
+            real_batch_log_prob(batch, second), behaviour_log_prob(lookahead["new"][second], batch, second),
+            atol=1e-6,
+        )  # fmt: skip
+        assert not np.allclose(real_batch_log_prob(batch, first), behaviour_log_prob(lookahead["new"][first], batch, first))
+
+
+@pytest.mark.parametrize("algo", ["mappo", "ippo"])
+def test_order_options_are_refused_without_happo(algo):
+    with pytest.raises(ValueError, match=f"shared_order=True is not allowed with algo='{algo}'"):
+        chain_trainer(algo, shared_order=True)
+
+
+# ------------------------------------------------------------------------------ K-averaging, scale
+def test_average_and_interpolation_of_policy_parameters_include_log_std():
+    env = "toy/TwoVariable-v0"
+    members = [agent_models(env, seed=s, policy_kwargs=dict(net_arch=[4])) for s in range(3)]
+    expected = {a: {k: th.stack([m[a].policy.state_dict()[k] for m in members]).mean(0)
+                    for k in members[0][a].policy.state_dict()} for a in members[0]}  # fmt: skip
+    start = clone_models(members[0])
+    start_params = {a: copy.deepcopy(m.policy.state_dict()) for a, m in start.items()}
+    mean = average_policies(members)
+    for agent, model in mean.items():
+        assert "log_std" in expected[agent]
+        for key, value in model.policy.state_dict().items():
+            assert th.allclose(value, expected[agent][key]), key
+    mu = interpolate_policies(start, mean, 0.25)
+    for agent, model in mu.items():
+        for key, value in model.policy.state_dict().items():
+            target = start_params[agent][key] + 0.25 * (expected[agent][key] - start_params[agent][key])
+            assert th.allclose(value, target, atol=1e-7), key
+        assert model is not mean[agent]
+
+
+@pytest.mark.parametrize("overrides", [dict(lookahead_ensemble=3), dict(lookahead_scale=0.25)])
+def test_behaviour_is_the_ensemble_mean_scaled_toward_pi_k(monkeypatch, overrides):
+    calls = record(monkeypatch)
+    with chain_trainer("happo", **overrides) as trainer:
+        trainer.learn(24)
+    k, alpha = overrides.get("lookahead_ensemble", 1), overrides.get("lookahead_scale", 1.0)
+    active = [it for it in iterations(calls) if len(it) > 1]
+    assert active and all(len(it) == k + 1 for it in active)
+    for it in active:
+        *members, real = it
+        for agent in real["start"]:
+            start = real["start"][agent].state_dict()
+            mu = copy.deepcopy(real["start"][agent])
+            mean = {key: th.stack([m["new"][agent].state_dict()[key] for m in members]).mean(0) for key in start}
+            mu.load_state_dict({key: start[key] + alpha * (mean[key] - start[key]) for key in start})
+            np.testing.assert_allclose(
+                real_batch_log_prob(real["batch"], agent), behaviour_log_prob(mu, real["batch"], agent), atol=1e-5
+            )
+        if k > 1:  # independent twin batches
+            assert not np.array_equal(members[0]["batch"].agents["agent_0"].actions,
+                                      members[1]["batch"].agents["agent_0"].actions)  # fmt: skip
+
+
+def test_auto_scale_is_the_clipped_bias_corrected_ema_of_alpha_star():
+    config = LookaheadConfig(model="oracle", lookahead_scale="auto", scale_ema=0.5)
+    la = Lookahead.__new__(Lookahead)
+    la.config, la.scale_state = config, {"ema": 0.0, "count": 0}
+    assert la.scale == 1.0  # the paper's value until the first measurement
+    la.observe_scale(0.2)
+    assert la.scale == pytest.approx(0.2)  # bias-corrected: the first measurement itself
+    la.observe_scale(3.0)  # clipped to 1
+    assert la.scale == pytest.approx((0.5 * 0.5 * 0.2 + 0.5 * 1.0) / (1 - 0.25))
+    la.observe_scale(math.nan)  # ignored
+    assert la.scale_state["count"] == 2
+    assert LookaheadConfig(lookahead_scale=0.3).lookahead_scale == 0.3
+
+
+def test_auto_scale_is_used_for_the_next_behaviour_and_resumes(tmp_path, monkeypatch):
+    with chain_trainer("happo", lookahead_scale="auto") as trainer:
+        trainer.learn(16)
+        used = trainer.lookahead.scale
+        assert trainer.lookahead.scale_state["count"] >= 1 and 0.0 <= used <= 1.0
+        path = trainer.save(tmp_path / "ckpt")
+        trainer.learn(8)
+        assert trainer.lookahead_logs["scale"] == pytest.approx(used)
+        expected = state_of(trainer)
+    with Trainer.load(path, verbose=0) as resumed:
+        assert resumed.lookahead.scale == pytest.approx(used)
+        resumed.learn(8)
+        assert_same_state(state_of(resumed), expected)
+
+
+# ------------------------------------------------------------------------------ lookahead critic
+def test_lookahead_critic_copy_is_fitted_on_twin_data_and_the_real_critic_untouched(monkeypatch):
+    calls = record(monkeypatch)
+    fits = []
+    original = lookahead_module.fit_critic
+
+    def fit(start, critic, batch, config, rng):
+        before = copy.deepcopy(critic.state_dict())
+        result = original(start, critic, batch, config, rng)
+        real_now = trainer.critic.state_dict()
+        untouched = all(th.equal(real_now[k], real_before[0][k]) for k in real_now)
+        fits.append((critic, before, copy.deepcopy(critic.state_dict()), real_before[0], untouched))
+        return result
+
+    real_before = [None]
+    monkeypatch.setattr(lookahead_module, "fit_critic", fit)
+    with chain_trainer("happo", lookahead_critic="copy") as trainer:
+        for _ in range(3):  # one iteration per learn call
+            real_before[0] = copy.deepcopy(trainer.critic.state_dict())
+            trainer.learn(8)
+        real_critic = trainer.critic
+    lookahead_calls = [c for c in calls if c["lookahead"]]
+    assert len(fits) == len(lookahead_calls) >= 2
+    for (copy_critic, before, after, real_state, untouched), call in zip(fits, lookahead_calls):
+        assert untouched  # fitting the copy left the real critic as it was
+        assert copy_critic is not real_critic and call["critic"] is copy_critic  # pi~ reads the copy
+        assert any(not th.equal(before[k], after[k]) for k in before)  # the copy trained
+        assert all(th.equal(before[k], real_state[k]) for k in before)  # starting from the real critic
+    assert all(c["critic"] is real_critic for c in calls if not c["lookahead"])
+
+
+def test_lookahead_critic_copy_is_refused_for_ippo():
+    with pytest.raises(ValueError, match="lookahead_critic='copy' is not allowed with algo='ippo'"):
+        chain_trainer("ippo", lookahead_critic="copy")
+
+
+# ------------------------------------------------------------------------------ hyperparameters, rollouts
+def test_lookahead_hyperparameters_apply_to_the_lookahead_pass_only(monkeypatch):
+    calls = record(monkeypatch)
+    overrides = dict(lookahead_epochs=5, lookahead_learning_rate=1e-2, lookahead_clip_range=0.3)
+    with chain_trainer("happo", lookahead_rollouts=3.0, **overrides) as trainer:
+        trainer.learn(16)
+        real_hyper = {a: (m.n_epochs, m.batch_size, m.lr_schedule(1.0), m.clip_range(1.0)) for a, m in trainer.models.items()}
+    lookahead = [c for c in calls if c["lookahead"]]
+    real = [c for c in calls if not c["lookahead"]]
+    assert lookahead and real
+    rollouts = math.ceil(3.0 * 8 / 2)  # 3 x (2 envs x 4 steps) over horizon 2
+    for call in lookahead:
+        assert call["batch"].n_envs == rollouts and call["batch"].size == 3 * 8
+        assert all(h == (5, 3 * 8, 1e-2, 0.3) for h in call["hyper"].values())  # minibatches x 3 too
+    for call in real:
+        assert call["hyper"] == real_hyper and real_hyper["agent_0"][:2] == (2, 8)
+
+
+# ------------------------------------------------------------------------------ diagnostics
+def test_step_metric_alpha_star_and_cosine_on_hand_built_gaussian_steps():
+    start = th.distributions.Normal(th.zeros(4, 1), 2 * th.ones(4, 1))
+    real = th.distributions.Normal(th.full((4, 1), 0.4), 2 * math.exp(0.1) * th.ones(4, 1))  # mean +0.2 std
+    ahead = th.distributions.Normal(th.full((4, 1), 0.8), 2 * math.exp(-0.1) * th.ones(4, 1))  # mean +0.4 std
+    np.testing.assert_allclose(step_rows(start, real), [[0.2, math.sqrt(2) * 0.1]] * 4, rtol=1e-5)
+    a, b = {"x": step_rows(start, real)}, {"x": step_rows(start, ahead)}
+    # <a, b> = 0.2 * 0.4 + 2 * 0.1 * (-0.1) = 0.06; |b|^2 = 0.16 + 0.02 = 0.18; |a|^2 = 0.04 + 0.02
+    assert inner(a, b) == pytest.approx(0.06, rel=1e-5)
+    assert best_scale(a, b) == pytest.approx(1 / 3, rel=1e-5)
+    assert cosine(a, b) == pytest.approx(0.06 / math.sqrt(0.06 * 0.18), rel=1e-5)
+    assert math.isnan(best_scale(a, {"x": th.zeros(4, 2)}))
+
+
+def test_step_metric_on_categoricals_is_the_fisher_metric_and_pools_agents():
+    p = th.distributions.Categorical(probs=th.tensor([[0.5, 0.5, 0.0]]))  # a masked action
+    q = th.distributions.Categorical(probs=th.tensor([[0.6, 0.4, 0.0]]))
+    rows = step_rows(p, q)
+    np.testing.assert_allclose(rows, [[0.1 / math.sqrt(0.5), -0.1 / math.sqrt(0.5), 0.0]], rtol=1e-5)
+    kl = float(th.distributions.kl_divergence(p, q))
+    assert inner({"a": rows}, {"a": rows}) == pytest.approx(2 * kl, rel=0.05)  # second order of 2 KL
+    two = steps({"a": p, "b": p}, {"a": q, "b": q})
+    assert inner(two, two) == pytest.approx(2 * inner({"a": rows}, {"a": rows}))
+
+
+def test_noise_floor_of_two_identical_halves_is_perfect_alignment():
+    with chain_trainer("happo", lookahead_steps=0, diagnostic_every=1) as trainer:
+        trainer.learn(8)
+        batch, _, _ = trainer.collector.collect(trainer.models, trainer.n_steps)
+
+        def same(x):
+            return np.concatenate([x[:, :1], x[:, :1]], axis=1)
+
+        twins = RolloutBatch(
+            {a: type(p)(same(p.obs), same(p.next_obs), same(p.actions), same(p.log_prob)) for a, p in batch.agents.items()},
+            same(batch.state), same(batch.next_state), same(batch.reward), same(batch.terminated),
+            same(batch.truncated), same(batch.valid),
+        )  # fmt: skip
+        first, second = split_by_env(twins)
+        np.testing.assert_array_equal(first.agents["agent_0"].actions, second.agents["agent_0"].actions)
+        diagnostics = Diagnostics(1, seed=0)
+        for model in trainer.models.values():  # one full-batch minibatch: both halves take the same step
+            model.batch_size = twins.size
+        halves = diagnostics.floor_policies(trainer.models, trainer.critic, twins, trainer.update_config, ["agent_0", "agent_1"])
+        start = lookahead_module.action_distributions(trainer.models, twins)
+        diagnostics.log_floor(start, halves, twins)
+    assert diagnostics.logs["step_cosine_floor"] == pytest.approx(1.0, abs=1e-4)
+    new = lookahead_module.action_distributions(halves[0], twins)
+    to_start = np.mean([lookahead_module.mean_kl(new[a], start[a]) for a in new])
+    assert to_start > 0 and diagnostics.logs["kl_gain_floor"] == pytest.approx(to_start, rel=1e-3)
+
+
+def test_plain_happo_with_diagnostics_logs_the_floor_and_trains_exactly_as_plain():
+    env = "toy/TwoVariable-v0"
+    runs = {}
+    for name, lookahead in (("plain", False), ("diagnosed", LookaheadConfig.for_env(env, lookahead_steps=0, diagnostic_every=3))):
+        with toy_trainer(env, "happo", lookahead=lookahead) as trainer:
+            trainer.learn(4 * trainer.n_envs)
+            runs[name] = state_of(trainer)
+            logs = trainer.lookahead_logs
+    assert_same_state(runs["diagnosed"], runs["plain"])
+    assert np.isfinite(logs["kl_gain_floor"]) and -1 <= logs["step_cosine_floor"] <= 1  # iteration 3 of 0..3
+    assert "kl_gain" not in logs  # no lookahead step to measure
+
+
+def test_lookahead_logs_the_steps_scale_and_floor(tmp_path):
+    with chain_trainer("happo", diagnostic_every=2) as trainer:
+        trainer.learn(24)  # iterations 0 (plain: empty buffer), 1, 2 (floor)
+        logs = trainer.lookahead_logs
+    for key in ("step_cosine", "scale_star", "scale", "kl_gain", "kl_gain_floor", "step_cosine_floor"):
+        assert np.isfinite(logs[key]), key
+
+
+def test_diagnostics_need_two_env_copies():
+    models = agent_models("test/Chain-v0", seed=0, n_steps=4, batch_size=8, policy_kwargs=dict(net_arch=[8]))
+    with pytest.raises(ValueError, match="diagnostic_every=1 is not allowed with n_envs=1"):
+        Trainer("test/Chain-v0", models, "happo", n_envs=1, verbose=0, critic_kwargs=dict(net_arch=[8]),
+                lookahead=LookaheadConfig(model="oracle", lookahead_steps=0, diagnostic_every=1))  # fmt: skip
+
+
+# ------------------------------------------------------------------------------ config
+def test_bad_lever_settings_are_named():
+    bad = {
+        "lookahead_scale=0 is not allowed": dict(lookahead_scale=0),
+        "lookahead_scale='best' is not allowed; use a number > 0 or 'auto'": dict(lookahead_scale="best"),
+        "lookahead_ensemble=0 is not allowed": dict(lookahead_ensemble=0),
+        "lookahead_rollouts=-1 is not allowed": dict(lookahead_rollouts=-1),
+        "lookahead_epochs=1.5 is not allowed": dict(lookahead_epochs=1.5),
+        "lookahead_learning_rate=0 is not allowed": dict(lookahead_learning_rate=0),
+        "lookahead_clip_range=-0.1 is not allowed": dict(lookahead_clip_range=-0.1),
+        "scale_ema=1 is not allowed": dict(scale_ema=1),
+        "first_agent='start' is not allowed with shared_order=False": dict(first_agent="start"),
+        "first_agent='last' is not allowed": dict(first_agent="last", shared_order=True),
+        "shared_order=1 is not allowed": dict(shared_order=1),
+        "lookahead_critic='model' is not allowed": dict(lookahead_critic="model"),
+        "diagnostic_every=-1 is not allowed": dict(diagnostic_every=-1),
+    }
+    for message, overrides in bad.items():
+        with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+            LookaheadConfig(**overrides)
+
+
+def test_paper_config_is_the_faithful_setting_whatever_the_defaults():
+    env = "mamujoco/HalfCheetah-2x3-v0"
+    paper = LookaheadConfig.paper(env)
+    assert paper == LookaheadConfig.for_env(env)  # the defaults are still the paper's
+    assert (paper.lookahead_scale, paper.lookahead_ensemble, paper.shared_order, paper.lookahead_critic) == (
+        1.0, 1, False, "real",
+    )  # fmt: skip
+    assert LookaheadConfig.paper("toy/TwoVariable-v0").warmup_steps == 1  # the env's preset
+    assert LookaheadConfig.paper(model="oracle").model == "oracle"
+
+
+def test_grl2_regime_applies_to_plain_and_lookahead_presets():
+    for algo in ("happo", "mappo"):
+        cfg = presets("mamujoco/HalfCheetah-2x3-v0", algo, regime="grl2")
+        assert (cfg["ppo"]["n_epochs"], cfg["ppo"]["batch_size"], cfg["ppo"]["clip_range"]) == (5, 100, 0.2)
+        iteration = cfg["trainer"]["n_envs"] * cfg["ppo"]["n_steps"]
+        assert iteration // cfg["ppo"]["batch_size"] == 40
+        critic = cfg["trainer"]["critic_kwargs"]
+        assert (critic["n_epochs"], critic["batch_size"], critic["clip_range_vf"]) == (5, 100, 0.2)
+        assert cfg["lookahead"] == {"model_rollouts": 800, "model_horizon": 10, "lookahead_epochs": 5}
+        LookaheadConfig(**cfg["lookahead"])
+    assert presets("mamujoco/HalfCheetah-2x3-v0")["ppo"]["n_epochs"] == 15  # the task's own preset unchanged
+    with pytest.raises(ValueError, match="regime='harl' is not allowed for 'mamujoco/Ant-4x2-v0'; use None or one of"):
+        presets("mamujoco/Ant-4x2-v0", regime="harl")
