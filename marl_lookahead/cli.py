@@ -6,7 +6,9 @@ Subcommands:
   eval   evaluate a run's newest checkpoint, optionally recording a video
   plot   learning curves of run groups (mean and standard error over seeds)
   demo   the README's main job
-User errors (unknown ids, bad values) exit with status 2 and a one-line message, never a traceback.
+User errors (unknown ids, bad values) exit with status 2 and a one-line message, never a traceback; so
+does a missing optional package (the line names it and its install command) or an installed one whose
+version or API is not supported (the line names the installed version and the supported range).
 A failed run (an env copy that raised, hung or returned NaN/inf; a non-finite loss) exits with 1.
 SIGINT/SIGTERM during ``train`` writes a checkpoint and exits with 128 + the signal number, saying how
 to resume.
@@ -36,6 +38,7 @@ def _space_shape(space) -> str:
 
 def cmd_envs(args: argparse.Namespace) -> int:
     import marl_lookahead as ml
+    from marl_lookahead.optional import MissingPackageError
 
     ids = ml.list_envs(args.namespace) if args.namespace else ml.list_envs()
     if not ids:
@@ -47,8 +50,11 @@ def cmd_envs(args: argparse.Namespace) -> int:
     for env_id in ids:
         try:
             env = ml.make(env_id)
-        except ImportError as error:  # an optional benchmark (GRF, SMAX) that is not installed here
+        except MissingPackageError as error:  # an optional benchmark (GRF, SMAX) that is not installed
             print(f"{env_id:<44} not installed: {error}")
+            continue
+        except ImportError as error:  # installed, but a version or API we do not support
+            print(f"{env_id:<44} unusable: {error}")
             continue
         agents = env.possible_agents
         obs = ",".join(_space_shape(env.observation_space(a)) for a in agents)
@@ -248,6 +254,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _missing_package(error: ImportError) -> str:
+    """One line for an ImportError: ours (optional.py) already say what to do; a bare one is told apart
+    into "not installed" (with the install command) and "installed but does not import"."""
+    from marl_lookahead import optional
+
+    package = (error.name or "").split(".")[0]
+    if isinstance(error, (optional.MissingPackageError, optional.IncompatiblePackageError)) or not package:
+        return " ".join(str(error).split()) or type(error).__name__
+    if isinstance(error, ModuleNotFoundError):
+        return f"needs {package}, which is not installed; install it with `pip install {package}`"
+    version = optional.installed_version(package) or "(version unknown)"
+    return f"{package} {version} is installed but does not import ({error}); this release may not support it"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "train" and not args.resume and not args.env:
@@ -261,6 +281,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args.func(args)
     except (UserError, ValueError, FileNotFoundError) as error:
         print(f"marl-lookahead {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except ImportError as error:
+        print(f"marl-lookahead {args.command}: error: {_missing_package(error)}", file=sys.stderr)
         return 2
     except (EnvWorkerError, EnvTimeoutError, FloatingPointError) as error:  # FloatingPointError: NaN/inf
         print(f"marl-lookahead {args.command}: error: {error}", file=sys.stderr)

@@ -29,3 +29,30 @@ def ray_address():
     ray_envs.register()
     yield ray.get_runtime_context().gcs_address
     ray.shutdown()
+
+
+# Skips are allowed only for the extras `make test` does not install, GRF and SMAX, and each such skip
+# names its make target. Any other skip fails, so a package of the test extra cannot go missing quietly.
+ALLOWED_SKIPS = ("make test-grf", "make test-smax")
+
+
+def _skip_policy(report) -> None:
+    if not report.skipped or hasattr(report, "wasxfail"):
+        return
+    reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+    if not any(target in reason for target in ALLOWED_SKIPS):
+        report.outcome = "failed"
+        report.longrepr = (f"skipped ({reason}), but only the GRF and SMAX tests may skip, naming "
+                           f"{' or '.join(ALLOWED_SKIPS)}")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    _skip_policy(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    _skip_policy(outcome.get_result())

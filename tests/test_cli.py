@@ -6,6 +6,8 @@ import sys
 
 import pytest
 
+from marl_lookahead import optional
+
 TINY = ["--set", "ppo.n_steps=16", "--set", "ppo.batch_size=16", "--no-progress"]
 
 
@@ -20,20 +22,27 @@ def test_envs_table(tmp_path):
     assert "toy/TwoVariable-v0" in result.stdout and "Discrete(3)" in result.stdout
 
 
-def test_envs_table_names_a_missing_optional_dependency(capsys):
+@pytest.mark.parametrize("error, shown", [
+    (optional.MissingPackageError("somepackage", "fakeoptional", "`make somepackage`"),
+     "not installed: fakeoptional: needs somepackage, which is not installed; install it with `make somepackage`"),
+    (optional.IncompatiblePackageError("somepackage", "fakeoptional", "2.0", ">=1,<2"),
+     "unusable: fakeoptional: needs somepackage>=1,<2, but somepackage 2.0 is installed; install a supported "
+     "version with `pip install 'somepackage>=1,<2'`"),
+])
+def test_envs_table_names_a_missing_or_unusable_optional_dependency(capsys, error, shown):
     import argparse
 
     import marl_lookahead as ml
     from marl_lookahead.cli import cmd_envs
 
     def needs_a_package():
-        raise ImportError("needs somepackage; install it with `make somepackage`")
+        raise error
 
     ml.register("fakeoptional/Needs-v0", needs_a_package, override=True)
     assert cmd_envs(argparse.Namespace(namespace="fakeoptional")) == 0
     last = capsys.readouterr().out.splitlines()[-1]
     assert last.startswith("fakeoptional/Needs-v0")
-    assert last.endswith("not installed: needs somepackage; install it with `make somepackage`")
+    assert last.endswith(shown)
 
 
 def test_train_resume_eval_plot(tmp_path):
@@ -71,14 +80,11 @@ def test_train_resume_eval_plot(tmp_path):
 
 
 def test_eval_video(tmp_path):
-    pytest.importorskip("imageio")
     result = cli("train", "mamujoco/Swimmer-2x1-v0", "--algo", "mappo", "--steps", "16", "--out", "runs/sw",
                  "--set", "env_kwargs={max_episode_steps: 5}", *TINY, cwd=tmp_path)
     assert result.returncode == 0, result.stderr
     result = cli("eval", "runs/sw/seed-0", "--episodes", "1", "--video", "sw.gif", cwd=tmp_path)
-    if result.returncode != 0 and ("EGL" in result.stderr or "OpenGL" in result.stderr or "GL" in result.stderr):
-        pytest.skip(f"no headless GL backend works here: {result.stderr.strip().splitlines()[-1]}")
-    assert result.returncode == 0, result.stderr
+    assert result.returncode == 0, f"(`make gl` installs headless GL) {result.stderr}"
     assert (tmp_path / "sw.gif").stat().st_size > 1000 and "frames" in result.stdout
 
 

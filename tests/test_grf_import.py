@@ -6,6 +6,7 @@ import sys
 import pytest
 
 import marl_lookahead as ml
+from marl_lookahead import optional
 
 GRF_IDS = ["grf/academy_3_vs_1_with_keeper-v0", "grf/academy_corner-v0", "grf/academy_counterattack_hard-v0"]
 
@@ -21,10 +22,22 @@ def test_registered_without_importing_gfootball():
 
 
 def test_missing_gfootball_says_how_to_install(monkeypatch):
+    monkeypatch.setattr(optional, "installed_version", lambda package: None)
+    with pytest.raises(optional.MissingPackageError,
+                       match=r"GRF envs: needs gfootball, which is not installed; install it with `make grf`"
+                             r".*pip install marl-lookahead\[grf\]"):
+        ml.make("grf/academy_3_vs_1_with_keeper-v0")
+
+
+def test_broken_gfootball_is_not_called_missing(monkeypatch):
+    monkeypatch.setattr(optional, "installed_version", lambda package: "2.10.2")
     monkeypatch.setitem(sys.modules, "gfootball", None)  # makes `import gfootball...` raise ImportError
     monkeypatch.setitem(sys.modules, "gfootball.env", None)
-    with pytest.raises(ImportError, match=r"make grf.*pip install marl-lookahead\[grf\]"):
+    with pytest.raises(optional.IncompatiblePackageError,
+                       match=r"GRF envs: needs gfootball==2.10.2, but gfootball 2.10.2 is installed: "
+                             r"ModuleNotFoundError") as raised:
         ml.make("grf/academy_3_vs_1_with_keeper-v0")
+    assert "not installed" not in str(raised.value)
 
 
 @pytest.mark.parametrize(

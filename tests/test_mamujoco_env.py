@@ -202,8 +202,9 @@ def test_rgb_array_render_headless():
     env.reset(seed=0)
     try:
         frame = env.render()
-    except Exception as error:  # no EGL / OSMesa on this machine
-        pytest.skip(f"no headless OpenGL backend works here (MUJOCO_GL=egl or osmesa): {error!r}")
+    except Exception as error:  # `make test` installs EGL (the Makefile's gl target)
+        pytest.fail(f"no headless OpenGL backend works here (MUJOCO_GL=egl or osmesa; `make gl` installs "
+                    f"EGL): {error!r}")
     finally:
         env.close()
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0

@@ -34,9 +34,7 @@ def _assert_same_model(ours: mujoco.MjModel, theirs: mujoco.MjModel):
 
 
 def _upstream(module: str):
-    if importlib.util.find_spec("gymnasium_robotics") is None:
-        pytest.skip("gymnasium-robotics is not installed")
-    pytest.importorskip("jinja2", reason="gymnasium-robotics' templates need jinja2")
+    """A module of gymnasium-robotics' MA-MuJoCo (test extra, with jinja2 for its templates)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return importlib.import_module(f"gymnasium_robotics.envs.multiagent_mujoco.{module}")
@@ -128,8 +126,7 @@ def test_coupled_cheetahs_observe_their_own_joints():
 
 def test_coupled_model_matches_gymnasium_robotics_asset():
     spec = importlib.util.find_spec("gymnasium_robotics")
-    if spec is None:
-        pytest.skip("gymnasium-robotics is not installed")
+    assert spec is not None, "gymnasium-robotics (test extra) is not installed"
     path = os.path.join(spec.submodule_search_locations[0], "envs", "multiagent_mujoco", "assets",
                         "coupled_half_cheetah.xml")
     _assert_same_model(mujoco.MjModel.from_xml_string(coupled_xml()), mujoco.MjModel.from_xml_path(path))

@@ -10,8 +10,7 @@ from marl_lookahead.envs.mamujoco import parallel_env
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")
-    pytest.importorskip("gymnasium_robotics", reason="gymnasium-robotics is not installed")
-    from gymnasium_robotics import mamujoco_v1
+    from gymnasium_robotics import mamujoco_v1  # in the test extra: the suite fails without it
 
 STEPS = 300
 
@@ -24,13 +23,11 @@ SHARED = [
     ("ManySegmentSwimmer", "4x2"), ("ManySegmentSwimmer", "10x2"),
     ("HalfCheetah", "2x3", {"max_episode_steps": 120}),  # truncation
     ("Ant", "4x2", {"healthy_z_range": (0.5, 1.0)}),  # terminations, and gym_kwargs reach the env
-    pytest.param(("ManySegmentAnt", "2x3"), marks=pytest.mark.skip(
-        reason="upstream is wrong: its nodes read the qpos/qvel of the wrong segment and its cross-segment "
-               "neighbours are copies (tested against the model in test_mamujoco_models.py)")),
-    pytest.param(("CoupledHalfCheetah", "1p1"), marks=pytest.mark.skip(
-        reason="upstream is wrong (both cheetahs' nodes read the second cheetah's joints) and cannot be "
-               "built on mujoco >= 3.6 (sparse ten_J); tested against the model in test_mamujoco_models.py")),
 ]
+# Not compared here, because upstream is wrong: ManySegmentAnt (its nodes read the qpos/qvel of the wrong
+# segment and its cross-segment neighbours are copies) and CoupledHalfCheetah (both cheetahs' nodes read
+# the second cheetah's joints; it cannot be built on mujoco >= 3.6, sparse ten_J). Both are tested
+# against the MuJoCo model itself in test_mamujoco_models.py.
 
 
 def _pusher_orders(observation: np.ndarray) -> list[np.ndarray]:

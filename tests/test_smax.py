@@ -7,7 +7,7 @@ few envs (module fixtures, one option set); jit compiling dominates the module's
 import numpy as np
 import pytest
 
-pytest.importorskip("jaxmarl", reason="SMAX tests need jaxmarl + jax: pip install 'marl-lookahead[smax]'")
+pytest.importorskip("jaxmarl", reason="SMAX tests need jaxmarl + jax: run `make test-smax`")
 
 from pettingzoo.test import parallel_api_test  # noqa: E402
 

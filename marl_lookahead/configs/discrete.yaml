@@ -33,8 +33,10 @@ defaults:
 
 tasks:
   # 20 envs x 200 steps = 160 episodes of 25 steps per iteration; reward = sum of the agents' rewards.
-  mpe/simple_spread-v3: {}
-  mpe/simple_spread-continuous-v3: {}
+  mpe/simple_spread-v3: &mpe {}
+  mpe/simple_spread-continuous-v3: *mpe
+  mpe/simple_spread-v4: *mpe
+  mpe/simple_spread-continuous-v4: *mpe
   # HARL: 50 envs x 200 steps, 15 epochs, 2 minibatches, [64, 64], lr 5e-4, "scoring,checkpoints" rewards
   # (pass env_kwargs={"rewards": "scoring,checkpoints"} to the Trainer for those); here 10 envs.
   # The scoring reward is sparse: the twin's reward model is the two-hot classifier.

@@ -40,6 +40,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
+from marl_lookahead import optional
 from marl_lookahead.envs.validation import check_actions
 
 #: The registered scenarios and their default number of agents.
@@ -49,19 +50,18 @@ N_ACTIONS = 19
 OBS_DIM = 115
 _SHARED, _ACTIVE, _MODE = np.arange(0, 97), np.arange(97, 108), np.arange(108, 115)  # simple115v2 layout
 INSTALL_HINT = (
-    "GRF envs need gfootball, which is built from source: run `make grf` in a marl-lookahead checkout "
-    "(it installs the Debian packages and builds gfootball), or install those packages (see the README) "
-    "and `pip install marl-lookahead[grf]`"
+    "`make grf` in a marl-lookahead checkout (it installs the Debian packages and builds gfootball from "
+    "source), or install those packages (see the README) and `pip install marl-lookahead[grf]`"
 )
 
 
 def import_gfootball() -> Any:
-    """``gfootball.env``, or an ``ImportError`` that says how to install it."""
-    try:
-        import gfootball.env as football
-    except ImportError as error:
-        raise ImportError(f"{INSTALL_HINT} ({type(error).__name__}: {error})") from error
-    return football
+    """``gfootball.env``.
+
+    :raises optional.MissingPackageError: gfootball is not installed (says how to build it).
+    :raises optional.IncompatiblePackageError: installed in another version, or it fails to import.
+    """
+    return optional.import_module("gfootball.env", "gfootball", "GRF envs", INSTALL_HINT)
 
 
 class FootballEnv(ParallelEnv):

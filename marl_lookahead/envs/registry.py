@@ -151,7 +151,9 @@ def _register_builtins() -> None:
         )
     register("toy/MaskedLanes-v0", "marl_lookahead.envs.toy:MaskedLanes")
     register("toy/SlowLanes-v0", "marl_lookahead.envs.toy:SlowLanes")  # 2.5 ms of CPU per step, like GRF
-    register("mpe/simple_spread-v3", "marl_lookahead.envs.mpe:SimpleSpread")
-    register("mpe/simple_spread-continuous-v3", "marl_lookahead.envs.mpe:SimpleSpread", continuous_actions=True)
+    for version in (3, 4):  # mpe2's simple_spread_v3 / simple_spread_v4 tasks (see envs/mpe.py)
+        register(f"mpe/simple_spread-v{version}", "marl_lookahead.envs.mpe:SimpleSpread", task_version=version)
+        register(f"mpe/simple_spread-continuous-v{version}", "marl_lookahead.envs.mpe:SimpleSpread",
+                 task_version=version, continuous_actions=True)
     for scenario in ("academy_3_vs_1_with_keeper", "academy_counterattack_hard", "academy_corner"):
         register(f"grf/{scenario}-v0", "marl_lookahead.envs.grf:FootballEnv", scenario=scenario)

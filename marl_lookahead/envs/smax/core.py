@@ -28,6 +28,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from marl_lookahead import optional
+
 MAPS = ("3m", "2s3z", "3s5z", "8m", "5m_vs_6m", "10m_vs_11m", "3s_vs_5z", "6h_vs_8z", "25m",
         "27m_vs_30m", "3s5z_vs_3s6z")
 """The jaxmarl SMAX maps registered as ``smax/<map>-v0`` (fixed unit types and start positions)."""
@@ -55,17 +57,22 @@ def _quiet_stdout():
 
 
 def import_jax():
-    """``(jax, jnp, HeuristicEnemySMAX, map_name_to_scenario)``; ImportError says how to install."""
+    """``(jax, jnp, HeuristicEnemySMAX, map_name_to_scenario)``.
+
+    :raises optional.MissingPackageError: jaxmarl or jax is not installed (says how to install them).
+    :raises optional.IncompatiblePackageError: one is installed in an unsupported version or fails to import.
+    """
+    install = "`pip install 'marl-lookahead[smax]'` (or `make smax`)"
+    versions = {package: optional.check(package, "SMAX envs", install) for package in ("jaxmarl", "jax")}
     try:
         with _quiet_stdout():
             import jax
             import jax.numpy as jnp
             from jaxmarl.environments.smax import HeuristicEnemySMAX, map_name_to_scenario
     except ImportError as error:
-        raise ImportError(
-            f"SMAX envs need jaxmarl and jax ({error}); install them with "
-            "pip install 'marl-lookahead[smax]'"
-        ) from error
+        raise optional.IncompatiblePackageError("jaxmarl", "SMAX envs", versions["jaxmarl"],
+                                                optional.supported("jaxmarl"),
+                                                f"{type(error).__name__}: {error}") from error
     return jax, jnp, HeuristicEnemySMAX, map_name_to_scenario
 
 
