@@ -107,13 +107,15 @@ def test_first_agent_start_samples_the_first_agent_with_pi_k(monkeypatch):
         first, second = real["order"]
         batch = real["batch"]
         np.testing.assert_allclose(  # the first agent acted with pi^k, the real pass's start
-            real_batch_log_prob(batch, first), behaviour_log_prob(real["start"][first], batch, first), atol=1e-6
-        )
+            real_batch_log_prob(batch, first), behaviour_log_prob(real["start"][first], batch, first),
+            atol=1e-6,
+        )  # fmt: skip
         np.testing.assert_allclose(  # the others with pi~, the lookahead pass's result
             real_batch_log_prob(batch, second), behaviour_log_prob(lookahead["new"][second], batch, second),
             atol=1e-6,
         )  # fmt: skip
-        assert not np.allclose(real_batch_log_prob(batch, first), behaviour_log_prob(lookahead["new"][first], batch, first))
+        tilde = behaviour_log_prob(lookahead["new"][first], batch, first)
+        assert not np.allclose(real_batch_log_prob(batch, first), tilde)
 
 
 @pytest.mark.parametrize("algo", ["mappo", "ippo"])
@@ -156,11 +158,12 @@ def test_behaviour_is_the_ensemble_mean_scaled_toward_pi_k(monkeypatch, override
         for agent in real["start"]:
             start = real["start"][agent].state_dict()
             mu = copy.deepcopy(real["start"][agent])
-            mean = {key: th.stack([m["new"][agent].state_dict()[key] for m in members]).mean(0) for key in start}
+            mean = {
+                key: th.stack([m["new"][agent].state_dict()[key] for m in members]).mean(0) for key in start
+            }
             mu.load_state_dict({key: start[key] + alpha * (mean[key] - start[key]) for key in start})
-            np.testing.assert_allclose(
-                real_batch_log_prob(real["batch"], agent), behaviour_log_prob(mu, real["batch"], agent), atol=1e-5
-            )
+            expected = behaviour_log_prob(mu, real["batch"], agent)
+            np.testing.assert_allclose(real_batch_log_prob(real["batch"], agent), expected, atol=1e-5)
         if k > 1:  # independent twin batches
             assert not np.array_equal(members[0]["batch"].agents["agent_0"].actions,
                                       members[1]["batch"].agents["agent_0"].actions)  # fmt: skip
@@ -237,7 +240,10 @@ def test_lookahead_hyperparameters_apply_to_the_lookahead_pass_only(monkeypatch)
     overrides = dict(lookahead_epochs=5, lookahead_learning_rate=1e-2, lookahead_clip_range=0.3)
     with chain_trainer("happo", lookahead_rollouts=3.0, **overrides) as trainer:
         trainer.learn(16)
-        real_hyper = {a: (m.n_epochs, m.batch_size, m.lr_schedule(1.0), m.clip_range(1.0)) for a, m in trainer.models.items()}
+        real_hyper = {
+            a: (m.n_epochs, m.batch_size, m.lr_schedule(1.0), m.clip_range(1.0))
+            for a, m in trainer.models.items()
+        }
     lookahead = [c for c in calls if c["lookahead"]]
     real = [c for c in calls if not c["lookahead"]]
     assert lookahead and real
@@ -283,7 +289,10 @@ def test_noise_floor_of_two_identical_halves_is_perfect_alignment():
             return np.concatenate([x[:, :1], x[:, :1]], axis=1)
 
         twins = RolloutBatch(
-            {a: type(p)(same(p.obs), same(p.next_obs), same(p.actions), same(p.log_prob)) for a, p in batch.agents.items()},
+            {
+                a: type(p)(same(p.obs), same(p.next_obs), same(p.actions), same(p.log_prob))
+                for a, p in batch.agents.items()
+            },
             same(batch.state), same(batch.next_state), same(batch.reward), same(batch.terminated),
             same(batch.truncated), same(batch.valid),
         )  # fmt: skip
@@ -292,7 +301,9 @@ def test_noise_floor_of_two_identical_halves_is_perfect_alignment():
         diagnostics = Diagnostics(1, seed=0)
         for model in trainer.models.values():  # one full-batch minibatch: both halves take the same step
             model.batch_size = twins.size
-        halves = diagnostics.floor_policies(trainer.models, trainer.critic, twins, trainer.update_config, ["agent_0", "agent_1"])
+        order = ["agent_0", "agent_1"]
+        config = trainer.update_config
+        halves = diagnostics.floor_policies(trainer.models, trainer.critic, twins, config, order)
         start = lookahead_module.action_distributions(trainer.models, twins)
         diagnostics.log_floor(start, halves, twins)
     assert diagnostics.logs["step_cosine_floor"] == pytest.approx(1.0, abs=1e-4)
@@ -304,7 +315,8 @@ def test_noise_floor_of_two_identical_halves_is_perfect_alignment():
 def test_plain_happo_with_diagnostics_logs_the_floor_and_trains_exactly_as_plain():
     env = "toy/TwoVariable-v0"
     runs = {}
-    for name, lookahead in (("plain", False), ("diagnosed", LookaheadConfig.for_env(env, lookahead_steps=0, diagnostic_every=3))):
+    diagnosed = LookaheadConfig.for_env(env, lookahead_steps=0, diagnostic_every=3)
+    for name, lookahead in (("plain", False), ("diagnosed", diagnosed)):
         with toy_trainer(env, "happo", lookahead=lookahead) as trainer:
             trainer.learn(4 * trainer.n_envs)
             runs[name] = state_of(trainer)
@@ -373,5 +385,5 @@ def test_grl2_regime_applies_to_plain_and_lookahead_presets():
         assert cfg["lookahead"] == {"model_rollouts": 800, "model_horizon": 10, "lookahead_epochs": 5}
         LookaheadConfig(**cfg["lookahead"])
     assert presets("mamujoco/HalfCheetah-2x3-v0")["ppo"]["n_epochs"] == 15  # the task's own preset unchanged
-    with pytest.raises(ValueError, match="regime='harl' is not allowed for 'mamujoco/Ant-4x2-v0'; use None or one of"):
+    with pytest.raises(ValueError, match="regime='harl' is not allowed for 'mamujoco/Ant-4x2-v0'"):
         presets("mamujoco/Ant-4x2-v0", regime="harl")

@@ -82,7 +82,9 @@ def kl_gain(
 def split_by_env(batch: RolloutBatch) -> tuple[RolloutBatch, RolloutBatch]:
     """The batch's first ``n // 2`` env copies and the rest (two independent halves)."""
     if batch.n_envs < 2:
-        raise ValueError(f"the noise floor needs a real batch of >= 2 env copies (n_envs), got {batch.n_envs}")
+        raise ValueError(
+            f"the noise floor needs a real batch of >= 2 env copies (n_envs), got {batch.n_envs}"
+        )
     half = batch.n_envs // 2
 
     def part(columns: slice) -> RolloutBatch:

@@ -187,7 +187,9 @@ class LookaheadConfig:
             check_positive("lookahead_epochs", self.lookahead_epochs, integer=True)
         check_positive("lookahead_ensemble", self.lookahead_ensemble, integer=True)
         if isinstance(self.lookahead_scale, str) and self.lookahead_scale != "auto":
-            raise ValueError(f"lookahead_scale={self.lookahead_scale!r} is not allowed; use a number > 0 or 'auto'")
+            raise ValueError(
+                f"lookahead_scale={self.lookahead_scale!r} is not allowed; use a number > 0 or 'auto'"
+            )
         if self.lookahead_scale != "auto":
             check_positive("lookahead_scale", self.lookahead_scale)
         if isinstance(self.scale_ema, bool) or not isinstance(self.scale_ema, (int, float)) or not (
@@ -407,7 +409,9 @@ class Lookahead:
                     reader = copy.deepcopy(critic)
                     self.logs["lookahead_critic_loss"] = fit_critic(start, reader, batch, config, rng)["loss"]
                 clones = self._clones(start, batch.size)
-                member, member_stats = update(clones, reader, batch, config, rng, train_critic=False, order=order)
+                member, member_stats = update(
+                    clones, reader, batch, config, rng, train_critic=False, order=order
+                )
             members.append(member)
             stats = stats or member_stats
         return average_policies(members), stats
@@ -534,7 +538,8 @@ class Lookahead:
         after, predicted = action_distributions(new, batch), action_distributions(lookahead, batch)
         gains = []
         for agent in new:
-            to_start, to_lookahead = mean_kl(after[agent], start[agent]), mean_kl(after[agent], predicted[agent])
+            to_start = mean_kl(after[agent], start[agent])
+            to_lookahead = mean_kl(after[agent], predicted[agent])
             gains.append(to_start - to_lookahead)
             self.logs.update({
                 f"{agent}/kl_gain": gains[-1],

@@ -37,7 +37,9 @@ def presets(env_id: str, algo: str = "happo", regime: str | None = None) -> dict
     if regime is not None:
         allowed = _regimes().get(env_id, {})
         if regime not in allowed:
-            raise ValueError(f"regime={regime!r} is not allowed for {env_id!r}; use None or one of {sorted(allowed)}")
+            raise ValueError(
+                f"regime={regime!r} is not allowed for {env_id!r}; use None or one of {sorted(allowed)}"
+            )
         preset = _merge(preset, allowed[regime])
     preset["trainer"]["algo"] = algo
     policy_kwargs = preset["ppo"].get("policy_kwargs", {})

@@ -218,8 +218,8 @@ class Trainer:
                 )
         if cfg.diagnostic_every > 0 and self.n_envs < 2:
             raise ValueError(
-                f"lookahead diagnostic_every={cfg.diagnostic_every} is not allowed with n_envs={self.n_envs}: the "
-                "noise floor splits the real batch by env copy; use n_envs >= 2 or diagnostic_every=0"
+                f"lookahead diagnostic_every={cfg.diagnostic_every} is not allowed with n_envs={self.n_envs}: "
+                "the noise floor splits the real batch by env copy; use n_envs >= 2 or diagnostic_every=0"
             )
         if self.algo == "ippo" and cfg.lookahead_critic == "copy":
             raise ValueError(

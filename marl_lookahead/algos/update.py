@@ -217,7 +217,9 @@ def fit_critic(
     return _fit_values(critic, batch, values, estimates, UpdateStats(), config, rng)
 
 
-def _batch_log_probs(start_policies: Mapping[str, Agent], batch: RolloutBatch) -> tuple[dict, dict, dict, np.ndarray]:
+def _batch_log_probs(
+    start_policies: Mapping[str, Agent], batch: RolloutBatch
+) -> tuple[dict, dict, dict, np.ndarray]:
     """Per agent: the flat tensors of :func:`_agent_tensors`, mu's and pi^k's log-probs of the batch
     actions; and the ``(T, n)`` log joint ratio log prod_i start_i / mu_i."""
     agents = list(start_policies)
