@@ -6,10 +6,10 @@
 
 One command runs the whole screen (default: every arm of ``ARMS`` on ``mamujoco/HalfCheetah-2x3-v0``,
 300k steps x 3 seeds, seed-major so that all arms' seed 0 finish first, two runs at a time). It is
-resumable: each run checkpoints (``Trainer.save``) at every evaluation into ``<out>/runs/<steps>/<arm>/seed<k>/``
-and writes ``result.json`` when it finishes; a restarted study skips finished runs and resumes
-unfinished ones from their last checkpoint. Arms whose levers the code does not have yet are
-skipped with a message, so a restart picks them up once they exist.
+resumable: each run checkpoints (``Trainer.save``) at every evaluation into
+``<out>/runs/<steps>/<arm>/seed<k>/`` and writes ``result.json`` when it finishes; a restarted study
+skips finished runs and resumes unfinished ones from their last checkpoint. Arms whose levers the
+code does not have yet are skipped with a message, so a restart picks them up once they exist.
 
 Every run uses the code of one git commit (``--commit``, default HEAD), exported with ``git archive``
 into ``<out>/code/<commit>/`` and put first on the worker's ``sys.path``: uncommitted edits in the
@@ -68,10 +68,10 @@ ARMS: dict[str, dict] = {
     "lookahead-grl2": {"lookahead": True, "regime": "grl2", "config": {}},
 }  # fmt: skip
 COLUMNS = (
-    "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain", "kl_gain_floor",
-    "step_cosine", "step_cosine_floor", "time_per_step_ratio",
+    "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain",
+    "kl_gain_floor", "step_cosine", "step_cosine_floor", "time_per_step_ratio",
 )  # fmt: skip
-DIAGNOSTICS = ("kl_gain", "kl_gain_floor", "step_cosine", "step_cosine_floor", "scale")
+DIAGNOSTICS = ("kl_gain", "kl_gain_floor", "step_cosine", "step_cosine_floor", "scale", "scale_star")
 
 
 # ---------------------------------------------------------------------------------------- code snapshot
@@ -109,6 +109,7 @@ def missing_fields(arm: dict, code: Path) -> list[str]:
         "names = {f.name for f in dataclasses.fields(LookaheadConfig)};"
         "arm = json.loads(sys.argv[2]); miss = [k for k in arm['config'] if k not in names];"
         "miss += [] if arm['regime'] is None or 'regime' in presets.__code__.co_varnames else ['regime'];"
+        "miss += [] if 'diagnostic_every' in names else ['diagnostic_every'];"
         "print(json.dumps(miss))"
     )
     result = subprocess.run(
@@ -124,35 +125,25 @@ def run_dir(out: Path, steps: int, arm: str, seed: int) -> Path:
 
 def build_trainer(arm: dict, env: str, seed: int, diagnostic_every: int):
     """A fresh Trainer for ``arm``: the env's preset (with the arm's regime) and its LookaheadConfig."""
-    import dataclasses
-
     from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, presets
 
-    cfg = presets(env, "happo", regime=arm["regime"]) if arm["regime"] else presets(env, "happo")
-    names = {f.name for f in dataclasses.fields(LookaheadConfig)}
-    lookahead = {**cfg["lookahead"], **arm["config"]}
+    cfg = presets(env, "happo", regime=arm["regime"])
+    lookahead = {**cfg["lookahead"], **arm["config"], "diagnostic_every": diagnostic_every}
     if not arm["lookahead"]:
-        lookahead = {**lookahead, **PLAIN}
-    if "diagnostic_every" in names:
-        lookahead["diagnostic_every"] = diagnostic_every
-    elif not arm["lookahead"]:
-        lookahead = False  # code without diagnostics: plain HAPPO as before
+        lookahead.update(PLAIN)
     return Trainer(
         env,
         agent_models(env, seed=seed, **cfg["ppo"]),
         seed=seed,
         verbose=0,
-        lookahead=lookahead if lookahead is False else LookaheadConfig(**lookahead),
+        lookahead=LookaheadConfig(**lookahead),
         **cfg["trainer"],
     )
 
 
 def iteration_logs(trainer) -> dict[str, float]:
-    """This iteration's ``lookahead/`` values (the trainer's ``lookahead_logs`` where it has them)."""
-    logs = getattr(trainer, "lookahead_logs", None)
-    if logs is None:
-        logs = {} if trainer.lookahead is None else trainer.lookahead.logs
-    return {k: float(v) for k, v in logs.items() if "/" not in k}  # agent-level keys left out
+    """This iteration's ``lookahead/`` values, without the per-agent ones."""
+    return {k: float(v) for k, v in trainer.lookahead_logs.items() if "/" not in k}
 
 
 def run_one(
@@ -182,24 +173,26 @@ def run_one(
             trainer = None
     if trainer is None:
         trainer = build_trainer(arm, env, seed, diagnostic_every)
-        progress = {"arm": arm_name, "arm_spec": arm, "env": env, "seed": seed, "commits": [commit],
-                    "curve": [], "iterations": []}  # fmt: skip
+        progress = dict(arm=arm_name, arm_spec=arm, env=env, seed=seed, commits=[commit])
+        progress.update(curve=[], iterations=[])
         resumed = "fresh"
 
     class Recorder(BaseCallback):
         def _on_step(self) -> bool:
-            progress["iterations"].append({"steps": trainer.num_timesteps, **iteration_logs(trainer),
-                                           **{f"time_{k}": v for k, v in trainer.times.items()}})  # fmt: skip
+            times = {f"time_{k}": v for k, v in trainer.times.items()}
+            logs = iteration_logs(trainer)
+            progress["iterations"].append({"steps": trainer.num_timesteps, **logs, **times})
             return True
 
     iteration = trainer.n_envs * trainer.n_steps
     eval_every = iteration * math.ceil(eval_every / iteration)
+
     def evaluate(wall: float) -> None:
         result = trainer.evaluate(eval_episodes, seed=10_000 + seed)
-        progress["curve"].append({"steps": trainer.num_timesteps, "eval_return": result["mean_return"],
-                                  "wall_s": round(wall, 3)})  # fmt: skip
-        print(f"{arm_name} seed {seed}: {trainer.num_timesteps} steps, return {result['mean_return']:.1f}",
-              flush=True)  # fmt: skip
+        point = dict(steps=trainer.num_timesteps, eval_return=result["mean_return"], wall_s=round(wall, 3))
+        progress["curve"].append(point)
+        message = f"{arm_name} seed {seed}: {point['steps']} steps, return {point['eval_return']:.1f}"
+        print(message, flush=True)
 
     try:
         if not progress["curve"]:
@@ -275,12 +268,46 @@ def write_outputs(out: Path, results: Path, env: str, steps: int) -> list[dict]:
     curves = [dict(env=r["env"], arm=r["arm"], seed=r["seed"], commit=r["commits"][-1][:12], **c)
               for r in runs for c in r["curve"]]  # fmt: skip
     write_csv(results / "lookahead-study-curves.csv", curves)
-    iterations = [dict(arm=r["arm"], seed=r["seed"], **{k: it.get(k, "") for k in ("steps", "active", *DIAGNOSTICS)})
-                  for r in runs for it in r["iterations"]]  # fmt: skip
+    keys = ("steps", "active", *DIAGNOSTICS)
+    iterations = [
+        dict(arm=r["arm"], seed=r["seed"], **{k: it.get(k, "") for k in keys})
+        for r in runs
+        for it in r["iterations"]
+    ]
     if iterations:
         write_csv(out / "iterations.csv", iterations)
     plot(runs, env, results / "lookahead-study.png")
     return rows
+
+
+def markdown(rows: list[dict], runs: list[dict]) -> str:
+    """The study table for RESULTS.md, with each arm's median measured alpha* (``scale_star``)."""
+    stars: dict[str, list[float]] = {}
+    for r in runs:
+        stars.setdefault(r["arm"], []).extend(
+            it["scale_star"] for it in r["iterations"] if not math.isnan(it.get("scale_star", math.nan))
+        )
+
+    def num(x: float, digits: int = 0) -> str:
+        return "n/a" if math.isnan(x) else f"{x:.{digits}f}"
+
+    def sci(x: float) -> str:
+        return "n/a" if math.isnan(x) else f"{x:+.2e}"
+
+    lines = [
+        "| arm | seeds | final return | AUC | kl_gain | kl_gain_floor | step_cosine | step_cosine_floor "
+        "| alpha* (median) | time/step vs plain |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        star = float(np.median(stars[r["arm"]])) if stars.get(r["arm"]) else math.nan
+        lines.append(
+            f"| {r['arm']} | {r['seeds']} | {num(r['final_mean'])} +- {num(r['final_se'])} | "
+            f"{num(r['auc_mean'])} +- {num(r['auc_se'])} | {sci(r['kl_gain'])} | {sci(r['kl_gain_floor'])} | "
+            f"{num(r['step_cosine'], 3)} | {num(r['step_cosine_floor'], 3)} | {num(star, 2)} | "
+            f"{num(r['time_per_step_ratio'], 2)}x |"
+        )
+    return "\n".join(lines)
 
 
 def plot(runs: list[dict], env: str, path: Path) -> None:
@@ -312,31 +339,34 @@ def plot(runs: list[dict], env: str, path: Path) -> None:
 
 # ---------------------------------------------------------------------------------------- main
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--env", default="mamujoco/HalfCheetah-2x3-v0")
-    parser.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated, from {list(ARMS)} and --extra-arms")
-    parser.add_argument("--extra-arms", type=json.loads, default={},
-                        help='JSON {"name": {"lookahead": true, "regime": null, "config": {...}}}')  # fmt: skip
+    parser.add_argument("--arms", default=None, help=f"comma-separated (default: all), from {list(ARMS)}")
+    parser.add_argument(
+        "--extra-arms", type=json.loads, default={},
+        help='JSON {"name": {"lookahead": true, "regime": null, "config": {...}}}, added to the arms',
+    )  # fmt: skip
     parser.add_argument("--steps", type=int, default=300_000)
     parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1")
     parser.add_argument("--eval-every", type=int, default=None, help="default: steps / 20")
     parser.add_argument("--eval-episodes", type=int, default=5)
-    parser.add_argument("--diagnostic-every", type=int, default=4, help="iterations between noise-floor diagnostics")
+    parser.add_argument("--diagnostic-every", type=int, default=4, help="iterations between noise floors")
     parser.add_argument("--workers", type=int, default=2, help="runs at a time (one core each)")
     parser.add_argument("--commit", default="HEAD", help="git commit whose marl_lookahead the runs use")
     parser.add_argument("--out", default="benchmarks/out/lookahead-study")
     parser.add_argument("--results", default="benchmarks/results")
-    parser.add_argument("--summarize-only", action="store_true")
+    parser.add_argument("--summarize-only", action="store_true", help="rewrite the tables, print markdown")
     args = parser.parse_args()
     ARMS.update(args.extra_arms)
-    names = args.arms.split(",")
+    names = args.arms.split(",") if args.arms else list(ARMS)
     unknown = [n for n in names if n not in ARMS]
     if unknown:
         parser.error(f"--arms {unknown} are not arms; use {list(ARMS)} or define them with --extra-arms")
     out, results = Path(args.out), Path(args.results)
     if args.summarize_only:
-        for row in write_outputs(out, results, args.env, args.steps):
-            print(row)
+        print(markdown(write_outputs(out, results, args.env, args.steps), finished_runs(out)))
         return
     commit, code = export_code(args.commit, out)
     print(f"code: {commit} ({code})", flush=True)
@@ -367,8 +397,7 @@ def main() -> None:
             except Exception:  # the run stays unfinished; a restart resumes it
                 print(f"{name} seed {seed}: FAILED\n{traceback.format_exc()}", flush=True)
             write_outputs(out, results, args.env, args.steps)
-    for row in write_outputs(out, results, args.env, args.steps):
-        print(", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
+    print(markdown(write_outputs(out, results, args.env, args.steps), finished_runs(out)), flush=True)
 
 
 if __name__ == "__main__":
