@@ -6,12 +6,19 @@ For HalfCheetah 2x3, Ant 2x4, Walker2d 2x3 and Humanoid 9|8 it times
   ours     ``marl_lookahead.envs.mamujoco.parallel_env(robot, conf)``,
   g-r      Gymnasium-Robotics ``mamujoco_v1.parallel_env(robot, conf)`` (when installed),
 in interleaved rounds, reporting each column's best round (the least disturbed by other load),
-then the throughput of ``make_vec`` with 2 workers, sync vs async. Actions are drawn up front from
-one seeded generator; episodes that end are reset. Targets (issue 2): Ant 2x4 ours >= 0.92x raw and
->= 1.3x g-r; HalfCheetah 2x3 ours >= 0.85x raw and >= 1.2x g-r.
+then the throughput of ``make_vec`` with 2 workers, sync vs async, and (issue 17) a vector step of 20
+copies: our default (native) vector env, the same with 2 threads, our sync backend, SB3's
+``DummyVecEnv`` over ``<Robot>-v5`` (``make_vec_env``) and a bare loop of ``mj_step(model, data,
+frame_skip)`` over the native env's own ``MjData`` (the physics limit). Every round of that section
+starts all of them from the same physics states (the native env's snapshot, written into the other
+sides' ``MjData``) and steps them with the same actions, so they simulate the same trajectories and
+the ratios measure the wrappers only. Actions are drawn up front from one seeded generator; episodes
+that end are reset. Targets (issue 2): Ant 2x4 ours >= 0.92x raw and >= 1.3x g-r; HalfCheetah 2x3 ours
+>= 0.85x raw and >= 1.2x g-r; (issue 17) native >= 1.1x DummyVecEnv and >= 0.85x the bare loop.
 
-    python benchmarks/env_throughput.py            # ~2 minutes
+    python benchmarks/env_throughput.py            # ~3 minutes
     python benchmarks/env_throughput.py --quick    # a smoke run
+    python benchmarks/env_throughput.py --only-vector20
 """
 
 from __future__ import annotations
@@ -119,13 +126,102 @@ def measure_vector(env_id: str, steps: int, rounds: int) -> dict[str, float]:
     return result
 
 
+VECTOR20 = [("HalfCheetah", "2x3", 200), ("Ant", "2x4", 80)]  # vector steps per round (< one episode)
+BLOCK = 10  # vector steps timed together; a side's time is the sum of each block's best round
+
+
+def measure_vector20(scenario: str, agent_conf: str, steps: int, rounds: int, n: int = 20) -> dict[str, float]:
+    """Env steps/s (n x vector steps / s) of a 20-copy vector step; every round starts every side from the
+    same physics states (see the module docstring), and each block of ``BLOCK`` steps counts with its
+    fastest round (the one least disturbed by other load)."""
+    import mujoco
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from marl_lookahead.envs.vector import make_vec
+
+    env_id = f"mamujoco/{scenario}-{agent_conf}-v0"
+    native = make_vec(env_id, n, seed=0)
+    threaded = make_vec(env_id, n, seed=0, n_threads=2)
+    sync = make_vec(env_id, n, backend="sync", seed=0)
+    dummy = make_vec_env(f"{scenario}-v5", n_envs=n, seed=0)
+    for vec in (native, threaded, sync):
+        vec.reset()
+    dummy.reset()
+    rng = np.random.default_rng(0)
+    per_agent = [{a: rng.uniform(-1, 1, (n, *native.action_space(a).shape)).astype(np.float32)
+                  for a in native.possible_agents} for _ in range(steps)]
+    order = np.concatenate([native.envs[0].act_indices(a) for a in native.possible_agents])
+    joint = [np.empty((n, order.size), np.float32) for _ in range(steps)]
+    for rows, actions in zip(joint, per_agent):
+        rows[:, order] = np.concatenate([actions[a] for a in native.possible_agents], axis=1)
+    start = native.get_env_states()
+    model, frame_skip = native._model, native._frame_skip
+    integration = mujoco.mjtState.mjSTATE_INTEGRATION
+
+    def restore(datas: list) -> None:
+        for data, snapshot in zip(datas, start):
+            mujoco.mj_setState(model, data, np.asarray(snapshot["physics"]), integration)
+            mujoco.mj_forward(model, data)
+
+    def timed(run: Callable[[int], None], prepare: Callable[[], None]) -> Callable[[], np.ndarray]:
+        def once() -> np.ndarray:  # seconds of each block of BLOCK vector steps
+            prepare()
+            seconds = []
+            for first in range(0, steps, BLOCK):
+                begin = time.perf_counter()
+                for i in range(first, min(first + BLOCK, steps)):
+                    run(i)
+                seconds.append(time.perf_counter() - begin)
+            return np.array(seconds)
+        return once
+
+    def bare(i: int) -> None:
+        for k, data in enumerate(native._datas):
+            data.ctrl[:] = joint[i][k]
+            mujoco.mj_step(model, data, nstep=frame_skip)
+
+    dummy_datas = [env.unwrapped.data for env in dummy.envs]
+    columns = {
+        "native": timed(lambda i: native.step(per_agent[i]), lambda: native.set_env_states(start)),
+        "native 2 threads": timed(lambda i: threaded.step(per_agent[i]), lambda: threaded.set_env_states(start)),
+        "sync": timed(lambda i: sync.step(per_agent[i]), lambda: sync.set_env_states(start)),
+        "DummyVecEnv": timed(lambda i: dummy.step(joint[i]), lambda: restore(dummy_datas)),
+        "bare mj_step": timed(bare, lambda: native.set_env_states(start)),
+    }
+    samples: dict[str, list[np.ndarray]] = {name: [] for name in columns}
+    try:
+        for _ in range(rounds):  # interleaved; each block's least disturbed round counts
+            for name, once in columns.items():
+                samples[name].append(once())
+        return {name: n * steps / np.min(blocks, axis=0).sum() for name, blocks in samples.items()}
+    finally:
+        for vec in (native, threaded, sync, dummy):
+            vec.close()
+
+
+def print_vector20(rounds: int, scale: float) -> None:
+    print("\nvector step of 20 copies (issue 17): env steps/s, same physics states and actions on every side")
+    names = ["native", "native 2 threads", "sync", "DummyVecEnv", "bare mj_step"]
+    print(f"{'env':16s}" + "".join(f"{name:>17s}" for name in names) + f"{'nat/Dummy':>11s}{'nat/bare':>10s}  target")
+    for scenario, agent_conf, steps in VECTOR20:
+        rates = measure_vector20(scenario, agent_conf, max(10, int(steps * scale)), rounds)
+        to_dummy, to_bare = rates["native"] / rates["DummyVecEnv"], rates["native"] / rates["bare mj_step"]
+        met = to_dummy >= 1.1 and to_bare >= 0.85
+        print(f"{scenario + ' ' + agent_conf:16s}" + "".join(f"{rates[name]:17.0f}" for name in names)
+              + f"{to_dummy:11.2f}{to_bare:10.2f}  >=1.1x Dummy, >=0.85x bare: {'met' if met else 'NOT met'}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds per env (best reported)")
     parser.add_argument("--scale", type=float, default=1.0, help="multiplies the steps per round")
     parser.add_argument("--quick", action="store_true", help="1 round at 1/20 of the steps")
+    parser.add_argument("--only-vector20", action="store_true", help="only the 20-copy vector step section")
     args = parser.parse_args()
     rounds, scale = (1, 0.05) if args.quick else (args.rounds, args.scale)
+    if args.only_vector20:
+        print_vector20(rounds, scale)
+        return
     upstream = _gymnasium_robotics()
 
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, python "
@@ -151,6 +247,7 @@ def main() -> None:
         rates = measure_vector(env_id, max(20, int(steps * scale)), rounds)
         print(f"{env_id:30s} sync {rates['sync']:8.0f}   async {rates['async']:8.0f}   "
               f"async/sync {rates['async'] / rates['sync']:.2f}")
+    print_vector20(rounds, scale)
 
 
 if __name__ == "__main__":

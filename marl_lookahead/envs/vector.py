@@ -530,6 +530,9 @@ def batch_actions(actions: Any, agents: list[str], action_spaces: Mapping[str, s
 
 def batch_action(agent: str, action: Any, space: spaces.Space, n: int) -> np.ndarray:
     """One agent's actions for ``n`` copies, checked against its single-env space."""
+    if (type(action) is np.ndarray and isinstance(space, spaces.Box) and action.dtype == space.dtype
+            and action.shape == (n, *space.shape) and np.isfinite(action).all()):
+        return action  # the common case, checked in one pass (what the full checks below accept as is)
     try:
         array = np.asarray(action)
     except Exception as error:  # e.g. ragged nested lists
@@ -555,8 +558,8 @@ def batch_action(agent: str, action: Any, space: spaces.Space, n: int) -> np.nda
             raise ValueError(f"actions[{agent!r}] must have {allowed}, got dtype {array.dtype}")
         with np.errstate(over="ignore", invalid="ignore"):
             array = array.astype(space.dtype, copy=False)
-        rows = np.flatnonzero(~np.isfinite(array.reshape(n, -1)).all(axis=1))
-        if rows.size:
+        rows = [] if np.isfinite(array).all() else np.flatnonzero(~np.isfinite(array.reshape(n, -1)).all(axis=1))
+        if len(rows):
             raise ValueError(f"actions[{agent!r}] must have {allowed} (as {space.dtype}); "
                              f"env {rows[0]} got {array[rows[0]]!r}")
         return array

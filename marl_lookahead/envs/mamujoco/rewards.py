@@ -174,8 +174,8 @@ class Humanoid(BatchedRobot):
         super().__init__(env)
         from gymnasium.envs.mujoco.humanoid_v5 import mass_center
 
-        n_bodies = env.model.nbody
-        self._mass_center = lambda xipos: mass_center(env.model, types.SimpleNamespace(xipos=xipos.reshape(n_bodies, 3)))
+        shape = (env.model.nbody, 3)
+        self._mass_center = lambda xipos: mass_center(env.model, types.SimpleNamespace(xipos=xipos.reshape(shape)))
 
     def before(self, fields: Fields) -> np.ndarray:
         return np.array([self._mass_center(row) for row in fields["xipos"]])

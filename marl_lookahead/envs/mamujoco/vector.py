@@ -67,13 +67,13 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         self._state_reader = QuantityReader(probe.state_quantities)
         names = list(dict.fromkeys(self._state_reader.fields + list(self.robot.fields)))
         datas = [env._data for env in self.envs]
-        self._views = [{n: getattr(d, n).reshape(-1) for n in names if n != "ten_J"} for d in datas]
+        # views of every copy's MjData fields (MuJoCo keeps their memory for the data's lifetime)
+        self._views_by_field = {n: [getattr(d, n).reshape(-1) for d in datas] for n in names if n != "ten_J"}
         self._dense_tendon_jacobian = "ten_J" in names
         self._fields = {n: np.zeros((self.num_envs, self._field_size(n))) for n in names}
         self._datas, self._ctrls = datas, [d.ctrl for d in datas]
         self._low, self._high = probe._low, probe._high
-        self._order = np.concatenate([probe.act_indices(a) for a in self.possible_agents])
-        self._unpermute = probe._unpermute
+        self._act_index = {agent: probe.act_indices(agent) for agent in self.possible_agents}
         self._obs_index = probe._obs_index if probe._onehots is None else None
         self._onehots = probe._onehots
         self._t = np.zeros(self.num_envs, dtype=np.int64)
@@ -118,7 +118,9 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         reset_infos = {int(i): self._reset_copy(int(i)) for i in np.flatnonzero(done)}
         obs = self._observations(self._state) if reset_infos else {a: v.copy() for a, v in final_obs.items()}
         state = self._state.copy()
-        bad = self._non_finite(obs, state, (rewards, final_obs, final_state, done))
+        # observations are gathers of the state (plus one-hot ids): a finite state means finite ones
+        finite = np.isfinite(rewards).all() and np.isfinite(state).all() and np.isfinite(final_state).all()
+        bad = {} if finite else self._non_finite(obs, state, (rewards, final_obs, final_state, done))
         mask = self._count(bad)
         if bad and self.on_non_finite == "raise":
             self._raise_non_finite(bad, "step")
@@ -187,40 +189,46 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
     def _field_size(self, name: str) -> int:
         if name == "ten_J":
             return self._model.ntendon * self._model.nv
-        return self._views[0][name].size
+        return self._views_by_field[name][0].size
 
     def _joint_actions(self, actions: Any) -> np.ndarray:
         """``(B, nu)`` float64 single-agent actions, clipped to the actuator ranges, as
         :meth:`MaMuJoCoEnv.step` makes them (``ValueError`` for malformed or non-finite actions)."""
         checked = batch_actions(actions, self.possible_agents, self._action_spaces, self.num_envs)
-        joint = np.concatenate([checked[agent] for agent in self.possible_agents], axis=1, dtype=np.float64)
-        if self._unpermute is not None:
-            joint = np.ascontiguousarray(joint[:, self._unpermute])
+        joint = np.empty((self.num_envs, self._low.size))  # C order: row sums round as the single env's
+        for agent, columns in self._act_index.items():
+            joint[:, columns] = checked[agent]
         clipped = np.clip(joint, self._low, self._high)
         self.clipped_steps += (clipped != joint).any(axis=1)
         return clipped
 
     def _step_physics(self, joint: np.ndarray) -> None:
+        """Gymnasium's ``do_simulation`` for every copy, then all copies' fields into the batch arrays."""
         if self._pool is None:
             self._step_copies(range(self.num_envs), joint)
         else:
             list(self._pool.map(self._step_copies, self._chunks, [joint] * len(self._chunks)))
+        for name, views in self._views_by_field.items():
+            np.stack(views, out=self._fields[name])
+        if self._dense_tendon_jacobian:
+            for i in range(self.num_envs):
+                self._read_tendon_jacobian(i)
 
     def _step_copies(self, copies: Any, joint: np.ndarray) -> None:
-        """Gymnasium's ``do_simulation`` for the given copies, then their fields into the batch arrays."""
         model, n, datas, ctrls = self._model, self._frame_skip, self._datas, self._ctrls
         for i in copies:
             ctrls[i][:] = joint[i]
             mujoco.mj_step(model, datas[i], nstep=n)
             mujoco.mj_rnePostConstraint(model, datas[i])
-            self._read_copy(i)
 
     def _read_copy(self, i: int) -> None:
-        fields = self._fields
-        for name, view in self._views[i].items():
-            fields[name][i] = view
+        for name, views in self._views_by_field.items():
+            self._fields[name][i] = views[i]
         if self._dense_tendon_jacobian:
-            fields["ten_J"][i] = dense_tendon_jacobian(self._model, self._datas[i]).reshape(-1)
+            self._read_tendon_jacobian(i)
+
+    def _read_tendon_jacobian(self, i: int) -> None:
+        self._fields["ten_J"][i] = dense_tendon_jacobian(self._model, self._datas[i]).reshape(-1)
 
     def _reset_copy(self, i: int, seed: int | None = None) -> dict[str, Any]:
         """Gymnasium's reset of copy ``i`` (its own RNG unless ``seed``); its state goes into the batch."""
@@ -245,8 +253,12 @@ def _masked(values: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, np.nda
     out = {}
     if not rows.any():
         return out
+    every = rows.all()
     for key, value in values.items():
-        out[key] = np.where(rows.reshape(-1, *[1] * (value.ndim - 1)), value, 0).astype(value.dtype)
+        if every:
+            out[key] = np.ascontiguousarray(value)
+        else:
+            out[key] = np.where(rows.reshape(-1, *[1] * (value.ndim - 1)), value, 0).astype(value.dtype)
         out[f"_{key}"] = rows.copy()
     return out
 
