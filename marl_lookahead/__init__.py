@@ -29,6 +29,7 @@ _LAZY = {
     "update": "marl_lookahead.algos",
     "clone_models": "marl_lookahead.algos",
     "model": "marl_lookahead.model",
+    "sweep": "marl_lookahead.sweep",
 }
 
 __all__ = [
@@ -41,7 +42,7 @@ def __getattr__(name: str) -> Any:
     if name not in _LAZY:
         raise AttributeError(f"module 'marl_lookahead' has no attribute {name!r}")
     module = importlib.import_module(_LAZY[name])
-    value = module if name == "model" else getattr(module, name)
+    value = module if name in ("model", "sweep") else getattr(module, name)  # ml.sweep(spec): a callable module
     globals()[name] = value
     return value
 

@@ -3,6 +3,7 @@
 Subcommands:
   envs   table of registered env ids with their agents, spaces and model-twin support
   train  train one or several seeds into runs/NAME/seed-S/ (resumable)
+  sweep  a grid of envs x algos x seeds x settings on Ray Tune or local processes (resumable)
   eval   evaluate a run's newest checkpoint, optionally recording a video
   plot   learning curves of run groups (mean and standard error over seeds)
   demo   the README's main job
@@ -173,6 +174,28 @@ def _print_result(result: dict) -> None:
           f"over {len(evaluation['returns'])} episodes")
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from marl_lookahead import sweep
+
+    if (args.spec is None) == (args.resume is None):
+        raise UserError("sweep takes a SPEC.yaml or --resume SWEEP_DIR (one of them)")
+    if args.resume is not None:
+        if not Path(args.resume).is_dir():
+            raise UserError(f"sweep dir {args.resume} does not exist")
+        spec = sweep.load_spec(Path(args.resume) / sweep.SPEC_FILE)
+    else:
+        spec = sweep.load_spec(args.spec)
+    for key in ("backend", "address"):
+        if getattr(args, key) is not None:
+            spec[key] = getattr(args, key)
+    try:
+        sweep.sweep(spec, resume=args.resume is not None)
+    except sweep.SweepError as error:
+        print(f"marl-lookahead sweep: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     import marl_lookahead as ml
     from marl_lookahead import runs
@@ -232,6 +255,15 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--workers", type=int, default=1, help="seeds trained in parallel processes")
     train.add_argument("--no-progress", action="store_true", help="SB3 stdout tables instead of a progress bar")
     train.set_defaults(func=cmd_train)
+
+    from marl_lookahead.sweep import BACKENDS
+
+    sweep = sub.add_parser("sweep", help="run a sweep spec (see marl_lookahead/sweep.py for its keys)")
+    sweep.add_argument("spec", nargs="?", help="YAML sweep spec")
+    sweep.add_argument("--resume", metavar="SWEEP_DIR", help="finish a sweep whose driver stopped")
+    sweep.add_argument("--backend", choices=BACKENDS, help="override the spec's backend")
+    sweep.add_argument("--address", help="Ray cluster address ('auto' on a cluster node); default RAY_ADDRESS")
+    sweep.set_defaults(func=cmd_sweep)
 
     evaluate = sub.add_parser("eval", help="evaluate a run directory or checkpoint")
     evaluate.add_argument("run_dir")

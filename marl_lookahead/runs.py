@@ -3,11 +3,12 @@
 A run config is a flat dict: the run keys below, every :class:`~marl_lookahead.Trainer` argument
 (``algo``, ``n_envs``, ``critic_kwargs``, ...) and ``ppo`` (the per-agent PPO arguments given to
 :func:`~marl_lookahead.agent_models`). A run directory ``runs/NAME/seed-S/`` holds ``config.yaml``,
-the SB3 logs (``progress.csv``, tensorboard events), ``checkpoints/step-N/`` and ``final/``; every
-checkpoint is written atomically with a manifest (:mod:`marl_lookahead.checkpoint`).
+the SB3 logs (``progress.csv``, tensorboard events), ``evaluations.csv`` (deterministic evaluations every
+``eval_every`` steps and at the end), ``checkpoints/step-N/`` and ``final/``; every checkpoint is written
+atomically with a manifest (:mod:`marl_lookahead.checkpoint`).
 
 Resuming takes the newest checkpoint that verifies (moving the ones that do not to ``rejected/``,
-with the reason printed), drops the ``progress.csv`` rows past it and continues. SIGINT or SIGTERM
+with the reason printed), drops the ``progress.csv`` and ``evaluations.csv`` rows past it and continues. SIGINT or SIGTERM
 during training finishes the iteration, writes a checkpoint and raises :class:`TrainingInterrupted`.
 """
 
@@ -17,9 +18,11 @@ import copy
 import csv
 import inspect
 import json
+import math
 import os
 import signal
 import threading
+import time
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -33,6 +36,8 @@ RUN_KEYS = {
     "seed": "seed of the run (envs, weights, sampling)",
     "checkpoint_every": "env steps between checkpoints (0: only the final one)",
     "keep_checkpoints": "newest periodic checkpoints kept (default 3; null keeps all)",
+    "eval_every": "env steps between evaluations written to evaluations.csv (0: only the final one)",
+    "eval_episodes": "episodes of each evaluation (deterministic policies; default 5)",
     "ppo": "per-agent PPO arguments (learning_rate, n_epochs, clip_range, policy_kwargs, ...)",
 }
 # Allowed values of the run keys: (test, description).
@@ -43,12 +48,16 @@ _RUN_VALUES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "checkpoint_every": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
     "keep_checkpoints": (lambda v: v is None or _is_int(v) and v >= 1,
                          "a positive integer or null (keep all)"),
+    "eval_every": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
+    "eval_episodes": (lambda v: _is_int(v) and v >= 1, "a positive integer"),
 }
 DEFAULT_KEEP = 3
+DEFAULT_EVAL_EPISODES = 5
 # Trainer arguments the command line owns: it builds the models and places the logs itself.
 _NOT_CONFIGURABLE = {"self", "env", "models", "log_dir", "log_formats"}
 CHECKPOINTS, FINAL, CONFIG, REJECTED = "checkpoints", "final", "config.yaml", "rejected"
-PROGRESS = "progress.csv"
+PROGRESS, EVALUATIONS = "progress.csv", "evaluations.csv"
+EVALUATION_COLUMNS = ("steps", "eval_return", "eval_success", "wall_s")
 KEPT_ROWS = "progress.resume.csv"  # the rows a resume keeps, until they are back in progress.csv
 STEP_COLUMN = "time/total_timesteps"
 
@@ -313,13 +322,29 @@ class StopSignals:
 
 
 # ---------------------------------------------------------------------- training one run dir
+OnCheckpoint = Callable[[Path, dict[str, Any]], None]
+
+
 def train_run(config: Mapping[str, Any], run_dir: str | Path, *, resume: bool = False,
-              progress_bar: bool = True, echo: Callable[[str], None] = print) -> dict[str, Any]:
+              progress_bar: bool | None = True, echo: Callable[[str], None] = print,
+              on_checkpoint: OnCheckpoint | None = None) -> dict[str, Any]:
     """Train (or resume) one seed in ``run_dir``; returns ``{"run_dir", "steps", "evaluation"}``.
+
+    Every ``eval_every`` steps (at the first iteration end past each multiple) and at the end the
+    policies play ``eval_episodes`` deterministic episodes; each evaluation is a row of
+    ``evaluations.csv`` (:data:`EVALUATION_COLUMNS`; ``wall_s``: training seconds so far, evaluations
+    excluded, summed over resumes). ``on_checkpoint(path, metrics)`` runs after every checkpoint written
+    (``final/`` included) with ``metrics = {"steps", "eval_return", "eval_success"}`` of the newest
+    evaluation (NaN before the first); a sweep reports its trials' checkpoints through it.
+    A run resumed once ``final/`` and its evaluation exist returns them without training or writing.
+
+    ``progress_bar``: True shows a bar, False SB3's stdout tables, None neither (the logs go to files).
 
     :raises TrainingInterrupted: after SIGINT/SIGTERM, once the checkpoint is written.
     """
     run_dir = Path(run_dir)
+    if resume and (done := finished_result(run_dir)) is not None:
+        return done
     formats = ("stdout", "csv", "tensorboard") if progress_bar is False else ("csv", "tensorboard")
     if resume:
         config, trainer = _resume(run_dir, formats, echo)
@@ -327,12 +352,13 @@ def train_run(config: Mapping[str, Any], run_dir: str | Path, *, resume: bool = 
         config = validate(config)
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / CONFIG).write_text(yaml.safe_dump(dict(config), sort_keys=False))
+        write_evaluations(run_dir, [])
         trainer = _new_trainer(config, run_dir, formats)
     steps = int(config["steps"])
     with trainer, StopSignals() as stop:
-        checkpointer = _Checkpointer(trainer, run_dir, config, stop, echo)
+        checkpointer = _Checkpointer(trainer, run_dir, config, stop, echo, on_checkpoint)
         if trainer.num_timesteps < steps:
-            trainer.learn(steps - trainer.num_timesteps, callback=checkpointer, progress_bar=progress_bar)
+            trainer.learn(steps - trainer.num_timesteps, callback=checkpointer, progress_bar=bool(progress_bar))
         if trainer.num_timesteps < steps:  # stopped by a signal
             path = checkpointer.save()
             raise TrainingInterrupted(
@@ -340,9 +366,46 @@ def train_run(config: Mapping[str, Any], run_dir: str | Path, *, resume: bool = 
                 f"{steps}; checkpoint {path}; resume with: marl-lookahead train --resume {run_dir}",
                 stop.signum, str(run_dir), str(path),
             )
-        save_checkpoint(trainer, run_dir / FINAL)
-        evaluation = trainer.evaluate(n_episodes=5, deterministic=True)
+        evaluation = checkpointer.evaluate()
+        checkpointer.save(run_dir / FINAL)
     return {"run_dir": str(run_dir), "steps": trainer.num_timesteps, "evaluation": evaluation}
+
+
+def finished_result(run_dir: str | Path) -> dict[str, Any] | None:
+    """The result of a finished run dir (``final/`` verifies, its evaluation is in ``evaluations.csv``
+    and it reached the config's ``steps``), else None."""
+    run_dir = Path(run_dir)
+    try:
+        verify_checkpoint(run_dir / FINAL)
+        steps = checkpoint_steps(run_dir / FINAL)
+        target = int(yaml.safe_load((run_dir / CONFIG).read_text())["steps"])
+    except (CheckpointError, OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
+        return None
+    rows = [r for r in read_evaluations(run_dir) if r["steps"] == steps and "returns" in r]
+    if steps < target or not rows:
+        return None
+    return {"run_dir": str(run_dir), "steps": steps, "evaluation": json.loads(rows[-1]["returns"])}
+
+
+def read_evaluations(run_dir: str | Path) -> list[dict[str, Any]]:
+    """The rows of a run dir's ``evaluations.csv`` with ``steps`` as int and the numbers as floats
+    (``returns`` stays the JSON text of the full evaluation); [] when there is none."""
+    path = Path(run_dir) / EVALUATIONS
+    if not path.is_file():
+        return []
+    with path.open(newline="") as handle:
+        return [dict(row, steps=int(row["steps"]), **{k: float(row[k]) for k in EVALUATION_COLUMNS[1:]})
+                for row in csv.DictReader(handle)]
+
+
+def write_evaluations(run_dir: Path, rows: list[dict[str, Any]]) -> None:
+    """Write ``evaluations.csv`` atomically (header only for no rows)."""
+    tmp = run_dir / f".{EVALUATIONS}.tmp"
+    with tmp.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=[*EVALUATION_COLUMNS, "returns"])
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, run_dir / EVALUATIONS)
 
 
 def _new_trainer(config: Mapping[str, Any], run_dir: Path, formats: tuple[str, ...]) -> Any:
@@ -373,6 +436,7 @@ def _resume(
     done = 0 if checkpoint is None else checkpoint_steps(checkpoint)
     kept = truncate_csv_log(run_dir, done)
     _write_kept_rows(run_dir, kept)
+    write_evaluations(run_dir, [r for r in read_evaluations(run_dir) if r["steps"] <= done])
     if checkpoint is None:
         echo(f"{run_dir} has no checkpoint that verifies: starting again from step 0")
         trainer = _new_trainer(config, run_dir, formats)
@@ -385,31 +449,67 @@ def _resume(
 
 
 class _Checkpointer:
-    """The learn callback (run once per iteration): a checkpoint every ``checkpoint_every`` steps,
-    keeping ``keep_checkpoints``; returns False (stop) once a stop signal came."""
+    """The learn callback (run once per iteration): an evaluation every ``eval_every`` steps, then a
+    checkpoint every ``checkpoint_every`` steps, keeping ``keep_checkpoints``; returns False (stop)
+    once a stop signal came."""
 
     def __init__(self, trainer: Any, run_dir: Path, config: Mapping[str, Any], stop: StopSignals,
-                 echo: Callable[[str], None]) -> None:
+                 echo: Callable[[str], None], on_checkpoint: OnCheckpoint | None = None) -> None:
         self.trainer, self.run_dir, self.stop, self.echo = trainer, run_dir, stop, echo
         self.every = int(config.get("checkpoint_every") or 0)
+        self.eval_every = int(config.get("eval_every") or 0)
+        self.eval_episodes = int(config.get("eval_episodes") or DEFAULT_EVAL_EPISODES)
         self.keep = config.get("keep_checkpoints", DEFAULT_KEEP)
-        self.next = (trainer.num_timesteps // self.every + 1) * self.every if self.every else None
+        self.next = _next_multiple(trainer.num_timesteps, self.every)
+        self.next_eval = _next_multiple(trainer.num_timesteps, self.eval_every)
+        self.on_checkpoint = on_checkpoint
         self.saved_at: int | None = None
+        self.evaluations = read_evaluations(run_dir)
+        self.wall_s = self.evaluations[-1]["wall_s"] if self.evaluations else 0.0
+        self.tic = time.perf_counter()
 
     def __call__(self, _locals: dict, _globals: dict) -> bool:
         steps = self.trainer.num_timesteps
+        if self.next_eval is not None and steps >= self.next_eval:
+            self.evaluate()
+            self.next_eval = _next_multiple(steps, self.eval_every)
         if self.next is not None and steps >= self.next:
             self.save()
-            self.next = (steps // self.every + 1) * self.every
+            self.next = _next_multiple(steps, self.every)
         if self.stop.signum is not None:
             self.echo(f"{signal.Signals(self.stop.signum).name} received: writing a checkpoint and stopping")
         return self.stop.signum is None
 
-    def save(self) -> Path:
-        """The checkpoint of the current step (written unless it already was)."""
+    def evaluate(self) -> dict[str, Any]:
+        """The evaluation of the current step, appended to ``evaluations.csv`` (unless it already is)."""
         steps = self.trainer.num_timesteps
-        path = self.run_dir / CHECKPOINTS / f"step-{steps:010d}"
-        if self.saved_at != steps:
-            save_checkpoint(self.trainer, path, self.keep)
-            self.saved_at = steps
+        if self.evaluations and self.evaluations[-1]["steps"] == steps:
+            return json.loads(self.evaluations[-1]["returns"])
+        now = time.perf_counter()
+        self.wall_s += now - self.tic
+        result = self.trainer.evaluate(n_episodes=self.eval_episodes, deterministic=True)
+        self.evaluations.append(dict(steps=steps, eval_return=result["mean_return"],
+                                     eval_success=result.get("success_rate", math.nan),
+                                     wall_s=round(self.wall_s, 3), returns=json.dumps(result)))
+        write_evaluations(self.run_dir, self.evaluations)
+        self.tic = time.perf_counter()  # evaluations are not training time
+        return result
+
+    def save(self, path: Path | None = None) -> Path:
+        """The checkpoint of the current step at ``path`` (default ``checkpoints/step-N``; written
+        unless it already was), then ``on_checkpoint``."""
+        steps = self.trainer.num_timesteps
+        final = path is not None
+        path = path or self.run_dir / CHECKPOINTS / f"step-{steps:010d}"
+        if final or self.saved_at != steps:
+            save_checkpoint(self.trainer, path, None if final else self.keep)
+            self.saved_at = None if final else steps
+            if self.on_checkpoint is not None:
+                last = self.evaluations[-1] if self.evaluations else {}
+                self.on_checkpoint(path, {"steps": steps, "eval_return": last.get("eval_return", math.nan),
+                                          "eval_success": last.get("eval_success", math.nan)})
         return path
+
+
+def _next_multiple(steps: int, every: int) -> int | None:
+    return (steps // every + 1) * every if every else None

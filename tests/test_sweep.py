@@ -1,0 +1,124 @@
+"""Sweeps (marl_lookahead/sweep.py) on the session's Ray and on local processes, with tiny toy trials."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch as th
+import yaml
+from stable_baselines3 import PPO
+
+import marl_lookahead as ml
+from marl_lookahead import runs, sweep
+from marl_lookahead.cli import main
+
+TINY = {"n_envs": 16, "ppo": {"n_steps": 1, "batch_size": 16, "n_epochs": 2, "policy_kwargs": {"net_arch": [16]}}}
+ENV = "toy/TwoVariable-v0"
+
+
+def tiny_spec(storage, name, **overrides):
+    """2 algos x 2 seeds of 64 steps (4 iterations), evaluated at 32 and 64 steps."""
+    return {"name": name, "storage": str(storage), "envs": [ENV], "algos": ["mappo", "happo"], "seeds": 2,
+            "steps": 64, "eval": {"every": 32, "episodes": 2}, "config": TINY, **overrides}
+
+
+def without_wall(rows):
+    return repr([{k: v for k, v in r.items() if k != "wall_s"} for r in rows])
+
+
+@pytest.fixture(scope="module")
+def ray_summary(ray_address, tmp_path_factory):
+    """The summary of one uninterrupted tiny sweep on Ray."""
+    return sweep.sweep(tiny_spec(tmp_path_factory.mktemp("sweeps"), "baseline"))
+
+
+def test_sweep_summary_equals_the_same_runs_made_one_by_one_with_train(ray_summary, tmp_path):
+    folder = tmp_path / "train"
+    trials = []
+    for seed in (0, 1):
+        for algo in ("mappo", "happo"):
+            out = folder / algo
+            sets = ["n_envs=16", "ppo.n_steps=1", "ppo.batch_size=16", "ppo.n_epochs=2", "ppo.policy_kwargs.net_arch=[16]",
+                    "eval_every=32", "eval_episodes=2"]
+            assert main(["train", ENV, "--algo", algo, "--steps", "64", "--seed", str(seed), "--out", str(out),
+                         *[a for s in sets for a in ("--set", s)]]) == 0
+            trials.append(sweep.Trial(ENV, algo, seed, {}, str(out / f"seed-{seed}")))
+    one_by_one = sweep.summarize(sweep.evaluation_rows(trials))
+    assert [(r["algo"], r["steps"], r["n_seeds"]) for r in ray_summary] == [
+        ("mappo", 32, 2), ("mappo", 64, 2), ("happo", 32, 2), ("happo", 64, 2)]
+    assert without_wall(ray_summary) == without_wall(one_by_one)
+
+
+def test_local_backend_gives_the_same_summary(ray_summary, tmp_path):
+    local = sweep.sweep(tiny_spec(tmp_path, "local", backend="local", workers=2))
+    assert without_wall(local) == without_wall(ray_summary)
+    assert without_wall(sweep.read_summary(tmp_path / "local" / sweep.SUMMARY)) == without_wall(local)
+    assert (tmp_path / "local" / sweep.CURVES).stat().st_size > 0
+
+
+def test_failed_trial_restarts_from_its_checkpoint_and_ends_like_an_uninterrupted_run(ray_address, tmp_path):
+    marker = tmp_path / "fault"
+    env_kwargs = {"marker": str(marker), "fault": "raise", "at_step": 3}  # copies step once per iteration
+    spec = {"name": "flaky", "storage": str(tmp_path), "envs": ["test/FaultyTwoVariable-v0"], "algos": ["mappo"],
+            "seeds": [0], "steps": 64, "checkpoint_every": 16, "max_failures": 1,
+            "config": {**TINY, "env_kwargs": env_kwargs}}
+    sweep.sweep(spec)
+    assert marker.exists()  # the fault happened, in iteration 3
+    (trial,) = sweep.trials(sweep.check_spec(spec))
+    log = (Path(trial.run_dir) / sweep.TRIAL_LOG).read_text()
+    assert "resuming from" in log and "step-0000000032" in log
+    reference = tmp_path / "reference"  # the same run where the marker exists already: no fault
+    runs.train_run(trial.config, reference, progress_bar=None, echo=lambda _: None)
+    for agent in ("agent_0", "agent_1"):
+        got = PPO.load(Path(trial.run_dir) / "final" / f"{agent}.zip").policy.state_dict()
+        want = PPO.load(reference / "final" / f"{agent}.zip").policy.state_dict()
+        assert all(th.equal(got[k], want[k]) for k in want)
+    assert without_wall(runs.read_evaluations(trial.run_dir)) == without_wall(runs.read_evaluations(reference))
+
+
+def test_sigkilled_driver_resumes_without_rerunning_finished_trials(ray_address, ray_summary, tmp_path):
+    spec_file = tmp_path / "killed.yaml"
+    spec_file.write_text(yaml.safe_dump(tiny_spec(tmp_path, "killed", algos=["mappo"])))  # 2 of the 4 trials
+    env = {**os.environ, "RAY_ADDRESS": ray_address}
+    command = [sys.executable, "-m", "marl_lookahead", "sweep"]
+    driver = subprocess.Popen([*command, str(spec_file)], env=env, cwd=tmp_path,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    folder, finished = tmp_path / "killed", []
+    deadline = time.monotonic() + 240
+    while not finished and time.monotonic() < deadline and driver.poll() is None:
+        finished = [p.parent.parent for p in folder.glob("runs/*/*/seed-*/final/manifest.json")]
+        time.sleep(0.1)
+    driver.send_signal(signal.SIGKILL)
+    driver.wait()
+    assert finished, "no trial finished before the deadline"
+    before = {p: (p / "final" / "manifest.json").stat().st_mtime_ns for p in finished}
+    before_csv = {p: (p / "progress.csv").read_bytes() for p in finished}
+    result = subprocess.run([*command, "--resume", str(folder)], env=env, cwd=tmp_path, capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    for path in finished:  # not run again
+        assert (path / "final" / "manifest.json").stat().st_mtime_ns == before[path]
+        assert (path / "progress.csv").read_bytes() == before_csv[path]
+        assert not (path / sweep.TRIAL_LOG).exists()
+    mappo = [row for row in ray_summary if row["algo"] == "mappo"]
+    assert without_wall(sweep.read_summary(folder / sweep.SUMMARY)) == without_wall(mappo)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"envs": ["toy/TwoVariabel-v0"]}, "sweep spec 'envs': unknown env id 'toy/TwoVariabel-v0'. Did you mean"),
+    ({"algos": ["qmix"]}, "sweep spec 'algos': 'qmix' is not allowed; use ippo, mappo, happo"),
+    ({"seedz": 3}, "unknown sweep spec key(s) ['seedz']; known keys: name, storage"),
+    ({"config": {"ppo": {"lr": 1}}}, "unknown ppo key(s) ['lr']"),
+    ({"resources": {"cpu": 64}}, "sweep spec 'resources' cpu=64 per trial exceeds the Ray cluster's 2 CPU(s)"),
+])
+def test_bad_specs_are_one_line_errors(ray_address, tmp_path, capsys, change, message):
+    spec_file = tmp_path / "bad.yaml"
+    spec_file.write_text(yaml.safe_dump({**tiny_spec(tmp_path, "bad"), **change}))
+    assert main(["sweep", str(spec_file)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("marl-lookahead sweep: error: ") and message in err and err.count("\n") == 1
+    assert not (tmp_path / "bad").exists()
