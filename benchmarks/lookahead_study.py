@@ -66,6 +66,10 @@ ARMS: dict[str, dict] = {
     "scale-auto": {"lookahead": True, "regime": None, "config": {"lookahead_scale": "auto"}},
     "happo-grl2": {"lookahead": False, "regime": "grl2", "config": {}},
     "lookahead-grl2": {"lookahead": True, "regime": "grl2", "config": {}},
+    # the combination chosen before the screen's results (the levers the audit's diagnostics argue for):
+    "combo": {"lookahead": True, "regime": None, "config": {
+        "shared_order": True, "first_agent": "start", "lookahead_scale": "auto", "lookahead_critic": "copy",
+    }},
 }  # fmt: skip
 COLUMNS = (
     "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain",
@@ -119,8 +123,9 @@ def missing_fields(arm: dict, code: Path) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------- one run
-def run_dir(out: Path, steps: int, arm: str, seed: int) -> Path:
-    return out / "runs" / str(steps) / arm / f"seed{seed}"
+def run_dir(out: Path, env: str, steps: int, arm: str, seed: int) -> Path:
+    """``<out>/runs/<env with / as _>/<budget>/<arm>/seed<k>``."""
+    return out / "runs" / env.replace("/", "_") / str(steps) / arm / f"seed{seed}"
 
 
 def build_trainer(arm: dict, env: str, seed: int, diagnostic_every: int):
@@ -158,7 +163,7 @@ def run_one(
     from marl_lookahead.algos import Trainer
 
     th.set_num_threads(1)
-    folder = run_dir(Path(out), steps, arm_name, seed)
+    folder = run_dir(Path(out), env, steps, arm_name, seed)
     folder.mkdir(parents=True, exist_ok=True)
     progress_file, checkpoint = folder / "progress.json", folder / "checkpoint"
     trainer = None
@@ -218,7 +223,9 @@ def atomic_write(path: Path, text: str) -> None:
 
 # ---------------------------------------------------------------------------------------- summaries
 def finished_runs(out: Path) -> list[dict]:
-    return [json.loads(p.read_text()) for p in sorted((out / "runs").glob("*/*/seed*/result.json"))]
+    """Every finished run under ``out``, with its ``budget`` (the steps it was run for)."""
+    paths = sorted((out / "runs").glob("*/*/*/seed*/result.json"))
+    return [{**json.loads(p.read_text()), "budget": int(p.parts[-4])} for p in paths]
 
 
 def plain_arm(arm: dict) -> str | None:
@@ -227,9 +234,21 @@ def plain_arm(arm: dict) -> str | None:
     return matches[0] if matches else None
 
 
-def summarize(runs: list[dict], env: str, steps: int) -> list[dict]:
-    """One row of ``COLUMNS`` per arm (runs of ``env`` that reached ``steps``)."""
-    runs = [r for r in runs if r["env"] == env and r["curve"][-1]["steps"] >= steps]
+def groups(runs: list[dict]) -> dict[tuple[str, int], list[dict]]:
+    """The runs by ``(env, budget)``."""
+    out: dict[tuple[str, int], list[dict]] = {}
+    for r in runs:
+        out.setdefault((r["env"], r["budget"]), []).append(r)
+    return out
+
+
+def summarize(runs: list[dict]) -> list[dict]:
+    """One row of ``COLUMNS`` per env, budget and arm."""
+    return [row for (env, steps), group in groups(runs).items() for row in summarize_group(group, env, steps)]
+
+
+def summarize_group(runs: list[dict], env: str, steps: int) -> list[dict]:
+    """One row of ``COLUMNS`` per arm of the runs of one env and budget."""
     by_arm: dict[str, dict[int, dict]] = {}
     for r in runs:
         by_arm.setdefault(r["arm"], {})[r["seed"]] = r
@@ -255,36 +274,44 @@ def summarize(runs: list[dict], env: str, steps: int) -> list[dict]:
     return rows
 
 
-def write_outputs(out: Path, results: Path, env: str, steps: int) -> list[dict]:
+def write_outputs(out: Path, results: Path) -> list[dict]:
+    """Rewrite the study's files from every finished run under ``out``; returns the CSV rows."""
     runs = finished_runs(out)
     if not runs:
         return []
-    rows = summarize(runs, env, steps)
+    rows = summarize(runs)
     results.mkdir(parents=True, exist_ok=True)
     with open(results / "lookahead-study.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
-    curves = [dict(env=r["env"], arm=r["arm"], seed=r["seed"], commit=r["commits"][-1][:12], **c)
-              for r in runs for c in r["curve"]]  # fmt: skip
+    curves = [
+        dict(run_key(r), commit=r["commits"][-1][:12], **c)
+        for r in runs
+        for c in r["curve"]
+    ]
     write_csv(results / "lookahead-study-curves.csv", curves)
     keys = ("steps", "active", *DIAGNOSTICS)
     iterations = [
-        dict(arm=r["arm"], seed=r["seed"], **{k: it.get(k, "") for k in keys})
+        dict(run_key(r), **{k: it.get(k, "") for k in keys})
         for r in runs
         for it in r["iterations"]
     ]
     if iterations:
         write_csv(out / "iterations.csv", iterations)
-    plot(runs, env, results / "lookahead-study.png")
+    plot(runs, results / "lookahead-study.png")
     return rows
+
+
+def run_key(run: dict) -> dict:
+    return dict(env=run["env"], budget=run["budget"], arm=run["arm"], seed=run["seed"])
 
 
 def markdown(rows: list[dict], runs: list[dict]) -> str:
     """The study table for RESULTS.md, with each arm's median measured alpha* (``scale_star``)."""
-    stars: dict[str, list[float]] = {}
+    stars: dict[tuple, list[float]] = {}
     for r in runs:
-        stars.setdefault(r["arm"], []).extend(
+        stars.setdefault((r["env"], r["budget"], r["arm"]), []).extend(
             it["scale_star"] for it in r["iterations"] if not math.isnan(it.get("scale_star", math.nan))
         )
 
@@ -295,14 +322,16 @@ def markdown(rows: list[dict], runs: list[dict]) -> str:
         return "n/a" if math.isnan(x) else f"{x:+.2e}"
 
     lines = [
-        "| arm | seeds | final return | AUC | kl_gain | kl_gain_floor | step_cosine | step_cosine_floor "
-        "| alpha* (median) | time/step vs plain |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| env | steps | arm | seeds | final return | AUC | kl_gain | kl_gain_floor | step_cosine "
+        "| step_cosine_floor | alpha* (median) | time/step vs plain |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        star = float(np.median(stars[r["arm"]])) if stars.get(r["arm"]) else math.nan
+        key = (r["env"], r["steps"], r["arm"])
+        star = float(np.median(stars[key])) if stars.get(key) else math.nan
         lines.append(
-            f"| {r['arm']} | {r['seeds']} | {num(r['final_mean'])} +- {num(r['final_se'])} | "
+            f"| {r['env'].split('/')[-1]} | {r['steps']} | {r['arm']} | {r['seeds']} | "
+            f"{num(r['final_mean'])} +- {num(r['final_se'])} | "
             f"{num(r['auc_mean'])} +- {num(r['auc_se'])} | {sci(r['kl_gain'])} | {sci(r['kl_gain_floor'])} | "
             f"{num(r['step_cosine'], 3)} | {num(r['step_cosine_floor'], 3)} | {num(star, 2)} | "
             f"{num(r['time_per_step_ratio'], 2)}x |"
@@ -310,28 +339,30 @@ def markdown(rows: list[dict], runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def plot(runs: list[dict], env: str, path: Path) -> None:
-    """Mean evaluation curve of each arm over its finished seeds, one standard error shaded."""
+def plot(runs: list[dict], path: Path) -> None:
+    """Per env and budget, the mean evaluation curve of each arm over its finished seeds, one standard
+    error shaded (plain arms dashed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 5.5))
+    panels = groups(runs)
+    fig, axes = plt.subplots(1, len(panels), figsize=(9 * len(panels), 5.5), squeeze=False)
     colors = plt.get_cmap("tab20").colors
-    arms = list(dict.fromkeys(r["arm"] for r in runs if r["env"] == env))
-    for i, arm in enumerate(arms):
-        curves = [r["curve"] for r in runs if r["arm"] == arm and r["env"] == env]
-        n = min(len(c) for c in curves)
-        x = np.array([c[k]["steps"] for k in range(n) for c in curves[:1]])
-        y = np.array([[c[k]["eval_return"] for c in curves] for k in range(n)])
-        mean = y.mean(1)
-        se = y.std(1, ddof=1) / np.sqrt(y.shape[1]) if y.shape[1] > 1 else np.zeros(n)
-        ax.plot(x, mean, color=colors[i % 20], label=f"{arm} (n={len(curves)})",
-                ls="--" if ARMS.get(arm, {}).get("lookahead") is False else "-")  # fmt: skip
-        ax.fill_between(x, mean - se, mean + se, color=colors[i % 20], alpha=0.15)
-    ax.set(xlabel="env steps", ylabel="deterministic evaluation return", title=f"{env}: lookahead study")
-    ax.legend(fontsize=7, ncol=2)
+    for ax, ((env, steps), group) in zip(axes[0], panels.items()):
+        for i, arm in enumerate(dict.fromkeys(r["arm"] for r in group)):
+            curves = [r["curve"] for r in group if r["arm"] == arm]
+            n = min(len(c) for c in curves)
+            x = np.array([curves[0][k]["steps"] for k in range(n)])
+            y = np.array([[c[k]["eval_return"] for c in curves] for k in range(n)])
+            mean = y.mean(1)
+            se = y.std(1, ddof=1) / np.sqrt(y.shape[1]) if y.shape[1] > 1 else np.zeros(n)
+            style = "--" if ARMS.get(arm, {}).get("lookahead") is False else "-"
+            ax.plot(x, mean, style, color=colors[i % 20], label=f"{arm} (n={len(curves)})")
+            ax.fill_between(x, mean - se, mean + se, color=colors[i % 20], alpha=0.15)
+        ax.set(xlabel="env steps", ylabel="deterministic evaluation return", title=f"{env}, {steps} steps")
+        ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -366,7 +397,7 @@ def main() -> None:
         parser.error(f"--arms {unknown} are not arms; use {list(ARMS)} or define them with --extra-arms")
     out, results = Path(args.out), Path(args.results)
     if args.summarize_only:
-        print(markdown(write_outputs(out, results, args.env, args.steps), finished_runs(out)))
+        print(markdown(write_outputs(out, results), finished_runs(out)))
         return
     commit, code = export_code(args.commit, out)
     print(f"code: {commit} ({code})", flush=True)
@@ -382,7 +413,7 @@ def main() -> None:
         (name, ARMS[name], args.env, seed, args.steps, eval_every, args.eval_episodes, args.diagnostic_every,
          str(out), commit, str(code))
         for seed in range(args.seeds) for name in available
-        if not (run_dir(out, args.steps, name, seed) / "result.json").is_file()
+        if not (run_dir(out, args.env, args.steps, name, seed) / "result.json").is_file()
     ]  # fmt: skip
     print(f"{len(jobs)} runs to do: " + ", ".join(f"{j[0]}/{j[3]}" for j in jobs), flush=True)
     import multiprocessing
@@ -396,8 +427,8 @@ def main() -> None:
                 print(f"{name} seed {seed}: {future.result()[2]}", flush=True)
             except Exception:  # the run stays unfinished; a restart resumes it
                 print(f"{name} seed {seed}: FAILED\n{traceback.format_exc()}", flush=True)
-            write_outputs(out, results, args.env, args.steps)
-    print(markdown(write_outputs(out, results, args.env, args.steps), finished_runs(out)), flush=True)
+            write_outputs(out, results)
+    print(markdown(write_outputs(out, results), finished_runs(out)), flush=True)
 
 
 if __name__ == "__main__":
