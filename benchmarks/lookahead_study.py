@@ -326,7 +326,8 @@ def markdown(rows: list[dict], runs: list[dict]) -> str:
         "| step_cosine_floor | alpha* (median) | time/step vs plain |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in rows:
+    order = {name: i for i, name in enumerate(ARMS)}
+    for r in sorted(rows, key=lambda r: (r["env"], r["steps"], order.get(r["arm"], len(order)))):
         key = (r["env"], r["steps"], r["arm"])
         star = float(np.median(stars[key])) if stars.get(key) else math.nan
         lines.append(
