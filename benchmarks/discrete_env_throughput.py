@@ -1,7 +1,8 @@
 """Steps per second of the discrete benchmark wrappers vs the env they wrap, side by side in one run.
 
   MPE simple_spread (N=3, discrete): ours ``marl_lookahead.make("mpe/simple_spread-v3")`` vs
-      ``mpe2.simple_spread_v3.parallel_env()`` used directly;
+      mpe2's own ``parallel_env()`` of that task used directly (``simple_spread_v3``, or ``simple_spread_v4``
+      on mpe2 >= 1.2);
   GRF academy_3_vs_1_with_keeper (3 agents, when gfootball is installed): ours
       ``marl_lookahead.make("grf/academy_3_vs_1_with_keeper-v0")`` vs
       ``gfootball.env.create_environment(..., representation="simple115v2")`` used directly.
@@ -45,9 +46,9 @@ def _actions(agents: list[str], n_actions: int) -> tuple[list[dict[str, int]], n
 
 
 def measure_mpe(steps: int, rounds: int) -> dict[str, float]:
-    from mpe2 import simple_spread_v3
+    from marl_lookahead.envs.mpe import mpe2_module
 
-    ours, direct = ml.make("mpe/simple_spread-v3"), simple_spread_v3.parallel_env()
+    ours, direct = ml.make("mpe/simple_spread-v3"), mpe2_module(3).parallel_env()
     per_agent, _ = _actions(ours.possible_agents, 5)
     return best_of({"ours": lambda: time_parallel(ours, per_agent, steps),
                      "direct": lambda: time_parallel(direct, per_agent, steps)}, rounds)

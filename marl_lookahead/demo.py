@@ -3,30 +3,42 @@
 1. The paper's Figure 3 on TwoVariable: MAPPO vs lookahead-MAPPO over several seeds, with a PNG of the
    learning curves and the optimisation paths over the reward landscape.
 2. A short MA-MuJoCo HalfCheetah 2x3 run of HAPPO and of lookahead-HAPPO (HARL's preset, smaller rollouts),
-   as ordinary run directories (``marl-lookahead eval`` / ``plot`` work on them), and their curves.
-Prints a summary table and where the PNGs and runs are. About 3 minutes on 2 CPU cores; ``quick`` is
-about one minute.
+   as ordinary run directories (``marl-lookahead eval`` / ``plot`` work on them), evaluated every few
+   thousand steps (deterministic policies, fresh episodes).
+3. The HAPPO policy this project trained for 1M steps (shipped in the package, see
+   :mod:`marl_lookahead.pretrained`), evaluated here, and a GIF of it running beside the fresh short
+   run's policy (needs headless GL; without it one line says how to get it and the rest still runs).
+Writes ``halfcheetah.png`` (the evaluation points of both runs and of the shipped run's training),
+``halfcheetah.gif`` and ``summary.csv``, and prints the summary table. About 4 minutes on 2 CPU cores;
+``quick`` is about one minute.
 """
 
 from __future__ import annotations
 
+import csv
+import json
 import time
 from pathlib import Path
+from typing import Any
 
 HALFCHEETAH = "mamujoco/HalfCheetah-2x3-v0"
+SHIPPED = "halfcheetah-2x3-happo"
+FRAME = {"width": 240, "height": 180, "camera_name": "track"}  # each GIF panel: pixels, the following camera
+FRAME_EVERY = 2  # a GIF frame every 2 env steps: 10 fps is real time for HalfCheetah (dt 0.05 s)
 
 
-def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict:
-    """Run both parts into ``out``; returns the numbers of the summary table."""
+def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, Any]:
+    """Run the three parts into ``out``; returns the rows of the summary table."""
     import torch as th
 
-    from marl_lookahead import figure3, runs
-    from marl_lookahead.plotting import plot_runs
+    from marl_lookahead import figure3, pretrained, runs
+    from marl_lookahead.algos.rollout import evaluate_policies
+    from marl_lookahead.video import headless_gl_problem
 
     th.set_num_threads(1)
     out = Path(out)
     seeds, budget = (2, 960) if quick else (4, 1600)
-    print(f"[1/2] Figure 3 on {figure3.ENV}: MAPPO vs lookahead-MAPPO, {seeds} seeds x {budget} real samples")
+    print(f"[1/3] Figure 3 on {figure3.ENV}: MAPPO vs lookahead-MAPPO, {seeds} seeds x {budget} real samples")
     tic = time.perf_counter()
     fig3 = figure3.compare(seeds=seeds, budget=budget, gap_iterations=8, out=out / "figure3")
     fig3_seconds = time.perf_counter() - tic
@@ -34,33 +46,133 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict:
         print("   ", line)
 
     # iterations of 2000 steps; episodes last 1000 steps, so every env finishes a few of them
-    steps, n_envs = (8_000, 2) if quick else (60_000, 10)
-    print(f"[2/2] {HALFCHEETAH}: HAPPO vs lookahead-HAPPO, {steps} env steps each")
+    steps, n_envs, eval_every, episodes = (8_000, 2, 4_000, 2) if quick else (60_000, 10, 10_000, 5)
+    print(f"[2/3] {HALFCHEETAH}: HAPPO vs lookahead-HAPPO, {steps} env steps each, evaluated every "
+          f"{eval_every} steps ({episodes} deterministic episodes)")
     base = {**runs.preset_config(HALFCHEETAH, "happo"), "env": HALFCHEETAH, "steps": steps, "seed": 0,
-            "n_envs": n_envs, "checkpoint_every": 0}
+            "n_envs": n_envs, "checkpoint_every": 0, "eval_every": eval_every, "eval_episodes": episodes}
     base["ppo"]["n_steps"] = 2000 // n_envs
     base["ppo"]["batch_size"] = 2000
     base["critic_kwargs"]["batch_size"] = 2000
     arms = {"hc-happo": base, "hc-lookahead-happo": {**base, "lookahead": {"warmup_steps": 4_000}}}
-    results = {}
+    rows: list[dict[str, Any]] = []
     for name, config in arms.items():
         tic = time.perf_counter()
         result = runs.train_run(config, out / name / "seed-0", progress_bar=True, echo=print)
-        results[name] = {**result["evaluation"], "seconds": time.perf_counter() - tic}
-    curves = plot_runs([out / name for name in arms], out / "halfcheetah.png")
+        rows.append(_row(f"{name} ({steps // 1000}k steps)", result["evaluation"], time.perf_counter() - tic))
+
+    models, info = pretrained.load(SHIPPED)
+    print(f"[3/3] the shipped {info['algo'].upper()} policy ({info['steps']:,} steps, this project's own run: "
+          f"{info['trained_with']}): evaluation and a GIF beside the fresh {steps // 1000}k-step HAPPO")
+    tic = time.perf_counter()
+    shipped = evaluate_policies(models, info["env"], episodes, True, 0, **info["env_kwargs"])
+    rows.append(_row(f"shipped {info['algo'].upper()} ({info['steps'] // 1_000_000}M steps)", shipped,
+                     time.perf_counter() - tic))
+    curves = _plot(out / "halfcheetah.png", {name: runs.read_evaluations(out / name / "seed-0") for name in arms},
+                   info, rows[-1]["mean_return"])
+
+    problem = headless_gl_problem()
+    gif = None
+    if problem is None:
+        tic = time.perf_counter()
+        gif = _gif(out / "halfcheetah.gif", out / "hc-happo" / "seed-0" / runs.FINAL, models, info,
+                   titles=(f"fresh HAPPO, {steps // 1000}k steps", f"shipped HAPPO, {info['steps'] // 1_000_000}M steps"),
+                   max_steps=40 if quick else 300)
+        gif_seconds = time.perf_counter() - tic
+    else:
+        print(f"GIF skipped: {problem}")
 
     ratio, lo, hi, reduction = fig3.ratios["lookahead"]
     print()
-    print(f"{'part':<46} {'result':<44} {'wall s':>7}")
+    print(f"{'part':<52} {'result':<44} {'wall s':>7}")
     score = f"ratio {ratio:.2f} (95% CI {lo:.2f}-{hi:.2f}), gap -{reduction:.0%}"
-    print(f"{'Figure 3: samples to R>=3.8, lookahead/MAPPO':<46} {score:<44} {fig3_seconds:>7.0f}")
-    for name, r in results.items():
-        score = f"{r['mean_return']:.1f} +- {r['std_return']:.1f} over {len(r['returns'])} episodes"
-        print(f"{name + ' evaluation return':<46} {score:<44} {r['seconds']:>7.0f}")
-    print(f"(HalfCheetah at {steps} steps is the very start of training, before returns take off around "
-          "150k steps; benchmarks/RESULTS.md has 1M-step curves)")
+    print(f"{'Figure 3: samples to R>=3.8, lookahead/MAPPO':<52} {score:<44} {fig3_seconds:>7.0f}")
+    for row in rows:
+        score = f"{row['mean_return']:.1f} +- {row['std_return']:.1f} over {row['episodes']} episodes"
+        print(f"{row['part'] + ' evaluation return':<52} {score:<44} {row['wall_s']:>7.0f}")
+    if gif is not None:
+        print(f"{'GIF (fresh | shipped)':<52} {str(gif):<44} {gif_seconds:>7.0f}")
+    print(f"(HalfCheetah at {steps} steps is the very start of training; the shipped run's evaluations in "
+          f"{curves} show where 1M steps get)")
     print()
+    summary = _write_summary(out / "summary.csv", fig3, fig3_seconds, rows)
     print(f"Figure 3 plot: {fig3.png}")
-    print(f"HalfCheetah curves: {curves}; runs: {out / 'hc-happo'}, {out / 'hc-lookahead-happo'}")
-    print(f"next: marl-lookahead eval {out / 'hc-lookahead-happo' / 'seed-0'} --episodes 5 --video hc.mp4")
-    return {"figure3": fig3.ratios, "halfcheetah": results}
+    print(f"HalfCheetah evaluations: {curves}; runs: {out / 'hc-happo'}, {out / 'hc-lookahead-happo'}; "
+          f"table: {summary}")
+    print(f"video: {gif}" if gif is not None else f"video: none ({problem})")
+    print(f"next: marl-lookahead eval {out / 'hc-lookahead-happo' / 'seed-0'} --episodes 5 --video hc.gif")
+    return {"figure3": fig3.ratios, "halfcheetah": rows, "gif": None if gif is None else str(gif)}
+
+
+def _row(part: str, evaluation: dict[str, Any], seconds: float) -> dict[str, Any]:
+    return {"part": part, "mean_return": float(evaluation["mean_return"]),
+            "std_return": float(evaluation["std_return"]), "episodes": len(evaluation["returns"]),
+            "wall_s": round(seconds, 1)}
+
+
+def _plot(path: Path, fresh: dict[str, list[dict[str, Any]]], info: dict[str, Any], shipped_return: float) -> Path:
+    """Two panels: (a) the fresh runs' evaluation points (mean +- std over episodes); (b) the shipped
+    run's curve over its 1M steps (``info["curve"]``), with the fresh runs' last points and the return of
+    the shipped policy measured here."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for name, evaluations in fresh.items():
+        x = [r["steps"] for r in evaluations]
+        y = [r["eval_return"] for r in evaluations]
+        std = [json.loads(r["returns"])["std_return"] for r in evaluations]
+        left.errorbar(x, y, yerr=std, marker="o", capsize=3, label=name)
+        right.plot(x[-1:], y[-1:], marker="o", linestyle="none", label=f"{name} (this demo)")
+    left.set_title("(a) this demo's runs: deterministic evaluations")
+    steps, returns = zip(*info["curve"]["points"])
+    right.plot(steps, returns, marker=".", color="black", label=f"shipped run: {info['curve']['label']}")
+    right.plot([info["steps"]], [shipped_return], marker="*", markersize=12, linestyle="none", color="tab:red",
+               label="shipped policy, evaluated here")
+    right.set_title(f"(b) the shipped run, {info['steps']:,} steps (seed {info['seed']})")
+    for axes in (left, right):
+        axes.set_xlabel("env steps")
+        axes.set_ylabel("return (mean over episodes)")
+        axes.grid(alpha=0.3)
+    left.legend(fontsize=8)
+    right.legend(fontsize=8, loc="upper left")
+    right.set_ylim(top=max(shipped_return, max(returns)) * 1.45)
+    figure.suptitle(f"{HALFCHEETAH}: HAPPO and lookahead-HAPPO")
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def _gif(path: Path, fresh_dir: Path, shipped: dict[str, Any], info: dict[str, Any], titles: tuple[str, str],
+         max_steps: int) -> Path:
+    """The fresh run's final policy and the shipped one, the same seeded episode side by side."""
+    from marl_lookahead.algos.trainer import AGENT_CLASSES
+    from marl_lookahead.video import play, side_by_side, write_video
+
+    classes = json.loads((fresh_dir / "trainer.json").read_text()).get("agent_classes", {})
+    fresh = {agent: AGENT_CLASSES[classes.get(agent, "PPO")].load(fresh_dir / f"{agent}.zip", device="cpu")
+             for agent in shipped}
+    panels = []
+    for title, models in zip(titles, (fresh, shipped)):
+        frames, total, played, fps = play(models, info["env"], seed=0, max_steps=max_steps,
+                                          frame_every=FRAME_EVERY, **FRAME, **info["env_kwargs"])
+        panels.append((f"{title}: return {total:.0f} in {played} steps", frames))
+    return write_video(path, side_by_side(panels), fps / FRAME_EVERY)
+
+
+def _write_summary(path: Path, fig3: Any, fig3_seconds: float, rows: list[dict[str, Any]]) -> Path:
+    ratio, lo, hi, reduction = fig3.ratios["lookahead"]
+    with path.open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["part", "result", "mean_return", "std_return", "episodes", "wall_s"])
+        writer.writerow(["Figure 3: samples to R>=3.8, lookahead/MAPPO",
+                         f"ratio {ratio:.3f} (95% CI {lo:.3f}-{hi:.3f}), gap -{reduction:.1%}", "", "", "",
+                         round(fig3_seconds, 1)])
+        for row in rows:
+            writer.writerow([row["part"], "evaluation return", f"{row['mean_return']:.2f}",
+                             f"{row['std_return']:.2f}", row["episodes"], row["wall_s"]])
+    return path

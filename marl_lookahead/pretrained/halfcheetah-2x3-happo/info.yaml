@@ -2,15 +2,61 @@ env: mamujoco/HalfCheetah-2x3-v0
 algo: happo
 steps: 1000000
 seed: 0
-trained_with: marl-lookahead train mamujoco/HalfCheetah-2x3-v0 --preset paper --algo
-  happo --steps 1000000 --seed 0 --set checkpoint_every=100000 --out runs/happo-hc2x3
-evaluation:
-  episodes: 10
-  seed: 1000
-  deterministic: true
-  mean_return: 3392.14
-  std_return: 78.04
+trained_with: marl-lookahead train mamujoco/HalfCheetah-2x3-v0 --preset paper --algo happo --steps 1000000 --seed
+  0 --set checkpoint_every=100000 --out runs/happo-hc2x3
+evaluation: {episodes: 10, seed: 1000, deterministic: true, mean_return: 3392.14, std_return: 78.04}
 env_kwargs: {}
-agents:
-  agent_0: PPO
-  agent_1: PPO
+curve:
+  label: mean return of its training episodes (stochastic policy, SB3 window)
+  points:
+  - [20000, -127.4]
+  - [40000, -109.9]
+  - [60000, -82.2]
+  - [80000, -48.6]
+  - [100000, -19.7]
+  - [120000, 38.6]
+  - [140000, 91.9]
+  - [160000, 126.2]
+  - [180000, 147.7]
+  - [200000, 167.8]
+  - [220000, 171.1]
+  - [240000, 178.6]
+  - [260000, 190.4]
+  - [280000, 195.1]
+  - [300000, 201.7]
+  - [320000, 225.2]
+  - [340000, 247.6]
+  - [360000, 275.1]
+  - [380000, 325.6]
+  - [400000, 357.8]
+  - [420000, 406.0]
+  - [440000, 482.5]
+  - [460000, 546.4]
+  - [480000, 631.2]
+  - [500000, 667.2]
+  - [520000, 698.1]
+  - [540000, 754.1]
+  - [560000, 840.9]
+  - [580000, 920.2]
+  - [600000, 1067.2]
+  - [620000, 1194.8]
+  - [640000, 1303.3]
+  - [660000, 1391.1]
+  - [680000, 1456.5]
+  - [700000, 1521.9]
+  - [720000, 1608.9]
+  - [740000, 1692.1]
+  - [760000, 1777.6]
+  - [780000, 1854.0]
+  - [800000, 1940.3]
+  - [820000, 1999.6]
+  - [840000, 2013.7]
+  - [860000, 2034.9]
+  - [880000, 2053.5]
+  - [900000, 2082.4]
+  - [920000, 2107.5]
+  - [940000, 2168.3]
+  - [960000, 2240.7]
+  - [980000, 2322.5]
+  - [1000000, 2367.8]
+agents: {agent_0: PPO, agent_1: PPO}
