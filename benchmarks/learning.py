@@ -17,6 +17,12 @@ model quality and wall-time split) and ``<out>/kl_gain.png``; prints the final r
 of each lookahead kind relative to its plain algo, its time split and its mean kl_gain. The files are
 rewritten after every finished run, so an interrupted batch keeps what it finished; ``--include`` adds an
 earlier run's ``summary.csv`` (same machine, same presets) to the plot and the report.
+
+The runs go through the sweep engine of :mod:`marl_lookahead.sweep` (its process pool, its summary and
+its curves); ``marl-lookahead sweep`` is the resumable, Ray-backed way to run plain and lookahead kinds.
+This module imports ``marl_lookahead`` only inside its functions: ``lookahead_study.py`` imports
+:func:`mean_and_stderr` and :func:`write_csv` before it decides which ``marl_lookahead`` to load, so
+those two stay free of it.
 """
 
 from __future__ import annotations
@@ -27,7 +33,6 @@ import json
 import math
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -41,10 +46,10 @@ LOOKAHEAD_LOGS = (
 
 
 def parse_kind(kind: str) -> tuple[str, bool, str | None]:
-    """``"lookahead-happo+name"`` -> ``("happo", True, "name")``; ``"mappo"`` -> ``("mappo", False, None)``."""
-    base, _, variant = kind.partition("+")
-    lookahead = base.startswith("lookahead-")
-    return base.removeprefix("lookahead-"), lookahead, variant or None
+    """``"lookahead-happo+name"`` -> ``("happo", True, "name")`` (:func:`marl_lookahead.sweep.parse_kind`)."""
+    from marl_lookahead.sweep import parse_kind as parse
+
+    return parse(kind)
 
 
 def lookahead_recorder(kind: str, seed: int, rows: list[dict]):
@@ -151,57 +156,26 @@ def _sb3_side(gym_id: str, cfg: dict, seed: int, eval_episodes: int):
 
 def summarize(rows: list[dict]) -> list[dict]:
     """Mean and standard error over seeds of each algo's k-th evaluation: return (``mean``, ``stderr``)
-    and, for envs that report success, success rate (``success``, ``success_stderr``; NaN otherwise)."""
-    out = []
-    for algo in dict.fromkeys(r["algo"] for r in rows):
-        by_seed: dict[int, list[dict]] = {}
-        for r in rows:
-            if r["algo"] == algo:
-                by_seed.setdefault(r["seed"], []).append(r)
-        for k in range(min(len(v) for v in by_seed.values())):
-            returns, success = ([float(v[k][key]) for v in by_seed.values()] for key in ("eval_return", "eval_success"))
-            out.append(
-                dict(
-                    algo=algo,
-                    steps=int(np.mean([v[k]["steps"] for v in by_seed.values()])),
-                    **dict(zip(("mean", "stderr"), mean_and_stderr(returns))),
-                    **dict(zip(("success", "success_stderr"), mean_and_stderr(success))),
-                    n_seeds=len(returns),
-                    wall_s=float(np.mean([v[k]["wall_s"] for v in by_seed.values()])),
-                )
-            )  # fmt: skip
-    return out
+    and, for envs that report success, success rate (``success``, ``success_stderr``; NaN otherwise)
+    (:func:`marl_lookahead.sweep.summarize`)."""
+    from marl_lookahead.sweep import summarize as summarize_rows
+
+    return summarize_rows(rows)
 
 
 def mean_and_stderr(values: list[float]) -> tuple[float, float]:
-    """Mean and standard error over seeds (0 for one seed; NaN for NaN values)."""
+    """Mean and standard error over seeds (0 for one seed; NaN for NaN values). The same as
+    :func:`marl_lookahead.sweep.mean_and_stderr`, kept here free of ``marl_lookahead`` (module doc)."""
     values = np.asarray(values, dtype=float)
     return float(values.mean()), float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else 0.0
 
 
 def plot(summary: list[dict], env: str, path: Path) -> None:
-    """Return curves (and success-rate curves where the env reports success) with one standard error."""
-    import matplotlib
+    """Return curves (and success-rate curves where the env reports success) with one standard error
+    (:func:`marl_lookahead.sweep.plot_curves`)."""
+    from marl_lookahead.sweep import plot_curves
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    panels = [("mean", "stderr", "evaluation return")]
-    if any(not math.isnan(float(r.get("success", math.nan))) for r in summary):
-        panels.append(("success", "success_stderr", "evaluation success rate"))
-    fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
-    for ax, (key, err, label) in zip(axes[0], panels):
-        for algo in dict.fromkeys(r["algo"] for r in summary):
-            rs = [r for r in summary if r["algo"] == algo]
-            x = np.array([r["steps"] for r in rs])
-            m = np.array([float(r.get(key, math.nan)) for r in rs])
-            s = np.array([float(r.get(err, math.nan)) for r in rs])
-            ax.plot(x, m, label=f"{algo} (n={rs[0]['n_seeds']})")
-            ax.fill_between(x, m - s, m + s, alpha=0.25)
-        ax.set(xlabel="env steps", ylabel=label, title=env)
-        ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    plot_curves(summary, path, title=env)
 
 
 def report_lookahead(kind: str, summary: list[dict], rows: list[dict]) -> None:
@@ -250,16 +224,15 @@ def plot_kl_gain(rows: list[dict], env: str, path: Path) -> None:
 
 
 def read_summary(path: str) -> list[dict]:
-    """Rows of an earlier run's ``summary.csv`` with their numeric fields parsed."""
-    with open(path, newline="") as f:
-        return [
-            dict(r, steps=int(r["steps"]), n_seeds=int(r["n_seeds"]),
-                 **{k: float(r[k]) for k in ("mean", "stderr", "wall_s")})
-            for r in csv.DictReader(f)
-        ]  # fmt: skip
+    """Rows of an earlier run's ``summary.csv`` with their numeric fields parsed
+    (:func:`marl_lookahead.sweep.read_summary`)."""
+    from marl_lookahead.sweep import read_summary as read
+
+    return read(path)
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
+    """``rows`` as a CSV file (kept free of ``marl_lookahead``, see the module doc)."""
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
         writer.writeheader()
@@ -325,7 +298,9 @@ def main() -> None:
     os.makedirs(out, exist_ok=True)
     rows: list[dict] = []
     lookahead_rows: list[dict] = []
-    with ProcessPoolExecutor(args.workers) as pool:
+    from marl_lookahead.sweep import process_pool
+
+    with process_pool(args.workers) as pool:
         for curve, per_iteration in pool.map(run_one, *zip(*jobs)):
             rows += curve  # results are rewritten after every finished run
             lookahead_rows += per_iteration

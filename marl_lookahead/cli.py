@@ -18,8 +18,6 @@ to resume.
 from __future__ import annotations
 
 import argparse
-import multiprocessing
-import os
 import signal
 import sys
 from pathlib import Path
@@ -145,17 +143,11 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _train_in_workers(jobs: list[tuple[dict, str]], workers: int) -> int:
-    """Seeds in parallel processes; a stop signal here is passed on to them as SIGTERM."""
-    from concurrent.futures import ProcessPoolExecutor
-
+    """Seeds in the sweep engine's process pool; a stop signal here is passed on to them as SIGTERM."""
     from marl_lookahead import runs
+    from marl_lookahead.sweep import process_pool
 
-    def forward(_signum: int) -> None:
-        for child in multiprocessing.active_children():
-            os.kill(child.pid, signal.SIGTERM)
-
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool, \
-            runs.StopSignals(on_first=forward):
+    with process_pool(workers) as pool:
         futures = [pool.submit(runs.train_run, cfg, out, progress_bar=False, echo=print) for cfg, out in jobs]
         status = 0
         for future in futures:

@@ -291,15 +291,10 @@ def check_resources(spec: Mapping[str, Any]) -> None:
                                  f"{where} {cluster.get(key, 0):g} {key}(s)")
 
 
-def run_trial(config: dict[str, Any], run_dir: str, on_checkpoint: runs.OnCheckpoint | None = None,
-              threads: int | None = None) -> dict[str, Any]:
+def run_trial(config: dict[str, Any], run_dir: str, on_checkpoint: runs.OnCheckpoint | None = None
+              ) -> dict[str, Any]:
     """One trial: a new run in ``run_dir``, or a resumed one when it holds a config already (what the
-    resume did is appended to ``<run_dir>/trial.log``); ``threads``: torch threads of this process
-    (None leaves them)."""
-    if threads is not None:
-        import torch
-
-        torch.set_num_threads(threads)
+    resume did is appended to ``<run_dir>/trial.log``)."""
     resume = (Path(run_dir) / runs.CONFIG).is_file()
 
     def log(line: str) -> None:
@@ -315,14 +310,13 @@ def _run_local(spec: dict[str, Any], todo: list[Trial], resume: bool,
     cpus = os.cpu_count() or 1
     workers = spec["workers"] or max(1, int(cpus // max(spec["resources"]["cpu"], 1)))
     folder, failed, attempts = sweep_dir(spec), {}, {t.run_dir: 0 for t in todo}
-    with process_pool(workers) as pool:
+    with process_pool(workers, threads=max(1, int(spec["resources"]["cpu"]))) as pool:
         pending: dict[Future, Trial] = {}
 
         def submit(trial: Trial) -> None:
             if runs.finished_result(trial.run_dir) is not None:
                 return
-            threads = max(1, int(spec["resources"]["cpu"]))
-            pending[pool.submit(run_trial, trial.config, trial.run_dir, None, threads)] = trial
+            pending[pool.submit(run_trial, trial.config, trial.run_dir)] = trial
 
         for trial in todo:
             submit(trial)
@@ -346,17 +340,25 @@ def _run_local(spec: dict[str, Any], todo: list[Trial], resume: bool,
 
 
 @contextmanager
-def process_pool(workers: int) -> Iterator[ProcessPoolExecutor]:
-    """A pool of ``workers`` spawned processes; SIGINT/SIGTERM here is passed on to them as SIGTERM
-    (a training run there then checkpoints and stops). Used by the local backend, ``train --workers``
-    and ``benchmarks/learning.py``."""
+def process_pool(workers: int, threads: int | None = None) -> Iterator[ProcessPoolExecutor]:
+    """A pool of ``workers`` spawned processes with ``threads`` torch threads each (default: this
+    machine's CPUs shared out, at least 1); SIGINT/SIGTERM here is passed on to them as SIGTERM (a
+    training run there then checkpoints and stops). Used by the local backend, ``train --workers`` and
+    ``benchmarks/learning.py``."""
     def forward(_signum: int) -> None:
         for child in multiprocessing.active_children():
             os.kill(child.pid, signal.SIGTERM)
 
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool, \
-            runs.StopSignals(on_first=forward):
+    threads = threads or max(1, (os.cpu_count() or 1) // workers)
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_set_threads,
+                             initargs=(threads,)) as pool, runs.StopSignals(on_first=forward):
         yield pool
+
+
+def _set_threads(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
 
 
 # ---------------------------------------------------------------------- the Ray backend

@@ -36,17 +36,16 @@ def ray_summary(ray_address, tmp_path_factory):
     return sweep.sweep(tiny_spec(tmp_path_factory.mktemp("sweeps"), "baseline"))
 
 
-def test_sweep_summary_equals_the_same_runs_made_one_by_one_with_train(ray_summary, tmp_path):
-    folder = tmp_path / "train"
-    trials = []
-    for seed in (0, 1):
-        for algo in ("mappo", "happo"):
-            out = folder / algo
-            sets = ["n_envs=16", "ppo.n_steps=1", "ppo.batch_size=16", "ppo.n_epochs=2", "ppo.policy_kwargs.net_arch=[16]",
-                    "eval_every=32", "eval_episodes=2"]
-            assert main(["train", ENV, "--algo", algo, "--steps", "64", "--seed", str(seed), "--out", str(out),
-                         *[a for s in sets for a in ("--set", s)]]) == 0
-            trials.append(sweep.Trial(ENV, algo, seed, {}, str(out / f"seed-{seed}")))
+def test_sweep_summary_equals_the_same_runs_made_with_train(ray_summary, tmp_path):
+    sets = ["n_envs=16", "ppo.n_steps=1", "ppo.batch_size=16", "ppo.n_epochs=2", "ppo.policy_kwargs.net_arch=[16]",
+            "eval_every=32", "eval_episodes=2"]
+    train = ["train", ENV, "--steps", "64", *[a for s in sets for a in ("--set", s)], "--no-progress"]
+    out = tmp_path / "train"
+    assert main([*train, "--algo", "mappo", "--seeds", "0,1", "--workers", "2", "--out", str(out / "mappo")]) == 0
+    for seed in (0, 1):  # one by one
+        assert main([*train, "--algo", "happo", "--seed", str(seed), "--out", str(out / "happo")]) == 0
+    trials = [sweep.Trial(ENV, algo, seed, {}, str(out / algo / f"seed-{seed}"))
+              for seed in (0, 1) for algo in ("mappo", "happo")]
     one_by_one = sweep.summarize(sweep.evaluation_rows(trials))
     assert [(r["algo"], r["steps"], r["n_seeds"]) for r in ray_summary] == [
         ("mappo", 32, 2), ("mappo", 64, 2), ("happo", 32, 2), ("happo", 64, 2)]
