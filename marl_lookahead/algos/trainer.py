@@ -302,7 +302,9 @@ class Trainer:
 
         Plain (also during warm-up): mu = pi^k, then pi^{k+1} = psi(pi^k, pi^k). Lookahead: fit the twin,
         pi~ = psi(pi^k, pi^k) on twin data (L rounds, each from the newest pi~), mu = pi~, then
-        pi^{k+1} = psi(pi~, pi^k) on the real data.
+        pi^{k+1} = psi(pi~, pi^k) on the real data. The levers of :class:`LookaheadConfig` change only
+        how pi~ is made (K members, their data and hyperparameters, a critic copy) and mu (pi^k + alpha
+        (pi~ - pi^k), the shared order's first agent at pi^k); the diagnostics use copies and their own RNG.
         """
         self.times = {}
         behaviour, config = self.models, self.update_config  # mu = pi^k
