@@ -308,11 +308,22 @@ def run_key(run: dict) -> dict:
 
 
 def markdown(rows: list[dict], runs: list[dict]) -> str:
-    """The study table for RESULTS.md, with each arm's median measured alpha* (``scale_star``)."""
+    """The study table for RESULTS.md, with each arm's median measured alpha* (``scale_star``) and the
+    in-run overhead: the median over lookahead iterations of the iteration's wall time (diagnostics left
+    out) over its real rollout and real update, the part a plain iteration also has (side by side
+    within each iteration, so robust to the machine's load; the median drops the first, full model fit)."""
     stars: dict[tuple, list[float]] = {}
+    overhead: dict[tuple, list[float]] = {}
     for r in runs:
-        stars.setdefault((r["env"], r["budget"], r["arm"]), []).extend(
-            it["scale_star"] for it in r["iterations"] if not math.isnan(it.get("scale_star", math.nan))
+        key = (r["env"], r["budget"], r["arm"])
+        active = [it for it in r["iterations"] if it.get("active") == 1.0]
+        stars.setdefault(key, []).extend(
+            it["scale_star"] for it in active if not math.isnan(it.get("scale_star", math.nan))
+        )
+        overhead.setdefault(key, []).extend(
+            sum(v for k, v in it.items() if k.startswith("time_") and k != "time_diagnostics")
+            / (it["time_real_rollout"] + it["time_real_update"])
+            for it in active
         )
 
     def num(x: float, digits: int = 0) -> str:
@@ -323,8 +334,8 @@ def markdown(rows: list[dict], runs: list[dict]) -> str:
 
     lines = [
         "| env | steps | arm | seeds | final return | AUC | kl_gain | kl_gain_floor | step_cosine "
-        "| step_cosine_floor | alpha* (median) | time/step vs plain |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| step_cosine_floor | alpha* (median) | time/step vs plain | in-run overhead |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     order = {name: i for i, name in enumerate(ARMS)}
     for r in sorted(rows, key=lambda r: (r["env"], r["steps"], order.get(r["arm"], len(order)))):
@@ -335,7 +346,8 @@ def markdown(rows: list[dict], runs: list[dict]) -> str:
             f"{num(r['final_mean'])} +- {num(r['final_se'])} | "
             f"{num(r['auc_mean'])} +- {num(r['auc_se'])} | {sci(r['kl_gain'])} | {sci(r['kl_gain_floor'])} | "
             f"{num(r['step_cosine'], 3)} | {num(r['step_cosine_floor'], 3)} | {num(star, 2)} | "
-            f"{num(r['time_per_step_ratio'], 2)}x |"
+            f"{num(r['time_per_step_ratio'], 2)}x | "
+            f"{num(float(np.median(overhead[key])), 2) + 'x' if overhead.get(key) else 'n/a'} |"
         )
     return "\n".join(lines)
 
