@@ -1,9 +1,17 @@
 """Training throughput: HAPPO on MA-MuJoCo HalfCheetah 2x3 vs SB3 PPO on HalfCheetah-v5, side by side.
 
 Both sides use the same per-agent network (3x128 ReLU actor, 3x128 ReLU critic), rollout size
-(n_envs x n_steps), epochs and minibatches, and the same torch thread count. Runs alternate
-(HAPPO, PPO, HAPPO, PPO, ...) so machine noise hits both; the median env steps/s of each is reported,
-with the split between rollout and update time. Target: HAPPO >= 0.8x SB3 PPO.
+(n_envs x n_steps), epochs and minibatches, and the same torch thread count; the critic takes the
+agents' epochs and minibatch size (the Trainer's default). Runs alternate (HAPPO, PPO, HAPPO, PPO,
+...) so machine noise hits both; each side's best run (the least disturbed by other load) is reported,
+with the split between rollout and update time of that run. Sides: ``happo`` (default vector env: native for MA-MuJoCo), ``ppo`` (SB3),
+``--mappo`` adds ``mappo``, ``--batched`` adds ``happo-batched`` (``batched_actors=True``), ``--sync``
+adds ``happo-sync`` (``vec_backend="sync"``). Targets (issue 17): HAPPO >= 1.0x SB3 PPO, MAPPO >= 1.1x.
+
+``--scaling`` instead measures how cost grows (HAPPO and SB3 PPO, each env's steps/s): against
+``n_envs`` in ``--scaling-envs`` (HalfCheetah 2x3 vs HalfCheetah-v5) and against the number of agents
+(HalfCheetah 2x3 / 6x1 vs HalfCheetah-v5, Humanoid 9|8 / 17x1 vs Humanoid-v5, at ``--n-envs``), with
+``--n-steps`` per iteration; it prints a table, writes ``--scaling-csv`` and plots ``--scaling-png``.
 
 ``--lookahead`` adds a third side, lookahead-HAPPO with the same settings and ``LookaheadConfig``
 defaults (``--lookahead-kwargs`` JSON overrides them), and reports its wall time per real step
@@ -13,7 +21,9 @@ the default 50000 to time a full replay buffer) and the iteration with the first
 are not timed.
 
     python benchmarks/train_throughput.py --iterations 3 --repeats 3
+    python benchmarks/train_throughput.py --env mamujoco/Ant-2x4-v0 --sb3-env Ant-v5 --mappo --batched
     python benchmarks/train_throughput.py --epochs 15 --lookahead   # the HalfCheetah 2x3 preset's epochs
+    python benchmarks/train_throughput.py --scaling --n-steps 50 --iterations 2 --repeats 3
 
 The last line is machine-readable: ``happo_sps=<x> ppo_sps=<y> ratio=<x/y>``, followed by
 ``lookahead_sps=<z> overhead=<x/z>`` with ``--lookahead``.
@@ -26,7 +36,9 @@ import json
 import math
 import statistics
 import time
+from typing import Callable
 
+import numpy as np
 import torch as th
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
@@ -57,8 +69,8 @@ class PhaseTimer(BaseCallback):
         return True
 
 
-def shared_kwargs(args: argparse.Namespace) -> dict:
-    batch = args.n_envs * args.n_steps
+def shared_kwargs(args: argparse.Namespace, n_envs: int) -> dict:
+    batch = n_envs * args.n_steps
     return dict(
         learning_rate=5e-4,
         n_steps=args.n_steps,
@@ -81,6 +93,93 @@ def time_learn(learn, steps: int, timer: PhaseTimer) -> tuple[float, float, floa
     return steps / total, timer.rollout_s, total - timer.rollout_s, dict(timer.phases)
 
 
+CRITIC = dict(net_arch=[128, 128, 128], activation="relu", learning_rate=5e-4, max_grad_norm=10.0)
+
+
+def make_trainer(env: str, args: argparse.Namespace, algo: str = "happo", n_envs: int | None = None,
+                 lookahead: LookaheadConfig | bool = False, **options) -> Trainer:
+    """A Trainer with the benchmark's PPO settings; the critic follows the agents' epochs/minibatches."""
+    n_envs = n_envs or args.n_envs
+    models = agent_models(env, seed=0, **shared_kwargs(args, n_envs))
+    return Trainer(env, models, algo, n_envs=n_envs, seed=0, critic_kwargs=CRITIC, verbose=0,
+                   lookahead=lookahead, **options)
+
+
+def make_ppo(sb3_env: str, args: argparse.Namespace, n_envs: int | None = None) -> PPO:
+    n_envs = n_envs or args.n_envs
+    return PPO("MlpPolicy", make_vec_env(sb3_env, n_envs=n_envs, seed=0), seed=0, device="cpu",
+               **shared_kwargs(args, n_envs))
+
+
+def learner(side: Trainer | PPO) -> Callable[[int, PhaseTimer], object]:
+    if isinstance(side, PPO):
+        return lambda steps, cb: side.learn(steps, callback=cb, reset_num_timesteps=False)
+    return lambda steps, cb: side.learn(steps, callback=cb)
+
+
+def run_sides(sides: dict[str, Callable], untimed: dict[str, int], batches: dict[str, int],
+              args: argparse.Namespace) -> dict[str, list[tuple[float, float, float, dict[str, float]]]]:
+    """Warm each side up for ``untimed`` iterations, then ``args.repeats`` alternating timed runs of
+    ``args.iterations`` iterations each (``batches``: env steps per iteration of each side)."""
+    timer = PhaseTimer()
+    for name, learn in sides.items():  # warm-up iterations, not timed
+        learn(untimed.get(name, 1) * batches[name], timer)
+    results: dict[str, list] = {name: [] for name in sides}
+    for _ in range(args.repeats):
+        for name, learn in sides.items():
+            results[name].append(time_learn(learn, args.iterations * batches[name], timer))
+    return results
+
+
+def scaling(args: argparse.Namespace) -> None:
+    """Env steps/s of HAPPO and SB3 PPO against n_envs and against the number of agents."""
+    rows = []  # (sweep, x, case, happo_sps, ppo_sps)
+    cases = [("n_envs", n, "mamujoco/HalfCheetah-2x3-v0", "HalfCheetah-v5", n) for n in args.scaling_envs]
+    cases += [("agents", None, env, sb3, args.n_envs) for env, sb3 in (
+        ("mamujoco/HalfCheetah-2x3-v0", "HalfCheetah-v5"), ("mamujoco/HalfCheetah-6x1-v0", "HalfCheetah-v5"),
+        ("mamujoco/Humanoid-9|8-v0", "Humanoid-v5"), ("mamujoco/Humanoid-17x1-v0", "Humanoid-v5"))]
+    for sweep, x, env, sb3, n_envs in cases:
+        trainer, ppo = make_trainer(env, args, n_envs=n_envs), make_ppo(sb3, args, n_envs)
+        x = len(trainer.models) if x is None else x
+        batch = n_envs * args.n_steps
+        results = run_sides({"happo": learner(trainer), "ppo": learner(ppo)}, {}, {"happo": batch, "ppo": batch},
+                            args)
+        best = {name: max(r[0] for r in runs) for name, runs in results.items()}  # best run
+        rows.append((sweep, x, env, best["happo"], best["ppo"]))
+        print(f"{sweep:7s} {x:4d}  {env:30s} HAPPO {best['happo']:8.0f}  SB3 PPO ({sb3}) {best['ppo']:8.0f}  "
+              f"ratio {best['happo'] / best['ppo']:.2f}", flush=True)
+        trainer.close()
+        ppo.env.close()
+    with open(args.scaling_csv, "w") as f:
+        f.write("sweep,x,env,happo_sps,ppo_sps,ratio\n")
+        f.writelines(f"{s},{x},{e},{h:.0f},{p:.0f},{h / p:.3f}\n" for s, x, e, h, p in rows)
+    plot_scaling(rows, args)
+
+
+def plot_scaling(rows: list[tuple], args: argparse.Namespace) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+    envs = [r for r in rows if r[0] == "n_envs"]
+    for column, label in ((3, "HAPPO, HalfCheetah 2x3"), (4, "SB3 PPO, HalfCheetah-v5")):
+        left.plot([r[1] for r in envs], [r[column] for r in envs], "o-", label=label)
+    left.set(xscale="log", xlabel="n_envs", ylabel="env steps/s", title=f"{args.n_steps} steps per env per iteration")
+    left.legend()
+    agents = [r for r in rows if r[0] == "agents"]
+    names = [r[2].split("/")[1].rsplit("-", 1)[0] for r in agents]
+    positions = np.arange(len(agents))
+    right.bar(positions - 0.2, [r[3] for r in agents], 0.4, label="HAPPO (ours)")
+    right.bar(positions + 0.2, [r[4] for r in agents], 0.4, label="SB3 PPO, single agent")
+    right.set_xticks(positions, [f"{n}\n({r[1]} agents)" for n, r in zip(names, agents)], fontsize=8)
+    right.set(ylabel="env steps/s", yscale="log", title=f"{args.n_envs} envs")
+    right.legend()
+    fig.tight_layout()
+    fig.savefig(args.scaling_png, dpi=120)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -94,70 +193,58 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=3, help="timed iterations per run")
     parser.add_argument("--repeats", type=int, default=3, help="alternating runs of each side")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--mappo", action="store_true", help="add a MAPPO side")
+    parser.add_argument("--batched", action="store_true", help="add HAPPO with batched_actors=True")
+    parser.add_argument("--sync", action="store_true", help="add HAPPO on the sync vector env")
     parser.add_argument("--lookahead", action="store_true", help="add a lookahead-HAPPO side")
     parser.add_argument("--lookahead-kwargs", type=json.loads, default={}, help="JSON for LookaheadConfig")
     parser.add_argument("--lookahead-warmup", type=int, default=None, help="default: one iteration")
+    parser.add_argument("--scaling", action="store_true", help="measure steps/s against n_envs and agents")
+    parser.add_argument("--scaling-envs", type=lambda text: [int(n) for n in text.split(",")], default=[1, 4, 16, 64])
+    parser.add_argument("--scaling-csv", default="benchmarks/results/train-scaling.csv")
+    parser.add_argument("--scaling-png", default="benchmarks/results/train-scaling.png")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
-    kwargs = shared_kwargs(args)
+    if args.scaling:
+        scaling(args)
+        return
     batch = args.n_envs * args.n_steps
-    critic = dict(
-        net_arch=[128, 128, 128],
-        activation="relu",
-        learning_rate=5e-4,
-        n_epochs=args.epochs,
-        batch_size=batch // args.minibatches,
-        max_grad_norm=10.0,
-    )
-
-    def make_trainer(lookahead: LookaheadConfig | bool) -> Trainer:
-        models = agent_models(args.env, seed=0, **kwargs)
-        return Trainer(
-            args.env,
-            models,
-            "happo",
-            n_envs=args.n_envs,
-            seed=0,
-            critic_kwargs=critic,
-            verbose=0,
-            lookahead=lookahead,
-        )
-
-    trainer = make_trainer(False)
-    ppo = PPO(
-        "MlpPolicy", make_vec_env(args.sb3_env, n_envs=args.n_envs, seed=0), seed=0, device="cpu", **kwargs
-    )
-    sides = {
-        "happo": lambda steps, cb: trainer.learn(steps, callback=cb),
-        "ppo": lambda steps, cb: ppo.learn(steps, callback=cb, reset_num_timesteps=False),
-    }
-    untimed = {"happo": 1, "ppo": 1}
+    trainer = make_trainer(args.env, args)
+    ppo = make_ppo(args.sb3_env, args)
+    sides = {"happo": learner(trainer), "ppo": learner(ppo)}
+    others = []
+    if args.mappo:
+        others.append(("mappo", make_trainer(args.env, args, "mappo")))
+    if args.batched:
+        others.append(("happo-batched", make_trainer(args.env, args, batched_actors=True)))
+    if args.sync:
+        others.append(("happo-sync", make_trainer(args.env, args, vec_backend="sync")))
+    sides.update({name: learner(side) for name, side in others})
+    untimed = {}
     if args.lookahead:
         warmup = math.ceil((args.lookahead_warmup or batch) / batch)  # iterations
-        lookahead = make_trainer(LookaheadConfig(**{"warmup_steps": warmup * batch, **args.lookahead_kwargs}))
-        sides["lookahead"] = lambda steps, cb: lookahead.learn(steps, callback=cb)
+        config = LookaheadConfig(**{"warmup_steps": warmup * batch, **args.lookahead_kwargs})
+        lookahead = make_trainer(args.env, args, lookahead=config)
+        sides["lookahead"] = learner(lookahead)
         untimed["lookahead"] = warmup + 1  # plain warm-up, then the iteration with the first (full) fit
-    timer = PhaseTimer()
-    for name, learn in sides.items():  # warm-up iterations, not timed
-        learn(untimed[name] * batch, timer)
-    results: dict[str, list[tuple[float, float, float, dict[str, float]]]] = {name: [] for name in sides}
-    for _ in range(args.repeats):
-        for name, learn in sides.items():
-            results[name].append(time_learn(learn, args.iterations * batch, timer))
+    results = run_sides(sides, untimed, dict.fromkeys(sides, batch), args)
 
     print(
         f"{args.env} HAPPO ({len(trainer.models)} agents) vs SB3 PPO on {args.sb3_env}: {args.n_envs} envs x "
         f"{args.n_steps} steps, {args.epochs} epochs, {args.minibatches} minibatch(es), {args.threads} thread(s)"
     )
-    print(f"{'':9} {'steps/s':>9} {'rollout s/it':>13} {'update s/it':>12}")
-    median = {}
-    for name, runs in results.items():
-        median[name] = statistics.median(r[0] for r in runs)
-        rollout = statistics.median(r[1] for r in runs) / args.iterations
-        update = statistics.median(r[2] for r in runs) / args.iterations
-        print(f"{name:9} {median[name]:9.0f} {rollout:13.3f} {update:12.3f}")
+    print(f"{'':14} {'steps/s':>9} {'rollout s/it':>13} {'update s/it':>12} {'vs ppo':>7}")
+    best_runs = {name: max(runs, key=lambda run: run[0]) for name, runs in results.items()}
+    best = {name: run[0] for name, run in best_runs.items()}  # the best run's steps/s
+    for name, run in best_runs.items():
+        rollout, update = run[1] / args.iterations, run[2] / args.iterations
+        print(f"{name:14} {best[name]:9.0f} {rollout:13.3f} {update:12.3f} {best[name] / best['ppo']:7.2f}")
     trainer.close()
-    line = f"happo_sps={median['happo']:.0f} ppo_sps={median['ppo']:.0f} ratio={median['happo'] / median['ppo']:.3f}"
+    for _, side in others:
+        side.close()
+    line = f"happo_sps={best['happo']:.0f} ppo_sps={best['ppo']:.0f} ratio={best['happo'] / best['ppo']:.3f}"
+    if args.mappo:
+        line += f" mappo_sps={best['mappo']:.0f} mappo_ratio={best['mappo'] / best['ppo']:.3f}"
     if args.lookahead:
         lookahead.close()
         phases = list(results["lookahead"][0][3])
@@ -169,9 +256,9 @@ def main() -> None:
             "lookahead-HAPPO seconds per iteration: "
             + ", ".join(f"{p} {s:.3f} ({s / total:.0%})" for p, s in split.items())
         )
-        overhead = median["happo"] / median["lookahead"]
+        overhead = best["happo"] / best["lookahead"]
         print(f"lookahead-HAPPO wall time per real step: {overhead:.2f}x HAPPO's (target <= 2x)")
-        line += f" lookahead_sps={median['lookahead']:.0f} overhead={overhead:.3f}"
+        line += f" lookahead_sps={best['lookahead']:.0f} overhead={overhead:.3f}"
     print(line)
 
 

@@ -280,6 +280,14 @@ def action_distribution(model: Agent, obs: th.Tensor, mask: th.Tensor | None = N
     return model.policy.get_distribution(obs, action_masks=mask)
 
 
+def draw_actions(model: Agent, dist: Any, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Raw actions ``(n, *act_shape)`` drawn from the agent's SB3 distribution ``dist`` (its mode when
+    ``deterministic``) and their log-probabilities ``(n,)``."""
+    action = dist.get_actions(deterministic=deterministic)
+    log_prob = dist.log_prob(action).cpu().numpy()
+    return action.cpu().numpy().reshape(len(log_prob), *model.action_space.shape), log_prob
+
+
 def evaluate_actions(
     model: Agent, obs: th.Tensor, actions: th.Tensor, mask: th.Tensor | None = None
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:

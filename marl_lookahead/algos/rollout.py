@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import functools
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 
-from marl_lookahead.algos.policies import Agent, action_distribution
+from marl_lookahead.algos.batched import BatchedActors
+from marl_lookahead.algos.policies import Agent, action_distribution, draw_actions
 from marl_lookahead.envs.vector import VecParallelEnv, make_vec
 
 
@@ -90,10 +92,16 @@ def sample_actions(
         policy = model.policy
         mask = None if masks is None else th.as_tensor(masks[agent], device=policy.device)
         dist = action_distribution(model, th.as_tensor(obs[agent], device=policy.device), mask)
-        action = dist.get_actions(deterministic=deterministic)
-        log_probs[agent] = dist.log_prob(action).cpu().numpy()
-        actions[agent] = action.cpu().numpy().reshape(len(log_probs[agent]), *model.action_space.shape)
+        actions[agent], log_probs[agent] = draw_actions(model, dist, deterministic)
     return actions, log_probs
+
+
+def action_sampler(models: Mapping[str, Agent], batched: bool = False) -> Callable[..., tuple[dict, dict]]:
+    """``fn(obs, deterministic=False, masks=None) -> (actions, log_probs)``: :func:`sample_actions` on
+    ``models``, or with ``batched`` a :class:`BatchedActors` on their current weights."""
+    if batched:
+        return BatchedActors(models).sample
+    return functools.partial(sample_actions, models)
 
 
 def env_actions(models: Mapping[str, Agent], actions: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -112,11 +120,13 @@ class RolloutCollector:
     continue across rollouts) and the returns and lengths of the episodes in progress. With a vector
     env that resets copies on NaN/inf (``on_non_finite="reset"``), those steps are marked invalid in the
     batch and the episodes they cut short are not reported; so are the lost steps of restarted env
-    actors (``info["worker_restarted"]``).
+    actors (``info["worker_restarted"]``). ``batched_actors=True`` samples with :class:`BatchedActors`
+    (one forward pass per group of same-shaped actors; equal to the per-agent path up to float32
+    rounding, not bit for bit).
     """
 
-    def __init__(self, vec_env: VecParallelEnv, seed: int | None = None) -> None:
-        self.vec_env = vec_env
+    def __init__(self, vec_env: VecParallelEnv, seed: int | None = None, batched_actors: bool = False) -> None:
+        self.vec_env, self.batched_actors = vec_env, bool(batched_actors)
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
@@ -160,8 +170,9 @@ class RolloutCollector:
             model.policy.set_training_mode(False)
         drop_non_finite = getattr(self.vec_env, "on_non_finite", None) == "reset"
         steps, episodes, successes = [], [], []
+        sample = action_sampler(behaviour, self.batched_actors)  # stacks the current weights once
         for _ in range(n_steps):
-            actions, log_prob = sample_actions(behaviour, self.obs, masks=self.masks)
+            actions, log_prob = sample(self.obs, masks=self.masks)
             obs, reward, terminated, truncated, info = self.vec_env.step(env_actions(behaviour, actions))
             valid = ~info["non_finite"] if drop_non_finite else np.ones(len(reward), dtype=bool)
             if "worker_restarted" in info:  # a restarted env actor's lost step (backend="ray")
@@ -217,6 +228,7 @@ def evaluate_policies(
     deterministic: bool = True,
     seed: int | None = None,
     max_envs: int = 16,
+    batched_actors: bool = False,
     **env_kwargs,
 ) -> dict[str, object]:
     """Play ``n_episodes`` full episodes (at most ``max_envs`` at once) and report their returns.
@@ -224,7 +236,8 @@ def evaluate_policies(
     Episode ``k`` runs in an env seeded with ``seed + k``. Global torch RNG state is left untouched. Every
     batch has the same number of env copies (a jitted native vector env compiles once); the copies of the
     last batch beyond ``n_episodes`` are not counted.
-    Actions are chosen under the env's action masks where it gives them.
+    Actions are chosen under the env's action masks where it gives them; ``batched_actors`` as in
+    :class:`RolloutCollector`.
 
     :return: ``{"mean_return", "std_return", "returns", "mean_length", "lengths"}``, plus
         ``"success_rate"`` (over the episodes that report one) when the env reports success.
@@ -232,6 +245,7 @@ def evaluate_policies(
     returns: list[float] = []
     lengths: list[int] = []
     successes: list[float] = []
+    sample = action_sampler(models, batched_actors)
     with th.random.fork_rng(devices=[]):
         n = min(max_envs, n_episodes)
         while len(returns) < n_episodes:
@@ -244,7 +258,7 @@ def evaluate_policies(
                 running = np.arange(n) < counted  # only each counted env's first episode counts
                 while running.any():
                     masks = info.get("action_masks")
-                    actions, _ = sample_actions(models, obs, deterministic=deterministic, masks=masks)
+                    actions, _ = sample(obs, deterministic=deterministic, masks=masks)
                     obs, reward, _, _, info = vec_env.step(env_actions(models, actions))
                     total += np.where(running, reward, 0.0)
                     length += running

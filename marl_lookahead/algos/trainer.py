@@ -113,6 +113,10 @@ class Trainer:
         ``on_non_finite="raise"``) env output becomes non-finite (default:
         ``<log_dir or cwd>/nan_checkpoint``).
     :param device: torch device of the centralized critic (and of the default models).
+    :param batched_actors: sample rollout and evaluation actions with one batched forward pass per
+        group of agents whose actor networks have the same shapes (:class:`BatchedActors`; the agents'
+        SB3 policies stay the source of truth, re-stacked every rollout). Off by default: it equals the
+        per-agent path only up to float32 rounding (``baddbmm`` vs ``addmm``), not bit for bit.
     """
 
     def __init__(
@@ -141,6 +145,7 @@ class Trainer:
         stats_window_size: int = 100,
         nan_checkpoint: str | None = None,
         device: str = "cpu",
+        batched_actors: bool = False,
     ) -> None:
         if not isinstance(env, str):
             raise TypeError(f"env must be a registered env id (str), got {type(env).__name__}")
@@ -200,7 +205,8 @@ class Trainer:
         except Exception:
             self.vec_env.close()
             raise
-        self.collector = RolloutCollector(self.vec_env, seed=seed)
+        self.batched_actors = bool(batched_actors)
+        self.collector = RolloutCollector(self.vec_env, seed=seed, batched_actors=self.batched_actors)
         self.times: dict[str, float] = {}  # wall time of each phase of the last iteration
         self.num_timesteps, self.iteration = 0, 0
         self.episodes: deque[tuple[float, int]] = deque(maxlen=stats_window_size)
@@ -434,7 +440,8 @@ class Trainer:
         """
         check_positive("n_episodes", n_episodes, integer=True)
         seed = self.seed if seed is None else seed
-        return evaluate_policies(self.models, self.env_id, n_episodes, deterministic, seed, **self.env_kwargs)
+        return evaluate_policies(self.models, self.env_id, n_episodes, deterministic, seed,
+                                 batched_actors=self.batched_actors, **self.env_kwargs)
 
     # ------------------------------------------------------------------ checkpoints
     def _config(self) -> dict[str, Any]:
@@ -464,6 +471,7 @@ class Trainer:
             verbose=self.verbose,
             stats_window_size=self.stats_window_size,
             nan_checkpoint=self.nan_checkpoint,
+            batched_actors=self.batched_actors,
         )
 
     def save(self, path: str | os.PathLike, keep: int | None = None) -> Path:
