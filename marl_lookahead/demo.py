@@ -92,8 +92,8 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
         print(f"{row['part'] + ' evaluation return':<52} {score:<44} {row['wall_s']:>7.0f}")
     if gif is not None:
         print(f"{'GIF (fresh | shipped)':<52} {str(gif):<44} {gif_seconds:>7.0f}")
-    print(f"(HalfCheetah at {steps} steps is the very start of training; the shipped run's evaluations in "
-          f"{curves} show where 1M steps get)")
+    print(f"(HalfCheetah at {steps} steps is the very start of training; {curves} (b) shows where the "
+          "shipped run's 1M steps get)")
     print()
     summary = _write_summary(out / "summary.csv", fig3, fig3_seconds, rows)
     print(f"Figure 3 plot: {fig3.png}")
