@@ -12,7 +12,6 @@ from marl_lookahead.algos.policies import shared_hyperparameters
 from marl_lookahead.algos.presets import preset_envs
 from stubs import Spaces
 
-th.set_num_threads(1)
 
 
 HETERO = Spaces(

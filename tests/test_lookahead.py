@@ -10,90 +10,14 @@ import os
 import numpy as np
 import pytest
 import torch as th
-from gymnasium import spaces
-from pettingzoo import ParallelEnv
-from test_trainer import assert_same_state, hetero_trainer, resume_state, state_of, toy_trainer
+from stubs import assert_same_state, chain_trainer, hetero_trainer, resume_state, state_of, toy_trainer
 
 from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, gae, presets
-from marl_lookahead.envs import register
 
 trainer_module = importlib.import_module("marl_lookahead.algos.trainer")
 lookahead_module = importlib.import_module("marl_lookahead.algos.lookahead")
 update_module = importlib.import_module("marl_lookahead.algos.update")  # the package exports update()
-th.set_num_threads(1)
 TARGET = {"toy/TwoVariable-v0": 3.8, "toy/CookPurchaser-v0": 1.0}
-
-
-class Chain(ParallelEnv):
-    """Two agents with Discrete(2) actions over 3-step episodes; state = one-hot of the step.
-
-    Reward ``1[a0 == a1] + 0.5 t a0``; terminates after step 3. Snapshots for the oracle and resume.
-    """
-
-    metadata = {"name": "chain_v0"}
-
-    def __init__(self):
-        self.possible_agents = ["agent_0", "agent_1"]
-        self.agents = []
-        self.state_space = spaces.Box(0.0, 1.0, (3,), np.float32)
-        self._obs = spaces.Box(0.0, 1.0, (3,), np.float32)
-        self._act = spaces.Discrete(2)
-        self.t = 0
-
-    def observation_space(self, agent):
-        return self._obs
-
-    def action_space(self, agent):
-        return self._act
-
-    def state(self):
-        return np.eye(3, dtype=np.float32)[min(self.t, 2)]
-
-    def obs_indices(self, agent):
-        return np.arange(3)
-
-    def get_env_state(self):
-        return {"t": self.t, "running": bool(self.agents)}
-
-    def set_env_state(self, snapshot):
-        self.t = snapshot["t"]
-        self.agents = list(self.possible_agents) if snapshot["running"] else []
-
-    def reset(self, seed=None, options=None):
-        self.t, self.agents = 0, list(self.possible_agents)
-        return {a: self.state() for a in self.agents}, {a: {} for a in self.agents}
-
-    def step(self, actions):
-        a0, a1 = int(actions["agent_0"]), int(actions["agent_1"])
-        reward = float(a0 == a1) + 0.5 * self.t * a0
-        self.t += 1
-        done, agents = self.t >= 3, self.agents
-        if done:
-            self.agents = []
-        obs = {a: self.state() for a in agents}
-        return (
-            obs,
-            {a: reward for a in agents},
-            {a: done for a in agents},
-            {a: False for a in agents},
-            {a: {} for a in agents},
-        )
-
-
-register("test/Chain-v0", Chain, override=True)
-
-
-def chain_trainer(algo="mappo", **lookahead):
-    models = agent_models(
-        "test/Chain-v0", seed=0, n_steps=4, batch_size=8, n_epochs=2, policy_kwargs=dict(net_arch=[8])
-    )
-    config = LookaheadConfig(
-        **{"model": "oracle", "warmup_steps": 0, "model_rollouts": 8, "model_horizon": 2, **lookahead}
-    )
-    return Trainer(
-        "test/Chain-v0", models, algo, n_envs=2, seed=0, verbose=0, lookahead=config,
-        critic_kwargs=dict(net_arch=[8], batch_size=8, n_epochs=2),
-    )  # fmt: skip
 
 
 def record_updates(monkeypatch):

@@ -9,8 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch as th
-from test_lookahead import chain_trainer
-from test_trainer import assert_same_state, state_of, toy_trainer
+from stubs import assert_same_state, chain_trainer, state_of, toy_trainer
 
 from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, presets
 from marl_lookahead.algos.diagnostics import (
@@ -29,7 +28,6 @@ from marl_lookahead.algos.update import _log_prob, _agent_tensors
 
 trainer_module = importlib.import_module("marl_lookahead.algos.trainer")
 lookahead_module = importlib.import_module("marl_lookahead.algos.lookahead")
-th.set_num_threads(1)
 
 
 def record(monkeypatch):

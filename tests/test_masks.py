@@ -26,10 +26,8 @@ from marl_lookahead.envs import register
 from marl_lookahead.envs.toy import MaskedLanes
 from marl_lookahead.model import BatchedModelEnv, DynamicsEnsemble, ModelParallelEnv, ReplayBuffer
 from marl_lookahead.model.masks import MaskClassifier
-from stubs import Spaces
-from test_trainer import assert_same_state, resume_state
+from stubs import Spaces, assert_same_state, resume_state
 
-th.set_num_threads(1)
 ENV = "toy/MaskedLanes-v0"
 N_ENVS = 32
 PPO_KWARGS = dict(learning_rate=3e-3, n_steps=2, batch_size=64, n_epochs=5, policy_kwargs=dict(net_arch=[32]))

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from test_model_stubs import LIMIT, GatherEnv, LinearEnv
+from stubs import LIMIT, GatherEnv, LinearEnv
 
 from marl_lookahead.envs.toy import CookPurchaser, TwoVariable
 from marl_lookahead.model import EnvSignature, ReplayBuffer

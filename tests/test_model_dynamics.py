@@ -3,13 +3,12 @@
 import numpy as np
 import pytest
 import torch
-from test_model_stubs import GatherEnv, fitted
+from stubs import GatherEnv, fitted
 
 from marl_lookahead.envs.toy import CookPurchaser, TwoVariable
 from marl_lookahead.model import ActionSpec, DynamicsEnsemble, EnvSignature, ReplayBuffer
 from marl_lookahead.model.layers import EnsembleMLP, GaussianEnsemble, gaussian_nll
 
-torch.set_num_threads(1)
 
 
 def _held_out(env, steps=1000, seed=7):

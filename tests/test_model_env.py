@@ -4,12 +4,11 @@ import numpy as np
 import pytest
 import torch
 from pettingzoo.test import parallel_api_test
-from test_model_stubs import GatherEnv, LinearEnv, fitted
+from stubs import GatherEnv, LinearEnv, fitted
 
 from marl_lookahead.envs.toy import CookPurchaser, TwoVariable
 from marl_lookahead.model import BatchedModelEnv, DynamicsEnsemble, ModelParallelEnv, ReplayBuffer
 
-torch.set_num_threads(1)
 
 
 def _random_actions(env, batch, generator):

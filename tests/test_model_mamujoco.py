@@ -10,7 +10,6 @@ from pettingzoo.test import parallel_api_test
 import marl_lookahead as ml
 from marl_lookahead.model import BatchedModelEnv, DynamicsEnsemble, ModelParallelEnv, ModelStep, ReplayBuffer
 
-torch.set_num_threads(1)
 CHEETAH, HOPPER = "mamujoco/HalfCheetah-2x3-v0", "mamujoco/Hopper-3x1-v0"
 
 

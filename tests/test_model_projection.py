@@ -3,12 +3,11 @@
 import numpy as np
 import pytest
 import torch
-from test_model_stubs import LinearEnv
+from stubs import LinearEnv
 
 from marl_lookahead.envs.toy import TwoVariable
 from marl_lookahead.model import EnvSignature, ProjectionNet, ReplayBuffer
 
-torch.set_num_threads(1)
 
 
 def test_projection_net_learns_nonlinear_observations():

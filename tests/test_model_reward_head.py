@@ -12,7 +12,6 @@ from marl_lookahead.algos.lookahead import Lookahead
 from marl_lookahead.model import ActionSpec, DynamicsEnsemble, EnvSignature, ReplayBuffer
 from marl_lookahead.model.layers import TwoHotEnsemble, symexp, symlog
 
-torch.set_num_threads(1)
 
 THRESHOLD, STEP = 0.5, 0.2
 MOVES = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], np.float64) * STEP

@@ -19,7 +19,6 @@ from marl_lookahead.checkpoint import verify_checkpoint
 from marl_lookahead.envs import register
 from marl_lookahead.envs.vector import make_vec
 
-th.set_num_threads(1)
 pytestmark = pytest.mark.filterwarnings("ignore:.*has no get_env_state")
 
 

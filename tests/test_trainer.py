@@ -10,150 +10,16 @@ import sys
 
 import numpy as np
 import pytest
-import torch as th
-from gymnasium import spaces
-from pettingzoo import ParallelEnv
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stubs import assert_same_state, hetero_trainer, resume_state, state_of, toy_trainer
 
-from marl_lookahead.algos import NonFiniteError, Trainer, agent_models, presets
+from marl_lookahead.algos import NonFiniteError, Trainer, agent_models
 from marl_lookahead.checkpoint import CheckpointError, write_checkpoint
-from marl_lookahead.envs import list_envs, register
+from marl_lookahead.envs import list_envs
 
-th.set_num_threads(1)
 TOY = ("toy/TwoVariable-v0", "toy/CookPurchaser-v0")
 TARGET = {"toy/TwoVariable-v0": 3.8, "toy/CookPurchaser-v0": 1.0}
-
-
-class Hetero(ParallelEnv):
-    """Two agents with different obs sizes and action types; 5-step episodes that may end early.
-
-    Reward ``1[a1 == 2] - (a0[0] - 0.5)^2``; terminates when ``state[0] > 1.5``. With ``nan_after`` the
-    reward becomes NaN after that many steps of this copy.
-    """
-
-    metadata = {"name": "hetero_v0"}
-
-    def __init__(self, nan_after=None):
-        self.possible_agents = ["agent_0", "agent_1"]
-        self.agents = []
-        self.state_space = spaces.Box(-np.inf, np.inf, (4,), np.float32)
-        self._obs = {
-            "agent_0": spaces.Box(-np.inf, np.inf, (3,), np.float32),
-            "agent_1": spaces.Box(-np.inf, np.inf, (2,), np.float32),
-        }
-        self._act = {"agent_0": spaces.Box(-1, 1, (2,), np.float32), "agent_1": spaces.Discrete(3)}
-        self.nan_after, self.steps = nan_after, 0
-        self.rng = np.random.default_rng()
-
-    def observation_space(self, agent):
-        return self._obs[agent]
-
-    def action_space(self, agent):
-        return self._act[agent]
-
-    def state(self):
-        return self.s.copy()
-
-    def _observe(self):
-        return {"agent_0": self.s[:3].copy(), "agent_1": self.s[2:].copy()}
-
-    def reset(self, seed=None, options=None):
-        if seed is not None:
-            self.rng = np.random.default_rng(seed)
-        self.s, self.t, self.agents = (
-            self.rng.normal(size=4).astype(np.float32),
-            0,
-            list(self.possible_agents),
-        )
-        return self._observe(), {a: {} for a in self.agents}
-
-    def step(self, actions):
-        a0, a1 = np.clip(actions["agent_0"], -1, 1), int(actions["agent_1"])
-        assert self._act["agent_0"].contains(a0.astype(np.float32)) and 0 <= a1 < 3
-        reward = float(a1 == 2) - float(a0[0] - 0.5) ** 2
-        self.steps += 1
-        if self.nan_after is not None and self.steps > self.nan_after:
-            reward = float("nan")
-        self.s = (0.9 * self.s + 0.3 * self.rng.normal(size=4)).astype(np.float32)
-        self.t += 1
-        terminated, truncated = bool(self.s[0] > 1.5), self.t >= 5
-        agents = self.agents
-        if terminated or truncated:
-            self.agents = []
-        return (
-            self._observe(),
-            {a: reward for a in agents},
-            {a: terminated for a in agents},
-            {a: truncated for a in agents},
-            {a: {} for a in agents},
-        )
-
-
-class HeteroWithSnapshots(Hetero):
-    """Hetero whose episodes can be saved and restored mid-way (state, clock, RNG)."""
-
-    def get_env_state(self):
-        return {
-            "s": self.s.copy(),
-            "t": self.t,
-            "running": bool(self.agents),
-            "rng": self.rng.bit_generator.state,
-        }
-
-    def set_env_state(self, snapshot):
-        self.s, self.t = snapshot["s"].copy(), snapshot["t"]
-        self.agents = list(self.possible_agents) if snapshot["running"] else []
-        self.rng.bit_generator.state = snapshot["rng"]
-
-
-register("test/Hetero-v0", Hetero, override=True)
-register("test/HeteroSnapshots-v0", HeteroWithSnapshots, override=True)
-
-
-def hetero_trainer(algo="mappo", env="test/Hetero-v0", **kwargs):
-    models = agent_models(
-        env, seed=0, n_steps=8, batch_size=16, n_epochs=2, policy_kwargs=dict(net_arch=[16])
-    )
-    return Trainer(
-        env,
-        models,
-        algo,
-        n_envs=2,
-        seed=0,
-        verbose=0,
-        critic_kwargs=dict(net_arch=[16], batch_size=16, n_epochs=2),
-        **kwargs,
-    )
-
-
-def toy_trainer(env, algo, **kwargs):
-    cfg = presets(env, algo)
-    return Trainer(
-        env, agent_models(env, seed=0, **cfg["ppo"]), seed=0, verbose=0, **{**cfg["trainer"], **kwargs}
-    )
-
-
-def state_of(trainer):
-    """Every tensor and counter that defines where training is."""
-    out = {"steps": trainer.num_timesteps, "iteration": trainer.iteration}
-    for agent, model in trainer.models.items():
-        out[agent] = {k: v.clone() for k, v in model.policy.state_dict().items()}
-        out[agent + "/opt"] = repr(model.policy.optimizer.state_dict())
-    if trainer.critic is not None:
-        out["critic"] = {k: v.clone() for k, v in trainer.critic.state_dict().items()}
-        out["critic/opt"] = repr(trainer.critic.optimizer.state_dict())
-    return out
-
-
-def assert_same_state(a, b):
-    assert a.keys() == b.keys()
-    for key in a:
-        if isinstance(a[key], dict):
-            for name in a[key]:
-                assert th.equal(a[key][name], b[key][name]), f"{key}.{name}"
-        else:
-            assert a[key] == b[key], key
 
 
 @pytest.mark.parametrize("algo", ["ippo", "mappo", "happo"])
@@ -182,14 +48,6 @@ def test_resume_equals_uninterrupted_training(tmp_path, algo):
         assert resumed.num_timesteps == 3 * resumed.n_envs
         resumed.learn(3 * resumed.n_envs)
         assert_same_state(state_of(resumed), expected)
-
-
-def resume_state(trainer):
-    """state_of plus where the episodes in progress are."""
-    out = state_of(trainer)
-    out["episodes"] = list(trainer.episodes)
-    out["collector"] = {k: th.as_tensor(v) for k, v in trainer.collector.state_dict().items()}
-    return out
 
 
 @pytest.mark.parametrize("backend", ["sync", "async"])

@@ -25,7 +25,6 @@ from marl_lookahead.algos import (
 from marl_lookahead.algos.rollout import sample_actions
 from stubs import Spaces
 
-th.set_num_threads(1)
 T, N_ENVS, STATE_DIM = 4, 8, 3
 BIG = 1e9  # max_grad_norm that never clips
 
