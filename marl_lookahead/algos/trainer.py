@@ -8,11 +8,8 @@ data of the learned twin, so psi runs twice.
 
 from __future__ import annotations
 
-import copy
 import importlib.util
-import json
 import os
-import re
 import sys
 import time
 import warnings
@@ -24,12 +21,11 @@ from typing import Any
 import numpy as np
 import torch as th
 from gymnasium import spaces
-from sb3_contrib import MaskablePPO
-from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.logger import HumanOutputFormat, Logger, make_output_format
 from tqdm.auto import tqdm
 
+from marl_lookahead.algos import state
 from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.diagnostics import Diagnostics
 from marl_lookahead.algos.lookahead import Lookahead, LookaheadConfig, action_distributions
@@ -38,25 +34,16 @@ from marl_lookahead.algos.policies import (
     agent_models,
     check_env_spaces,
     check_models,
-    clone_models,
     env_has_action_masks,
     shared_hyperparameters,
 )
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
+from marl_lookahead.algos.state import AGENT_CLASSES  # noqa: F401 (the demo and pretrained/ import it here)
 from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update, update_order
-from marl_lookahead.algos.utils import check_positive, from_json, timed, to_json
-from marl_lookahead.checkpoint import verify_checkpoint, write_checkpoint
+from marl_lookahead.algos.utils import check_positive, timed
 from marl_lookahead.envs.vector import MAKE_VEC_BACKENDS, NonFiniteEnvError, VecParallelEnv, make_vec
 
-CHECKPOINT_VERSION = 1
-AGENT_CLASSES = {"PPO": PPO, "MaskablePPO": MaskablePPO}
-CONFIG_FILE, RNG_FILE, CRITIC_FILE = "trainer.json", "rng.pt", "critic.pt"
-COLLECTOR_FILE, ENV_STATES_FILE = "collector.npz", "env_states.json"
 LOG_FORMATS = ("stdout", "csv", "tensorboard", "json", "log")
-_LOADABLE_OVERRIDES = (
-    "vec_backend", "log_dir", "log_formats", "verbose", "nan_checkpoint", "step_timeout", "on_non_finite",
-    "envs_per_actor", "on_worker_failure",
-)
 
 
 class Trainer:
@@ -282,11 +269,12 @@ class Trainer:
         try:
             while self.num_timesteps < end:
                 self._set_progress(end)
-                last_good = self._snapshot()
+                parts = state.trainer_parts(self)
+                last_good = state.snapshot(parts)  # what a non-finite value returns to
                 try:
                     batch, stats = self._iteration(callback)
                 except (NonFiniteError, NonFiniteEnvError) as error:
-                    self._stop_on_non_finite(error, last_good)
+                    state.stop_on_non_finite(self, error, last_good)
                 self._record(batch, stats, start_steps, start_time)
                 if self.iteration % log_interval == 0:
                     self.logger.dump(step=self.num_timesteps)
@@ -476,7 +464,8 @@ class Trainer:
 
     def save(self, path: str | os.PathLike, keep: int | None = None) -> Path:
         """Write a resumable checkpoint directory atomically, with a manifest of sizes and SHA-256
-        checksums (:func:`marl_lookahead.checkpoint.write_checkpoint`).
+        checksums (:func:`marl_lookahead.checkpoint.write_checkpoint`): every part of
+        :func:`~marl_lookahead.algos.state.trainer_parts`.
 
         Contents: ``<agent>.zip`` per agent (plain SB3, ``num_timesteps`` set), ``critic.pt`` (weights,
         optimizer, value-norm statistics; not for IPPO), ``rng.pt``, ``trainer.json``, the episodes in
@@ -488,49 +477,10 @@ class Trainer:
 
         :param keep: afterwards keep only the ``keep`` newest checkpoints next to ``path`` (by name).
         """
-        for agent in self.models:
-            if not re.fullmatch(r"[A-Za-z0-9_.\-]+", agent):
-                raise ValueError(f"agent name {agent!r} cannot be a file name; use letters, digits, _ . -")
-        state = dict(
-            version=CHECKPOINT_VERSION,
-            config=self._config(),
-            agents=list(self.models),
-            agent_classes={agent: type(model).__name__ for agent, model in self.models.items()},
-            num_timesteps=self.num_timesteps,
-            iteration=self.iteration,
-            episodes=list(self.episodes),
-            successes=list(self.successes),
-            critic_from_agents=self.critic_from_agents,  # record only: config's critic_kwargs hold them
-        )
-        try:
-            text = json.dumps(state, indent=2)
-        except TypeError as error:
-            raise TypeError(
-                f"the trainer config must be JSON-serializable to save it (env_kwargs?): {error}"
-            ) from None
-        resume = self._resume_state()
-
-        def write(folder: Path) -> None:
-            for agent, model in self.models.items():
-                model.num_timesteps = self.num_timesteps
-                model.save(folder / f"{agent}.zip")
-            if self.critic is not None:
-                th.save(self.critic.checkpoint(), folder / CRITIC_FILE)
-            rngs = {"torch": th.get_rng_state(), "numpy": self.rng.bit_generator.state}
-            if self.diagnostics is not None:
-                rngs["diagnostics"] = self.diagnostics.rng.bit_generator.state
-            th.save(rngs, folder / RNG_FILE)
-            np.savez(folder / COLLECTOR_FILE, **resume["collector"])
-            envs = None if resume["envs"] is None else [to_json(snapshot) for snapshot in resume["envs"]]
-            (folder / ENV_STATES_FILE).write_text(json.dumps(envs))
-            if self.lookahead is not None:
-                self.lookahead.save(folder)
-            (folder / CONFIG_FILE).write_text(text)
-
-        return write_checkpoint(path, write, keep=keep)
+        return state.save_trainer(self, path, keep=keep)
 
     @classmethod
-    def load(cls, path: str | os.PathLike, device: str = "cpu", **overrides: Any) -> "Trainer":
+    def load(cls, path: str | os.PathLike, device: str = "cpu", **overrides: Any) -> Trainer:
         """Rebuild a trainer from :meth:`save` so that training continues as if never interrupted.
 
         Weights, optimizers, value norm, RNG streams, counters, the lookahead's buffer and model, and
@@ -541,124 +491,7 @@ class Trainer:
             ``nan_checkpoint``, ``step_timeout``, ``on_non_finite``, ``envs_per_actor``, ``on_worker_failure``.
         :raises CheckpointError: the checkpoint is partial or corrupt (its manifest does not verify).
         """
-        path = Path(path)
-        bad = sorted(set(overrides) - set(_LOADABLE_OVERRIDES))
-        if bad:
-            raise ValueError(f"Trainer.load cannot override {bad}; allowed: {list(_LOADABLE_OVERRIDES)}")
-        verify_checkpoint(path)
-        if not (path / CONFIG_FILE).is_file():
-            raise FileNotFoundError(f"{path} is not a Trainer checkpoint: {CONFIG_FILE} is missing")
-        state = json.loads((path / CONFIG_FILE).read_text())
-        if state.get("version") != CHECKPOINT_VERSION:
-            raise ValueError(f"{path}: checkpoint version {state.get('version')} is not {CHECKPOINT_VERSION}")
-        config = {**state["config"], **overrides}
-        config["lookahead"] = config.get("lookahead") or False
-        classes = state.get("agent_classes", {})
-        models = {
-            agent: AGENT_CLASSES[classes.get(agent, "PPO")].load(path / f"{agent}.zip", device=device)
-            for agent in state["agents"]
-        }
-        try:
-            trainer = cls(config.pop("env"), models, device=device, **config)
-        except (ValueError, TypeError) as error:
-            raise ValueError(
-                f"checkpoint {path} does not fit env {state['config']['env']!r}: {error}"
-            ) from error
-        if trainer.critic is not None:
-            trainer.critic.restore(th.load(path / CRITIC_FILE, weights_only=True))
-        if trainer.lookahead is not None:
-            trainer.lookahead.load(path)
-        trainer.num_timesteps, trainer.iteration = state["num_timesteps"], state["iteration"]
-        trainer.critic_from_agents = state.get("critic_from_agents", {})  # now explicit in critic_kwargs
-        trainer.episodes.extend(tuple(e) for e in state["episodes"])
-        trainer.successes.extend(state.get("successes", []))
-        envs = json.loads((path / ENV_STATES_FILE).read_text())
-        with np.load(path / COLLECTOR_FILE, allow_pickle=False) as collector:
-            resume = {
-                "collector": dict(collector),
-                "envs": None if envs is None else [from_json(snapshot) for snapshot in envs],
-            }
-        trainer._restore_resume_state(resume)
-        rng_state = th.load(path / RNG_FILE, weights_only=True)
-        trainer.rng.bit_generator.state = rng_state["numpy"]
-        if trainer.diagnostics is not None and "diagnostics" in rng_state:
-            trainer.diagnostics.rng.bit_generator.state = rng_state["diagnostics"]
-        th.set_rng_state(rng_state["torch"])  # last: PPO.load reseeds the global RNG
-        return trainer
-
-    def _resume_state(self) -> dict[str, Any]:
-        """Where the envs are: the collector's arrays and each copy's snapshot (None if unsupported)."""
-        try:
-            envs = self.vec_env.get_env_states()
-        except ValueError:  # the env has no get_env_state()
-            envs = None
-        return {"collector": self.collector.state_dict(), "envs": envs}
-
-    def _restore_resume_state(self, resume: dict[str, Any]) -> None:
-        if resume["envs"] is None:
-            warnings.warn(
-                f"{self.env_id} has no get_env_state()/set_env_state(): the envs are reset and the "
-                "episodes in progress at the checkpoint restart (resume is exact only at episode ends)",
-                stacklevel=3,
-            )
-            self.collector.reset(None if self.seed is None else self.seed + self.num_timesteps)
-            return
-        self.vec_env.set_env_states(resume["envs"])
-        self.collector.load_state_dict(resume["collector"])
-
-    # ------------------------------------------------------------------ non-finite values
-    def _snapshot(self) -> dict[str, Any]:
-        """An in-memory copy of everything :meth:`save` writes, taken before an iteration (the
-        lookahead's buffer is only added to after the update, so it needs no copy)."""
-        return copy.deepcopy(
-            dict(
-                policies={
-                    a: (m.policy.state_dict(), m.policy.optimizer.state_dict())
-                    for a, m in self.models.items()
-                },
-                critic=None if self.critic is None else self.critic.checkpoint(),
-                lookahead=None if self.lookahead is None else self.lookahead.state_dict(),
-                resume=self._resume_state(),
-                torch=th.get_rng_state(),
-                numpy=self.rng.bit_generator.state,
-                num_timesteps=self.num_timesteps,
-                iteration=self.iteration,
-                episodes=list(self.episodes),
-                successes=list(self.successes),
-            )
-        )
-
-    def _stop_on_non_finite(
-        self, error: NonFiniteError | NonFiniteEnvError, last_good: dict[str, Any]
-    ) -> None:
-        """Go back to ``last_good``, save it and raise :class:`NonFiniteError` naming the agent (or
-        ``env <index>``) and the iteration."""
-        for agent, (weights, optimizer) in last_good["policies"].items():
-            self.models[agent].policy.load_state_dict(weights)
-            self.models[agent].policy.optimizer.load_state_dict(optimizer)
-        if self.critic is not None:
-            self.critic.restore(last_good["critic"])
-        if self.lookahead is not None:
-            self.lookahead.load_state_dict(last_good["lookahead"])
-        if last_good["resume"]["envs"] is not None:
-            self._restore_resume_state(last_good["resume"])
-        th.set_rng_state(last_good["torch"])
-        self.rng.bit_generator.state = last_good["numpy"]
-        self.num_timesteps, self.iteration = last_good["num_timesteps"], last_good["iteration"]
-        self.episodes.clear()
-        self.episodes.extend(last_good["episodes"])
-        self.successes.clear()
-        self.successes.extend(last_good["successes"])
-        target = self.nan_checkpoint or os.path.join(self.log_dir or os.getcwd(), "nan_checkpoint")
-        self.save(target)
-        failed = self.iteration + 1  # 1-based, like time/iterations
-        raise NonFiniteError(
-            f"training stopped in iteration {failed} (after {self.num_timesteps} good steps): {error}; "
-            f"the last good state is saved in {target}",
-            error.agent if isinstance(error, NonFiniteError) else f"env {error.index}",
-            failed,
-            target,
-        ) from error
+        return state.load_trainer(cls, path, device, overrides)
 
     def close(self) -> None:
         """Close the envs (the oracle's copies too)."""
