@@ -76,14 +76,18 @@ def parts(trainer: Any) -> dict[str, str]:
     }
     if trainer.critic is not None:  # weights and value-norm statistics (module buffers), optimizer
         out["critic"] = digest(trainer.critic.state_dict(), trainer.critic.optimizer.state_dict())
-    lookahead = trainer.lookahead
-    if lookahead is not None and getattr(lookahead, "dynamics", None) is not None:
-        out["twin"] = digest(lookahead.dynamics.state_dict(), lookahead.twin.generator.get_state())
-        data = lookahead.buffer.all()
+    twin = None if trainer.lookahead is None else trainer.lookahead.twin
+    learned = hasattr(twin, "model_env")  # a LearnedTwin (issue 15)
+    owner = twin if learned else trainer.lookahead  # before issue 15 the Lookahead held its parts
+    if getattr(owner, "dynamics", None) is not None:
+        model_env = owner.model_env if learned else owner.twin
+        out["twin"] = digest(owner.dynamics.state_dict(), model_env.generator.get_state())
+        data = owner.buffer.all()
         out["buffer"] = digest(data.state, data.obs, data.actions, data.reward, data.next_state)
     logs = trainer.lookahead_logs
     if logs:
         out["lookahead_logs"] = digest({k: round(float(v), 12) for k, v in logs.items() if "time" not in k})
+        out["log_keys"] = digest(list(logs), list(trainer.times))  # in the order they were written
     out["rng"] = digest(th.get_rng_state(), trainer.rng.bit_generator.state)
     result = trainer.evaluate(n_episodes=2, seed=11)
     out["evaluation"] = digest(result["returns"], result["lengths"])
