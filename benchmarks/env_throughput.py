@@ -12,7 +12,9 @@ copies: our default (native) vector env, the same with 2 threads, our sync backe
 frame_skip)`` over the native env's own ``MjData`` (the physics limit). Every round of that section
 starts all of them from the same physics states (the native env's snapshot, written into the other
 sides' ``MjData``) and steps them with the same actions, so they simulate the same trajectories and
-the ratios measure the wrappers only. Actions are drawn up front from one seeded generator; episodes
+the ratios measure the wrappers only. That section reports env steps per CPU second of this process
+(robust to other load on a shared machine; one thread) and per wall second (the 2-thread column).
+Actions are drawn up front from one seeded generator; episodes
 that end are reset. Targets (issue 2): Ant 2x4 ours >= 0.92x raw and >= 1.3x g-r; HalfCheetah 2x3 ours
 >= 0.85x raw and >= 1.2x g-r; (issue 17) native >= 1.1x DummyVecEnv and >= 0.85x the bare loop.
 
@@ -164,14 +166,14 @@ def measure_vector20(scenario: str, agent_conf: str, steps: int, rounds: int, n:
             mujoco.mj_forward(model, data)
 
     def timed(run: Callable[[int], None], prepare: Callable[[], None]) -> Callable[[], np.ndarray]:
-        def once() -> np.ndarray:  # seconds of each block of BLOCK vector steps
+        def once() -> np.ndarray:  # (wall, CPU) seconds of each block of BLOCK vector steps
             prepare()
             seconds = []
             for first in range(0, steps, BLOCK):
-                begin = time.perf_counter()
+                wall, cpu = time.perf_counter(), time.process_time()
                 for i in range(first, min(first + BLOCK, steps)):
                     run(i)
-                seconds.append(time.perf_counter() - begin)
+                seconds.append((time.perf_counter() - wall, time.process_time() - cpu))
             return np.array(seconds)
         return once
 
@@ -193,22 +195,30 @@ def measure_vector20(scenario: str, agent_conf: str, steps: int, rounds: int, n:
         for _ in range(rounds):  # interleaved; each block's least disturbed round counts
             for name, once in columns.items():
                 samples[name].append(once())
-        return {name: n * steps / np.min(blocks, axis=0).sum() for name, blocks in samples.items()}
+        best = {name: np.min(blocks, axis=0).sum(axis=0) for name, blocks in samples.items()}  # (wall, CPU)
+        return {f"{name} {clock}": n * steps / seconds[k] for name, seconds in best.items()
+                for k, clock in enumerate(("wall", "cpu"))}
     finally:
         for vec in (native, threaded, sync, dummy):
             vec.close()
 
 
 def print_vector20(rounds: int, scale: float) -> None:
+    """The table: env steps/s per CPU second of this process (one thread: robust to other load) and per
+    wall second (where a second thread can help), and the ratios on both clocks."""
     print("\nvector step of 20 copies (issue 17): env steps/s, same physics states and actions on every side")
-    names = ["native", "native 2 threads", "sync", "DummyVecEnv", "bare mj_step"]
-    print(f"{'env':16s}" + "".join(f"{name:>17s}" for name in names) + f"{'nat/Dummy':>11s}{'nat/bare':>10s}  target")
+    names = ["native", "sync", "DummyVecEnv", "bare mj_step"]
+    print(f"{'env':16s}{'clock':>6s}" + "".join(f"{name:>14s}" for name in names)
+          + f"{'2 threads':>11s}{'nat/Dummy':>11s}{'nat/bare':>10s}  target")
     for scenario, agent_conf, steps in VECTOR20:
         rates = measure_vector20(scenario, agent_conf, max(10, int(steps * scale)), rounds)
-        to_dummy, to_bare = rates["native"] / rates["DummyVecEnv"], rates["native"] / rates["bare mj_step"]
-        met = to_dummy >= 1.1 and to_bare >= 0.85
-        print(f"{scenario + ' ' + agent_conf:16s}" + "".join(f"{rates[name]:17.0f}" for name in names)
-              + f"{to_dummy:11.2f}{to_bare:10.2f}  >=1.1x Dummy, >=0.85x bare: {'met' if met else 'NOT met'}")
+        for clock in ("cpu", "wall"):
+            rate = {name: rates[f"{name} {clock}"] for name in names}
+            threads = f"{rates['native 2 threads wall']:11.0f}" if clock == "wall" else f"{'-':>11s}"
+            to_dummy, to_bare = rate["native"] / rate["DummyVecEnv"], rate["native"] / rate["bare mj_step"]
+            met = "met" if to_dummy >= 1.1 and to_bare >= 0.85 else "NOT met"
+            print(f"{scenario + ' ' + agent_conf:16s}{clock:>6s}" + "".join(f"{rate[name]:14.0f}" for name in names)
+                  + f"{threads}{to_dummy:11.2f}{to_bare:10.2f}  >=1.1x Dummy, >=0.85x bare: {met}")
 
 
 def main() -> None:

@@ -4,14 +4,16 @@ Both sides use the same per-agent network (3x128 ReLU actor, 3x128 ReLU critic),
 (n_envs x n_steps), epochs and minibatches, and the same torch thread count; the critic takes the
 agents' epochs and minibatch size (the Trainer's default). Runs alternate (HAPPO, PPO, HAPPO, PPO,
 ...) so machine noise hits both; each side's best run (the least disturbed by other load) is reported,
-with the split between rollout and update time of that run. Sides: ``happo`` (default vector env: native for MA-MuJoCo), ``ppo`` (SB3),
-``--mappo`` adds ``mappo``, ``--batched`` adds ``happo-batched`` (``batched_actors=True``), ``--sync``
-adds ``happo-sync`` (``vec_backend="sync"``). Targets (issue 17): HAPPO >= 1.0x SB3 PPO, MAPPO >= 1.1x.
+with the split between rollout and update time of that run. Sides: ``happo`` (default vector env:
+native for MA-MuJoCo), ``ppo`` (SB3), ``--mappo`` adds ``mappo``, ``--batched`` adds ``happo-batched``
+(``batched_actors=True``), ``--sync`` adds ``happo-sync`` (``vec_backend="sync"``). Targets (issue 17):
+HAPPO >= 1.0x SB3 PPO, MAPPO >= 1.1x.
 
-``--scaling`` instead measures how cost grows (HAPPO and SB3 PPO, each env's steps/s): against
-``n_envs`` in ``--scaling-envs`` (HalfCheetah 2x3 vs HalfCheetah-v5) and against the number of agents
-(HalfCheetah 2x3 / 6x1 vs HalfCheetah-v5, Humanoid 9|8 / 17x1 vs Humanoid-v5, at ``--n-envs``), with
-``--n-steps`` per iteration; it prints a table, writes ``--scaling-csv`` and plots ``--scaling-png``.
+``--scaling`` instead measures how cost grows (HAPPO, HAPPO with batched actors and SB3 PPO, each
+env's steps/s): against ``n_envs`` in ``--scaling-envs`` (HalfCheetah 2x3 vs HalfCheetah-v5) and
+against the number of agents (HalfCheetah 2x3 / 6x1 vs HalfCheetah-v5, Humanoid 9|8 / 17x1 vs
+Humanoid-v5, at ``--n-envs``), with ``--n-steps`` per iteration; it prints a table, writes
+``--scaling-csv`` and plots ``--scaling-png``.
 
 ``--lookahead`` adds a third side, lookahead-HAPPO with the same settings and ``LookaheadConfig``
 defaults (``--lookahead-kwargs`` JSON overrides them), and reports its wall time per real step
@@ -133,26 +135,27 @@ def run_sides(sides: dict[str, Callable], untimed: dict[str, int], batches: dict
 
 def scaling(args: argparse.Namespace) -> None:
     """Env steps/s of HAPPO and SB3 PPO against n_envs and against the number of agents."""
-    rows = []  # (sweep, x, case, happo_sps, ppo_sps)
+    rows = []  # (sweep, x, case, happo_sps, ppo_sps, happo_batched_sps)
     cases = [("n_envs", n, "mamujoco/HalfCheetah-2x3-v0", "HalfCheetah-v5", n) for n in args.scaling_envs]
     cases += [("agents", None, env, sb3, args.n_envs) for env, sb3 in (
         ("mamujoco/HalfCheetah-2x3-v0", "HalfCheetah-v5"), ("mamujoco/HalfCheetah-6x1-v0", "HalfCheetah-v5"),
         ("mamujoco/Humanoid-9|8-v0", "Humanoid-v5"), ("mamujoco/Humanoid-17x1-v0", "Humanoid-v5"))]
     for sweep, x, env, sb3, n_envs in cases:
         trainer, ppo = make_trainer(env, args, n_envs=n_envs), make_ppo(sb3, args, n_envs)
+        batched = make_trainer(env, args, n_envs=n_envs, batched_actors=True)
         x = len(trainer.models) if x is None else x
-        batch = n_envs * args.n_steps
-        results = run_sides({"happo": learner(trainer), "ppo": learner(ppo)}, {}, {"happo": batch, "ppo": batch},
-                            args)
+        sides = {"happo": learner(trainer), "ppo": learner(ppo), "batched": learner(batched)}
+        results = run_sides(sides, {}, dict.fromkeys(sides, n_envs * args.n_steps), args)
         best = {name: max(r[0] for r in runs) for name, runs in results.items()}  # best run
-        rows.append((sweep, x, env, best["happo"], best["ppo"]))
+        rows.append((sweep, x, env, best["happo"], best["ppo"], best["batched"]))
         print(f"{sweep:7s} {x:4d}  {env:30s} HAPPO {best['happo']:8.0f}  SB3 PPO ({sb3}) {best['ppo']:8.0f}  "
-              f"ratio {best['happo'] / best['ppo']:.2f}", flush=True)
-        trainer.close()
+              f"ratio {best['happo'] / best['ppo']:.2f}  batched actors {best['batched']:8.0f}", flush=True)
+        for side in (trainer, batched):
+            side.close()
         ppo.env.close()
     with open(args.scaling_csv, "w") as f:
-        f.write("sweep,x,env,happo_sps,ppo_sps,ratio\n")
-        f.writelines(f"{s},{x},{e},{h:.0f},{p:.0f},{h / p:.3f}\n" for s, x, e, h, p in rows)
+        f.write("sweep,x,env,happo_sps,ppo_sps,ratio,happo_batched_sps\n")
+        f.writelines(f"{s},{x},{e},{h:.0f},{p:.0f},{h / p:.3f},{b:.0f}\n" for s, x, e, h, p, b in rows)
     plot_scaling(rows, args)
 
 
@@ -164,15 +167,17 @@ def plot_scaling(rows: list[tuple], args: argparse.Namespace) -> None:
 
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
     envs = [r for r in rows if r[0] == "n_envs"]
-    for column, label in ((3, "HAPPO, HalfCheetah 2x3"), (4, "SB3 PPO, HalfCheetah-v5")):
+    for column, label in ((3, "HAPPO, HalfCheetah 2x3"), (5, "HAPPO, batched actors"),
+                          (4, "SB3 PPO, HalfCheetah-v5")):
         left.plot([r[1] for r in envs], [r[column] for r in envs], "o-", label=label)
     left.set(xscale="log", xlabel="n_envs", ylabel="env steps/s", title=f"{args.n_steps} steps per env per iteration")
     left.legend()
     agents = [r for r in rows if r[0] == "agents"]
     names = [r[2].split("/")[1].rsplit("-", 1)[0] for r in agents]
     positions = np.arange(len(agents))
-    right.bar(positions - 0.2, [r[3] for r in agents], 0.4, label="HAPPO (ours)")
-    right.bar(positions + 0.2, [r[4] for r in agents], 0.4, label="SB3 PPO, single agent")
+    right.bar(positions - 0.27, [r[3] for r in agents], 0.27, label="HAPPO (ours)")
+    right.bar(positions, [r[5] for r in agents], 0.27, label="HAPPO, batched actors")
+    right.bar(positions + 0.27, [r[4] for r in agents], 0.27, label="SB3 PPO, single agent")
     right.set_xticks(positions, [f"{n}\n({r[1]} agents)" for n, r in zip(names, agents)], fontsize=8)
     right.set(ylabel="env steps/s", yscale="log", title=f"{args.n_envs} envs")
     right.legend()

@@ -72,9 +72,9 @@ class QuantityReader:
                 field,
                 fn,
                 clip,
-                np.array([q.index for _, q in members], dtype=np.int64),
+                _as_slice([q.index for _, q in members]),
                 np.array([q.minus for _, q in members], dtype=np.int64) if has_minus else None,
-                np.array([p for p, _ in members], dtype=np.int64),
+                _as_slice([p for p, _ in members]),
             )
             for (field, fn, clip, has_minus), members in groups.items()
         ]
@@ -104,6 +104,13 @@ class QuantityReader:
                 values = np.clip(values, clip[0], clip[1])
             out[..., positions] = values
         return out
+
+
+def _as_slice(indices: list[int]) -> slice | np.ndarray:
+    """A run of consecutive indices as a slice (a view instead of a gather), else an int64 array."""
+    if indices == list(range(indices[0], indices[0] + len(indices))):
+        return slice(indices[0], indices[0] + len(indices))
+    return np.array(indices, dtype=np.int64)
 
 
 class ModelIndex:

@@ -198,7 +198,7 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         joint = np.empty((self.num_envs, self._low.size))  # C order: row sums round as the single env's
         for agent, columns in self._act_index.items():
             joint[:, columns] = checked[agent]
-        clipped = np.clip(joint, self._low, self._high)
+        clipped = np.minimum(np.maximum(joint, self._low), self._high)  # np.clip's values, fewer calls
         self.clipped_steps += (clipped != joint).any(axis=1)
         return clipped
 
@@ -208,8 +208,8 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
             self._step_copies(range(self.num_envs), joint)
         else:
             list(self._pool.map(self._step_copies, self._chunks, [joint] * len(self._chunks)))
-        for name, views in self._views_by_field.items():
-            np.stack(views, out=self._fields[name])
+        for name, views in self._views_by_field.items():  # one C-level copy per field
+            np.concatenate(views, out=self._fields[name].reshape(-1))
         if self._dense_tendon_jacobian:
             for i in range(self.num_envs):
                 self._read_tendon_jacobian(i)
