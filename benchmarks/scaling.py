@@ -5,7 +5,8 @@
     is installed, else ``toy/SlowLanes-v0`` (2.5 ms of CPU per step, about one GRF step). Interleaved
     rounds, best round per side (the one least disturbed by other load). Also the per-call overhead of
     an actor step: ``toy/SlowLanes-v0`` with ``step_cost=0`` and one copy, ray minus sync, per call.
-(b) A sweep of 4 short toy trials (2 algos x 2 seeds), ``backend="local"`` (2 spawned processes) vs
+(b) A sweep of 4 short toy trials (2 algos x 2 seeds, the toy preset: 64 one-step episodes per
+    iteration), ``backend="local"`` (2 spawned processes) vs
     ``backend="ray"`` (the embedded Ray of this run, 2 CPUs), wall time of ``ml.sweep``.
 (c) On paper: what the paper's GRF table (3 scenarios x 5 methods x 5 seeds, 10M steps each) would take
     env-bound on ``--nodes`` nodes of ``--cores`` cores, at the per-core rate of (a) and its 2-actor
@@ -91,7 +92,7 @@ def measure_overhead(calls: int, rounds: int) -> dict[str, float]:
 
 def measure_sweeps(storage: str, steps: int) -> dict[str, float]:
     spec = {"envs": ["toy/TwoVariable-v0"], "algos": ["mappo", "happo"], "seeds": 2, "steps": steps,
-            "eval": {"every": steps // 2, "episodes": 5}, "config": {"n_envs": 64}, "storage": storage}
+            "eval": {"every": steps // 2, "episodes": 5}, "preset": "paper", "storage": storage}
     out = {}
     for backend in ("local", "ray"):
         tic = time.perf_counter()
@@ -107,7 +108,7 @@ def main() -> None:
     parser.add_argument("--nodes", type=int, default=16)
     parser.add_argument("--cores", type=int, default=16, help="cores per node in the estimate (c)")
     args = parser.parse_args()
-    calls, rounds, sweep_steps = (20, 1, 512) if args.quick else (200, 3, 8192)
+    calls, rounds, sweep_steps = (20, 1, 512) if args.quick else (200, 3, 16384)
     print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load average "
           f"{os.getloadavg()[0]:.2f} at start")
     tic = time.perf_counter()
