@@ -147,8 +147,8 @@ def build_trainer(arm: dict, env: str, seed: int, diagnostic_every: int):
 
 
 def iteration_logs(trainer) -> dict[str, float]:
-    """This iteration's ``lookahead/`` values, without the per-agent ones."""
-    return {k: float(v) for k, v in trainer.lookahead_logs.items() if "/" not in k}
+    """This iteration's ``lookahead/`` values (per-agent ones as ``<agent>/<key>``)."""
+    return {k: float(v) for k, v in trainer.lookahead_logs.items()}
 
 
 def run_one(
