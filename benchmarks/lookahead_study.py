@@ -70,6 +70,11 @@ ARMS: dict[str, dict] = {
     "combo": {"lookahead": True, "regime": None, "config": {
         "shared_order": True, "first_agent": "start", "lookahead_scale": "auto", "lookahead_critic": "copy",
     }},
+    # chosen after the first seed-0 diagnostics (K = 4 doubled step_cosine over its floor; the shared
+    # order made kl_gain positive):
+    "combo-ensemble": {"lookahead": True, "regime": None, "config": {
+        "lookahead_ensemble": 4, "shared_order": True, "first_agent": "start", "lookahead_scale": "auto",
+    }},
 }  # fmt: skip
 COLUMNS = (
     "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain",
