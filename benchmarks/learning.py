@@ -59,7 +59,7 @@ def lookahead_recorder(kind: str, seed: int, rows: list[dict]):
     class Recorder(BaseCallback):
         def _on_step(self) -> bool:
             trainer = self.model
-            logs = {**trainer.lookahead.logs, **{f"time_{k}": v for k, v in trainer.times.items()}}
+            logs = {**trainer.lookahead_logs, **{f"time_{k}": v for k, v in trainer.times.items()}}
             rows.append(
                 dict(
                     algo=kind,

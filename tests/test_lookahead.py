@@ -111,7 +111,7 @@ def test_oracle_real_phase_vtrace_matches_brute_force_and_gae_on_policy(monkeypa
     calls, advantages = record_updates(monkeypatch), record_advantages(monkeypatch)
     with chain_trainer() as trainer:
         trainer.learn(16)  # iteration 1 plain (always), iteration 2 with the oracle lookahead
-        gamma, lam = trainer.update_config.gamma, trainer.update_config.gae_lambda
+        gamma, lam = trainer.on_policy_config.gamma, trainer.on_policy_config.gae_lambda
     plain, model_phase, real = calls
     assert [c["train_critic"] for c in calls] == [True, False, True]
     assert model_phase["batch"].size == 16 and real["batch"].size == 8
@@ -183,7 +183,7 @@ def test_lookahead_learns_the_toy_games(env, algo):
             if result["mean_return"] >= TARGET[env] - 1e-9:
                 break
         assert result["mean_return"] >= TARGET[env] - 1e-9, (env, algo, trainer.num_timesteps, result)
-        assert trainer.lookahead.logs["active"] == 1.0 and np.isfinite(trainer.lookahead.logs["kl_gain"])
+        assert trainer.lookahead_logs["active"] == 1.0 and np.isfinite(trainer.lookahead_logs["kl_gain"])
 
 
 def test_lookahead_steps_repeat_the_model_phase_from_the_newest_lookahead(monkeypatch):
@@ -206,7 +206,7 @@ def test_resume_with_lookahead_equals_uninterrupted_training(tmp_path, model):
     with toy_trainer(env, "happo", lookahead=lookahead) as one_run:
         one_run.learn(6 * one_run.n_envs)
         expected = state_of(one_run)
-        expected_model = one_run.lookahead.state_dict()
+        expected_model = one_run.lookahead.twin.state_dict()
     with toy_trainer(env, "happo", lookahead=lookahead) as first:
         first.learn(3 * first.n_envs)
         path = first.save(tmp_path / "ckpt")
@@ -215,11 +215,11 @@ def test_resume_with_lookahead_equals_uninterrupted_training(tmp_path, model):
     with Trainer.load(path, verbose=0) as resumed:
         assert resumed.lookahead_config == lookahead
         if model == "learned":
-            assert len(resumed.lookahead.buffer) == 3 * resumed.n_envs
+            assert len(resumed.lookahead.twin.buffer) == 3 * resumed.n_envs
         resumed.learn(3 * resumed.n_envs)
         assert_same_state(state_of(resumed), expected)
         if model == "learned":
-            got = resumed.lookahead.state_dict()
+            got = resumed.lookahead.twin.state_dict()
             assert th.equal(got["generator"], expected_model["generator"])
             for key, value in expected_model["dynamics"]["net"].items():
                 assert th.equal(got["dynamics"]["net"][key], value), key
@@ -239,8 +239,8 @@ def test_resume_mid_episode_with_a_learned_twin_with_projection_and_termination_
         one_run.learn(64)
         expected = resume_state(one_run)
         assert (
-            one_run.lookahead.dynamics.projection is not None
-            and one_run.lookahead.dynamics.learns_termination
+            one_run.lookahead.twin.dynamics.projection is not None
+            and one_run.lookahead.twin.dynamics.learns_termination
         )
     with hetero_trainer("happo", env="test/HeteroSnapshots-v0", lookahead=lookahead) as first:
         first.learn(32)
@@ -253,7 +253,7 @@ def test_resume_mid_episode_with_a_learned_twin_with_projection_and_termination_
 def test_buffer_stores_the_clipped_actions_the_env_received():
     with toy_trainer("toy/TwoVariable-v0", "mappo", lookahead=True) as trainer:
         trainer.learn(trainer.n_envs)
-        stored = trainer.lookahead.buffer.all().actions["agent_0"]
+        stored = trainer.lookahead.twin.buffer.all().actions["agent_0"]
     assert stored.min() >= 0.0 and stored.max() <= 1.0 and len(np.unique(stored)) > 2
     assert ((stored == 0.0) | (stored == 1.0)).any()  # std 1 around 0.1: many samples were clipped
 
@@ -306,7 +306,7 @@ def test_ippo_with_an_oracle_lookahead_trains():
         lookahead=LookaheadConfig.for_env("toy/CookPurchaser-v0", model="oracle"),
     ) as trainer:
         trainer.learn(2 * trainer.n_envs)
-        assert trainer.lookahead.logs["active"] == 1.0
+        assert trainer.lookahead_logs["active"] == 1.0
 
 
 def test_oracle_without_env_snapshots_warns_and_starts_fresh_episodes():

@@ -16,6 +16,7 @@ from marl_lookahead.algos.diagnostics import (
     Diagnostics,
     best_scale,
     cosine,
+    floor_logs,
     inner,
     split_by_env,
     step_rows,
@@ -300,14 +301,14 @@ def test_noise_floor_of_two_identical_halves_is_perfect_alignment():
         for model in trainer.models.values():  # one full-batch minibatch: both halves take the same step
             model.batch_size = twins.size
         order = ["agent_0", "agent_1"]
-        config = trainer.update_config
+        config = trainer.on_policy_config
         halves = diagnostics.floor_policies(trainer.models, trainer.critic, twins, config, order)
         start = lookahead_module.action_distributions(trainer.models, twins)
-        diagnostics.log_floor(start, halves, twins)
-    assert diagnostics.logs["step_cosine_floor"] == pytest.approx(1.0, abs=1e-4)
+        logs = floor_logs(start, halves, twins)
+    assert logs["step_cosine_floor"] == pytest.approx(1.0, abs=1e-4)
     new = lookahead_module.action_distributions(halves[0], twins)
     to_start = np.mean([lookahead_module.mean_kl(new[a], start[a]) for a in new])
-    assert to_start > 0 and diagnostics.logs["kl_gain_floor"] == pytest.approx(to_start, rel=1e-3)
+    assert to_start > 0 and logs["kl_gain_floor"] == pytest.approx(to_start, rel=1e-3)
 
 
 def test_plain_happo_with_diagnostics_logs_the_floor_and_trains_exactly_as_plain():

@@ -19,7 +19,7 @@ from marl_lookahead.algos import (
     agent_models,
     update,
 )
-from marl_lookahead.algos.lookahead import _NumpyTwin
+from marl_lookahead.algos.twin import _NumpyTwin
 from marl_lookahead.algos.rollout import RolloutCollector, sample_actions
 from marl_lookahead.algos.update import _log_prob
 from marl_lookahead.envs import register
@@ -292,7 +292,7 @@ def test_resume_with_masks_equals_uninterrupted_training(tmp_path, env, lookahea
         first.save(tmp_path / "ckpt")
     with Trainer.load(tmp_path / "ckpt", verbose=0) as resumed:
         assert type(resumed.models["agent_0"]).__name__ == "MaskablePPO"
-        assert (resumed.lookahead is not None and resumed.lookahead.mask_model is not None) == lookahead
+        assert (resumed.lookahead is not None and resumed.lookahead.twin.mask_model is not None) == lookahead
         resumed.learn(2 * 3 * N_ENVS)
         assert_same_state(resume_state(resumed), expected)
         assert list(resumed.successes) == list(one_run.successes)

@@ -145,7 +145,8 @@ def test_two_hot_save_load_and_incremental_refit(tmp_path, sparse):
 def test_reward_head_reaches_the_ensemble_through_lookahead_config():
     kwargs = {"members": 2, "elites": 1, "hidden": [8], "termination_hidden": [4], "reward_head": "twohot"}
     lookahead = Lookahead(LookaheadConfig(model_kwargs=kwargs), "toy/CookPurchaser-v0", {}, seed=0)
-    assert lookahead.dynamics.config["reward_head"] == "twohot" and lookahead.dynamics.net.reward is not None
+    dynamics = lookahead.twin.dynamics
+    assert dynamics.config["reward_head"] == "twohot" and dynamics.net.reward is not None
 
 
 def test_bad_reward_head_is_reported_clearly():

@@ -102,7 +102,8 @@ def split_by_env(batch: RolloutBatch) -> tuple[RolloutBatch, RolloutBatch]:
 
 
 class Diagnostics:
-    """The lookahead's per-iteration step diagnostics and, every ``every`` iterations, the noise floor.
+    """When the noise floor is measured (every ``every`` iterations) and the RNG of its updates
+    (:func:`step_logs` and :func:`floor_logs` compute the values).
 
     :param every: iterations between noise-floor measurements (0: never).
     :param seed: seeds the floor updates' own RNG (minibatches, HAPPO order), so that measuring the
@@ -112,7 +113,6 @@ class Diagnostics:
     def __init__(self, every: int, seed: int | None) -> None:
         self.every = every
         self.rng = np.random.default_rng(None if seed is None else seed + 7919)
-        self.logs: dict[str, float] = {}
 
     def due(self, iteration: int) -> bool:
         """Whether iteration ``iteration`` (0-based) measures the floor."""
@@ -134,29 +134,30 @@ class Diagnostics:
             for half in halves
         )  # type: ignore[return-value]
 
-    def log_floor(
-        self,
-        start: Mapping[str, th.distributions.Distribution],
-        halves: tuple[Mapping[str, Agent], Mapping[str, Agent]],
-        batch: RolloutBatch,
-    ) -> None:
-        """``kl_gain_floor`` (the gain of one half's step as a predictor of the other's, both ways,
-        averaged) and ``step_cosine_floor`` (the cosine of the two halves' steps), on ``batch``'s states."""
-        a, b = (action_distributions(models, batch) for models in halves)
-        self.logs["kl_gain_floor"] = 0.5 * (kl_gain(a, start, b) + kl_gain(b, start, a))
-        self.logs["step_cosine_floor"] = cosine(steps(start, a), steps(start, b))
 
-    def log_steps(
-        self,
-        start: Mapping[str, th.distributions.Distribution],
-        new: Mapping[str, Agent],
-        lookahead: Mapping[str, Agent],
-        batch: RolloutBatch,
-    ) -> float:
-        """``step_cosine`` of the real step (pi^k -> ``new``) with the lookahead step (pi^k ->
-        ``lookahead``, pi~ before any scaling) and ``scale_star`` = alpha*; returns alpha*."""
-        real = steps(start, action_distributions(new, batch))
-        ahead = steps(start, action_distributions(lookahead, batch))
-        self.logs["step_cosine"] = cosine(real, ahead)
-        self.logs["scale_star"] = best_scale(real, ahead)
-        return self.logs["scale_star"]
+
+def floor_logs(
+    start: Mapping[str, th.distributions.Distribution],
+    halves: tuple[Mapping[str, Agent], Mapping[str, Agent]],
+    batch: RolloutBatch,
+) -> dict[str, float]:
+    """``kl_gain_floor`` (the gain of one half's step as a predictor of the other's, both ways,
+    averaged) and ``step_cosine_floor`` (the cosine of the two halves' steps), on ``batch``'s states."""
+    a, b = (action_distributions(models, batch) for models in halves)
+    return {
+        "kl_gain_floor": 0.5 * (kl_gain(a, start, b) + kl_gain(b, start, a)),
+        "step_cosine_floor": cosine(steps(start, a), steps(start, b)),
+    }
+
+
+def step_logs(
+    start: Mapping[str, th.distributions.Distribution],
+    new: Mapping[str, Agent],
+    lookahead: Mapping[str, Agent],
+    batch: RolloutBatch,
+) -> dict[str, float]:
+    """``step_cosine`` of the real step (pi^k -> ``new``) with the lookahead step (pi^k ->
+    ``lookahead``, pi~ before any scaling) and ``scale_star`` = alpha*."""
+    real = steps(start, action_distributions(new, batch))
+    ahead = steps(start, action_distributions(lookahead, batch))
+    return {"step_cosine": cosine(real, ahead), "scale_star": best_scale(real, ahead)}

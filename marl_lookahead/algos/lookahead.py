@@ -1,15 +1,12 @@
-"""Teammate lookahead (paper Algorithm 1; Algorithm 2 with HAPPO): its settings, the twin, diagnostics.
+"""Teammate lookahead (paper Algorithm 1; Algorithm 2 with HAPPO): its settings, pi~ and mu.
 
-A lookahead iteration calls the update operator psi twice (see ``Trainer._iteration``):
-``pi~ = psi(pi^k, pi^k)`` on twin data, on a throw-away copy of the actors with the real critic only
-read, then ``pi^{k+1} = psi(pi~, pi^k)`` on real data sampled by ``mu = pi~``. This module holds
-the rest: the replay buffer and :class:`~marl_lookahead.model.DynamicsEnsemble` (or, with
-``model="oracle"``, copies of the real env whose steps are not counted), the model rollouts, and the
-``lookahead/`` diagnostics such as the paper's ``KL(pi^{k+1} || pi^k) - KL(pi^{k+1} || pi~)``.
-
-On envs with action masks the buffer stores the masks, the twin gives masks for its states (the env's
-``action_mask_from_state`` rule, else a :class:`~marl_lookahead.model.masks.MaskClassifier` fitted with
-the dynamics) and pi^k is rolled out and updated in the twin under them.
+A lookahead iteration calls the update operator psi twice (``Trainer._lookahead_phase`` and
+``Trainer._real_phase``): ``pi~ = psi(pi^k, pi^k)`` on twin data, on a throw-away copy of the actors
+with the real critic only read, then ``pi^{k+1} = psi(pi~, pi^k)`` on real data sampled by
+``mu = pi~``. This module holds :class:`LookaheadConfig`, :class:`Lookahead` (pi~ from the twin's
+data, the levers that denoise it, mu) and the ``lookahead/`` measurements such as the paper's
+``KL(pi^{k+1} || pi^k) - KL(pi^{k+1} || pi~)``; the twin itself (learned or oracle) is
+:mod:`~marl_lookahead.algos.twin`.
 """
 
 from __future__ import annotations
@@ -18,7 +15,6 @@ import copy
 import dataclasses
 import json
 import math
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,26 +22,20 @@ from typing import Any
 
 import numpy as np
 import torch as th
-
 from stable_baselines3.common.utils import ConstantSchedule
 
 from marl_lookahead.algos.critic import CentralCritic
-from marl_lookahead.algos.policies import Agent, action_distribution, clone_models, env_has_action_masks
+from marl_lookahead.algos.policies import Agent, action_distribution, clone_models
 from marl_lookahead.algos.returns import ADVANTAGE_MODES
-from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, env_actions
+from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, flatten
+from marl_lookahead.algos.twin import LearnedTwin, Logs, OracleTwin, Twin
 from marl_lookahead.algos.update import CLIP_AROUND, UpdateConfig, UpdateStats, fit_critic, update
 from marl_lookahead.algos.utils import check_positive, timed
-from marl_lookahead.envs.vector import make_vec
-from marl_lookahead.model import BatchedModelEnv, DynamicsEnsemble, FitReport, ReplayBuffer
-from marl_lookahead.model.masks import MaskClassifier
-from marl_lookahead.model.signature import env_method
 
 MODELS = ("learned", "oracle")
 FIRST_AGENT = ("lookahead", "start")
 LOOKAHEAD_CRITIC = ("real", "copy")
-BUFFER_FILE, DYNAMICS_FILE, TWIN_FILE, MASKS_FILE = "buffer.npz", "dynamics.pt", "twin.pt", "mask_model.pt"
 SCALE_FILE = "lookahead_scale.json"
-MASK_FIRST_FIT_STEPS = 500  # gradient steps of the mask classifier's first fit (then fit_steps each)
 _SIZES = (
     "model_rollouts", "model_horizon", "start_window", "buffer_size", "fit_steps", "fit_batch_size",
     "fit_holdout",
@@ -208,7 +198,7 @@ class LookaheadConfig:
                 f"model_kwargs={self.model_kwargs!r} is not allowed; use a dict of "
                 "DynamicsEnsemble.for_env arguments"
             )
-        self.update_config(UpdateConfig())  # checks is_clip, factor_clip, rho_bar and c_bar
+        self.off_policy_config(UpdateConfig())  # checks is_clip, factor_clip, rho_bar and c_bar
 
     @classmethod
     def paper(cls, env_id: str | None = None, **overrides: Any) -> "LookaheadConfig":
@@ -232,51 +222,29 @@ class LookaheadConfig:
 
         return cls(**{**lookahead_preset(env_id), **overrides})
 
-    def update_config(self, plain: UpdateConfig) -> UpdateConfig:
-        """The real update psi(pi~, pi^k): ``plain``'s algo, gamma and lambda with these V-trace and
-        trust-region settings."""
+    def off_policy_config(self, on_policy: UpdateConfig) -> UpdateConfig:
+        """The config of the real update of a lookahead iteration, psi(mu, pi^k) with mu = pi~:
+        ``on_policy``'s algo, gamma and lambda with these V-trace and trust-region settings."""
         names = ("clip_around", "is_clip", "factor_clip", "rho_bar", "c_bar", "advantage")
-        return dataclasses.replace(plain, **{name: getattr(self, name) for name in names})
+        return dataclasses.replace(on_policy, **{name: getattr(self, name) for name in names})
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
 
-class _NumpyTwin:
-    """A :class:`BatchedModelEnv` in the numpy layout of ``VecParallelEnv`` (what
-    :class:`RolloutCollector` steps); keeps the mean ensemble disagreement of each step."""
-
-    def __init__(self, twin: BatchedModelEnv) -> None:
-        self.twin, self.num_envs = twin, twin.num_envs
-        self.disagreement: list[float] = []
-
-    def reset(self, seed: int | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        obs, info = self.twin.reset(seed=seed)
-        self.disagreement = []
-        return _numpy(obs), _numpy(info)
-
-    def step(self, actions: dict[str, np.ndarray]) -> tuple[Any, ...]:
-        obs, rewards, terminated, truncated, info = self.twin.step(actions)
-        self.disagreement.append(float(info["disagreement"].mean()))
-        return _numpy(obs), rewards.numpy(), terminated.numpy(), truncated.numpy(), _numpy(info)
-
-
-def _numpy(tree: Any) -> Any:
-    if isinstance(tree, dict):
-        return {key: _numpy(value) for key, value in tree.items()}
-    return tree.numpy() if isinstance(tree, th.Tensor) else tree
-
-
 class Lookahead:
-    """The twin and its data for one trainer: ``fit_model``, ``rollout`` (data for pi~), ``add``
-    (real transitions into the buffer) and the per-iteration diagnostics in ``logs``.
+    """pi~ and mu for one trainer: the twin (:class:`~marl_lookahead.algos.twin.LearnedTwin` or
+    :class:`~marl_lookahead.algos.twin.OracleTwin`), pi~ = psi(pi^k, pi^k) on its data and the
+    behaviour mu = pi^k + alpha (pi~ - pi^k). Methods that measure something return their
+    ``lookahead/`` values.
 
     :param config: the settings.
-    :param env_id: the trainer's env (a fresh copy serves as the twin's template).
+    :param env_id: the trainer's env (the twin's template, or what the oracle copies).
     :param env_kwargs: its keyword arguments.
     :param seed: seeds the dynamics ensemble, the twin's sampling and the oracle copies.
     :param real_batch_size: real steps per iteration (``n_envs * n_steps``), the unit of
         ``lookahead_rollouts``.
+    :param real: the trainer's real collector (``model="oracle"`` starts its copies in its envs' states).
     """
 
     def __init__(
@@ -286,11 +254,9 @@ class Lookahead:
         env_kwargs: dict[str, Any],
         seed: int | None,
         real_batch_size: int | None = None,
+        real: RolloutCollector | None = None,
     ) -> None:
-        from marl_lookahead.envs.registry import make
-
         self.config = config
-        self.logs: dict[str, float] = {}
         self.n_rollouts = config.model_rollouts  # model trajectories per twin batch
         if config.lookahead_rollouts is not None:
             if real_batch_size is None:
@@ -298,123 +264,50 @@ class Lookahead:
             self.n_rollouts = math.ceil(config.lookahead_rollouts * real_batch_size / config.model_horizon)
         self.real_batch_size = real_batch_size
         self.scale_state = {"ema": 0.0, "count": 0}  # lookahead_scale="auto": EMA of the measured alpha*
-        self.buffer: ReplayBuffer | None = None
-        self.dynamics: DynamicsEnsemble | None = None
-        self._warned = False
         base_seed = 0 if seed is None else seed
+        self.twin: Twin
         if config.model == "oracle":
-            self.twin = None
-            oracle = make_vec(env_id, self.n_rollouts, seed=base_seed + 1, **env_kwargs)
-            self.collector: RolloutCollector | None = RolloutCollector(oracle)
-            return
-        template = make(env_id, **env_kwargs)
-        masked = env_has_action_masks(template)
-        self.buffer = ReplayBuffer.for_env(template, config.buffer_size, masks=masked)
-        self.dynamics = DynamicsEnsemble.for_env(template, **{"seed": base_seed, **config.model_kwargs})
-        self.mask_model: MaskClassifier | None = None  # only for masked envs without a mask rule
-        if masked and env_method(template, "action_mask_from_state") is None:
-            self.mask_model = MaskClassifier(self.buffer.signature, seed=base_seed + 2)
-        self.twin = BatchedModelEnv(
-            template,
-            self.dynamics,
-            self.buffer,
-            horizon=config.model_horizon,
-            batch_size=self.n_rollouts,
-            start_window=config.start_window,
-            sample=config.sample_model,
-            max_disagreement=config.max_disagreement,
-            seed=base_seed + 1,
-            mask_model=self.mask_model,
-        )
-        self.collector = None  # built at the first rollout: a twin cannot reset before its first fit
+            if real is None:
+                raise ValueError("model='oracle' needs the real collector (real=) to copy its envs' states")
+            self.twin = OracleTwin(env_id, env_kwargs, base_seed, self.n_rollouts, config.model_horizon, real)
+        else:
+            self.twin = LearnedTwin(env_id, env_kwargs, base_seed, self.n_rollouts, config)
 
-    # ------------------------------------------------------------------ the iteration's steps
     def ready(self, num_timesteps: int) -> bool:
-        """Whether warm-up is over: ``warmup_steps`` real steps done and, for the learned twin, data."""
-        has_data = self.buffer is None or len(self.buffer) >= 2
-        return num_timesteps >= max(1, self.config.warmup_steps) and has_data
-
-    def fit_model(self) -> None:
-        """Fit the dynamics ensemble on the buffer: until early stopping the first time, then
-        ``fit_steps`` gradient steps per iteration (the oracle needs no fit); the mask classifier, when
-        there is one, ``MASK_FIRST_FIT_STEPS`` the first time, then ``fit_steps``."""
-        if self.dynamics is None:
-            return
-        cfg = self.config
-        if self.mask_model is not None:
-            steps = cfg.fit_steps if self.mask_model.is_fitted else MASK_FIRST_FIT_STEPS
-            self.logs["mask_error"] = self.mask_model.fit(self.buffer, steps, cfg.fit_batch_size)
-        if self.dynamics.is_fitted:
-            budget = {"max_steps": cfg.fit_steps}
-        else:
-            budget = {"max_epochs": cfg.first_fit_epochs}
-        report = self.dynamics.fit(
-            self.buffer, batch_size=cfg.fit_batch_size, max_holdout=cfg.fit_holdout, **budget
-        )
-        self._log_fit(report)
-
-    def rollout(
-        self, policies: Mapping[str, Agent], real: RolloutCollector, rng: np.random.Generator
-    ) -> RolloutBatch:
-        """``n_rollouts`` x ``model_horizon`` steps of ``policies`` in the twin, from the newest real
-        states (learned: buffer states; oracle: the real envs' current states, when they can be
-        copied; ``rng`` seeds the oracle's resets). Records the rollout diagnostics in ``logs``."""
-        cfg = self.config
-        if self.twin is not None:
-            if self.collector is None:
-                self.collector = RolloutCollector(_NumpyTwin(self.twin))
-            else:
-                self.collector.reset()
-            counts = dict(self.twin.counts)
-        else:
-            self._start_oracle(real, int(rng.integers(2**31)))
-        batch, _, _ = self.collector.collect(policies, cfg.model_horizon)
-        self.logs["model_reward_mean"] = float(batch.reward.mean())
-        if self.twin is not None:
-            keys = ("episodes", "cut_by_disagreement", "non_finite", "clipped")
-            done = {key: self.twin.counts[key] - counts[key] for key in keys}
-            trajectories = max(1, done["episodes"])
-            self.logs.update(
-                model_disagreement=float(np.mean(self.collector.vec_env.disagreement)),
-                cut_by_disagreement_fraction=done["cut_by_disagreement"] / trajectories,
-                non_finite_fraction=done["non_finite"] / trajectories,
-                clipped_state_fraction=done["clipped"] / batch.size,
-            )
-        return batch
+        """Whether warm-up is over: ``warmup_steps`` real steps done and the twin has data."""
+        return num_timesteps >= max(1, self.config.warmup_steps) and self.twin.has_data()
 
     def lookahead_policies(
         self,
         start: Mapping[str, Agent],
         critic: CentralCritic | None,
-        real: RolloutCollector,
         rng: np.random.Generator,
         config: UpdateConfig,
         order: Sequence[str] | None,
         times: dict[str, float],
-    ) -> tuple[dict[str, Agent], UpdateStats]:
+    ) -> tuple[dict[str, Agent], UpdateStats, Logs]:
         """One round of pi~ = psi(start, start) on twin data, on throw-away copies of ``start``
         (``lookahead_epochs``, ``_learning_rate``, ``_clip_range`` and the minibatch size set on the
         copies); with ``lookahead_ensemble=K`` K copies, each on its own twin batch, averaged in
         parameter space; with ``lookahead_critic="copy"`` each reads a critic copy first fitted on
         its batch. ``order``: HAPPO's shared order (None: psi draws one). Returns ``(pi~, the first
-        member's stats)``; adds the phases' wall times to ``times``."""
+        member's stats, the last member's rollout logs)``; adds the phases' wall times to ``times``."""
         cfg = self.config
-        members, stats = [], None
+        members, stats, logs = [], None, {}
         for _ in range(cfg.lookahead_ensemble):
             with timed(times, "model_rollout"):
-                batch = self.rollout(start, real, rng)
+                batch, rollout_logs = self.twin.rollout(start, rng)
+            logs.update(rollout_logs)
             with timed(times, "lookahead_update"):
                 reader = critic
                 if cfg.lookahead_critic == "copy":
                     reader = copy.deepcopy(critic)
-                    self.logs["lookahead_critic_loss"] = fit_critic(start, reader, batch, config, rng)["loss"]
+                    logs["lookahead_critic_loss"] = fit_critic(start, reader, batch, config, rng)["loss"]
                 clones = self._clones(start, batch.size)
-                member, member_stats = update(
-                    clones, reader, batch, config, rng, train_critic=False, order=order
-                )
+                member, member_stats = update(clones, reader, batch, config, rng, train_critic=False, order=order)
             members.append(member)
             stats = stats or member_stats
-        return average_policies(members), stats
+        return average_policies(members), stats, logs
 
     def _clones(self, start: Mapping[str, Agent], model_batch_size: int) -> dict[str, Agent]:
         """Throw-away copies of ``start`` with the lookahead update's hyperparameters."""
@@ -449,165 +342,74 @@ class Lookahead:
 
     def behaviour(
         self, start: Mapping[str, Agent], lookahead: Mapping[str, Agent], order: Sequence[str] | None
-    ) -> dict[str, Agent]:
+    ) -> tuple[dict[str, Agent], Logs]:
         """mu for the real rollout: pi^k + alpha (pi~ - pi^k) (pi~ itself at alpha = 1); with
-        ``first_agent="start"`` the order's first agent acts with pi^k."""
+        ``first_agent="start"`` the order's first agent acts with pi^k. Returns ``(mu, {"scale": alpha})``."""
         alpha = self.scale
-        self.logs["scale"] = alpha
         mu = dict(lookahead) if alpha == 1.0 else interpolate_policies(start, lookahead, alpha)
         if self.config.first_agent == "start":
             mu[order[0]] = start[order[0]]
-        return mu
-
-    def add(self, batch: RolloutBatch, models: Mapping[str, Agent]) -> None:
-        """Add a real batch's valid steps to the buffer, Box actions clipped to what the env received
-        (and, on masked envs, each step's action masks)."""
-        if self.buffer is None:
-            return
-        valid = batch.valid.reshape(-1)
-
-        def flat(x: np.ndarray) -> np.ndarray:
-            return x.reshape(batch.size, *x.shape[2:])[valid]
-
-        parts = batch.agents
-        masks = None
-        if self.buffer.has_masks:
-            masks = {agent: flat(part.action_mask) for agent, part in parts.items()}
-        self.buffer.add_batch(
-            flat(batch.state),
-            {agent: flat(part.obs) for agent, part in parts.items()},
-            env_actions(models, {agent: flat(part.actions) for agent, part in parts.items()}),
-            flat(batch.reward),
-            flat(batch.next_state),
-            {agent: flat(part.next_obs) for agent, part in parts.items()},
-            flat(batch.terminated),
-            flat(batch.truncated),
-            masks,
-        )
-        self.logs["buffer_size"] = float(len(self.buffer))
-
-    def _start_oracle(self, real: RolloutCollector, seed: int) -> None:
-        """Reset the oracle copies, then put them in the real envs' current states (cycled)."""
-        self.collector.reset(seed)
-        try:
-            snapshots = real.vec_env.get_env_states()
-        except ValueError as error:
-            if not self._warned:
-                warnings.warn(
-                    f"model='oracle': {error}; the oracle rollouts start from fresh episodes instead of the "
-                    "current real states",
-                    stacklevel=3,
-                )
-                self._warned = True
-            return
-        rows = np.arange(self.collector.vec_env.num_envs) % real.vec_env.num_envs
-        self.collector.vec_env.set_env_states([snapshots[i] for i in rows])
-        current = {key: value[rows] for key, value in real.state_dict().items()}
-        current["episode_return"][:], current["episode_length"][:] = 0, 0
-        self.collector.load_state_dict(current)
-
-    # ------------------------------------------------------------------ diagnostics
-    def _log_fit(self, report: FitReport) -> None:
-        self.logs.update(
-            model_holdout_nll=report.holdout_loss[-1],
-            model_holdout_mse=float(np.mean(report.holdout_mse)),
-            model_state_mse=report.state_mse,
-            model_reward_r2=report.reward_r2,
-            model_fit_steps=float(report.steps),
-        )
-
-    def log_updates(self, lookahead_stats: UpdateStats, real_stats: UpdateStats) -> None:
-        """How far pi~ moved from pi^k in the twin, the joint ratio and the behaviour weights."""
-        for agent, values in lookahead_stats.agents.items():
-            self.logs[f"{agent}/lookahead_kl"] = values["approx_kl"]
-        for key, value in real_stats.rho.items():
-            self.logs[f"rho_{key}"] = value
-        for agent, values in real_stats.agents.items():
-            self.logs[f"{agent}/weight_mean"] = values["weight_mean"]
-            self.logs[f"{agent}/weight_max"] = values["weight_max"]
-
-    def log_kl_gain(
-        self,
-        start: Mapping[str, th.distributions.Distribution],
-        new: Mapping[str, Agent],
-        lookahead: Mapping[str, Agent],
-        batch: RolloutBatch,
-    ) -> None:
-        """``KL(pi^{k+1} || pi^k) - KL(pi^{k+1} || pi~)`` per agent and averaged over agents, on the
-        real batch's observations (positive: pi~ pointed where the agents went)."""
-        after, predicted = action_distributions(new, batch), action_distributions(lookahead, batch)
-        gains = []
-        for agent in new:
-            to_start = mean_kl(after[agent], start[agent])
-            to_lookahead = mean_kl(after[agent], predicted[agent])
-            gains.append(to_start - to_lookahead)
-            self.logs.update({
-                f"{agent}/kl_gain": gains[-1],
-                f"{agent}/kl_new_start": to_start,
-                f"{agent}/kl_new_lookahead": to_lookahead,
-            })  # fmt: skip
-        self.logs["kl_gain"] = float(np.mean(gains))
+        return mu, {"scale": alpha}
 
     # ------------------------------------------------------------------ checkpoints
-    def save(self, path: Path) -> None:
-        """Write the buffer (npz), the ensemble, the twin's RNG and the mask classifier, if any
-        (``torch.load(weights_only=True)``), and the "auto" scale's EMA (JSON)."""
-        (path / SCALE_FILE).write_text(json.dumps(self.scale_state))
-        if self.buffer is None:
-            return
-        self.buffer.save(path / BUFFER_FILE)
-        self.dynamics.save(path / DYNAMICS_FILE)
-        th.save({"generator": self.twin.generator.get_state()}, path / TWIN_FILE)
-        if self.mask_model is not None:
-            th.save(self.mask_model.checkpoint(), path / MASKS_FILE)
+    def save(self, folder: Path) -> None:
+        """Write the "auto" scale's EMA (JSON) and the twin's files."""
+        (folder / SCALE_FILE).write_text(json.dumps(self.scale_state))
+        self.twin.write(folder)
 
-    def load(self, path: Path) -> None:
+    def load(self, folder: Path) -> None:
         """Restore :meth:`save`'s files into this (freshly built) lookahead (a checkpoint from before
         the "auto" scale existed has no scale file: the EMA starts afresh)."""
-        if (path / SCALE_FILE).is_file():
-            self.scale_state = json.loads((path / SCALE_FILE).read_text())
-        if self.buffer is None:
-            return
-        names = (BUFFER_FILE, DYNAMICS_FILE, TWIN_FILE) + (() if self.mask_model is None else (MASKS_FILE,))
-        missing = [name for name in names if not (path / name).is_file()]
-        if missing:
-            raise FileNotFoundError(f"checkpoint {path} is incomplete: missing {missing} (lookahead is on)")
-        saved = ReplayBuffer.load(path / BUFFER_FILE)
-        if len(saved):
-            data = saved.all()
-            self.buffer.add_batch(
-                data.state, data.obs, data.actions, data.reward, data.next_state, data.next_obs,
-                data.terminated, data.truncated, data.masks,
-            )  # fmt: skip
-        self.dynamics.load_state_dict(th.load(path / DYNAMICS_FILE, weights_only=True))
-        self.twin.generator.set_state(th.load(path / TWIN_FILE, weights_only=True)["generator"])
-        if self.mask_model is not None:
-            self.mask_model.restore(th.load(path / MASKS_FILE, weights_only=True))
+        if (folder / SCALE_FILE).is_file():
+            self.scale_state = json.loads((folder / SCALE_FILE).read_text())
+        self.twin.read(folder)
 
     def state_dict(self) -> dict[str, Any]:
-        """In-memory copy of the parts an iteration changes before its real update (models, RNG and
-        the "auto" scale's EMA)."""
-        if self.dynamics is None:
-            return {"scale": dict(self.scale_state)}
-        state = {"dynamics": self.dynamics.state_dict(), "generator": self.twin.generator.get_state()}
-        state["scale"] = dict(self.scale_state)
-        if self.mask_model is not None:
-            state["mask_model"] = self.mask_model.checkpoint()
-        return state
+        """In-memory copy of the parts an iteration changes before its real update (the twin's model
+        and RNG, the "auto" scale's EMA)."""
+        return {"scale": dict(self.scale_state), "twin": self.twin.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`state_dict`."""
         self.scale_state = dict(state["scale"])
-        if "dynamics" in state:
-            self.dynamics.load_state_dict(state["dynamics"])
-            self.twin.generator.set_state(state["generator"])
-            if self.mask_model is not None:
-                self.mask_model.restore(state["mask_model"])
+        self.twin.load_state_dict(state["twin"])
 
     def close(self) -> None:
-        """Close the oracle's env copies."""
-        if self.twin is None:
-            self.collector.vec_env.close()
+        """Close the twin's envs (the oracle's copies)."""
+        self.twin.close()
+
+
+def update_logs(lookahead_stats: UpdateStats, real_stats: UpdateStats) -> Logs:
+    """How far pi~ moved from pi^k in the twin, the joint ratio and the behaviour weights."""
+    logs = {f"{agent}/lookahead_kl": values["approx_kl"] for agent, values in lookahead_stats.agents.items()}
+    logs.update({f"rho_{key}": value for key, value in real_stats.rho.items()})
+    for agent, values in real_stats.agents.items():
+        logs[f"{agent}/weight_mean"] = values["weight_mean"]
+        logs[f"{agent}/weight_max"] = values["weight_max"]
+    return logs
+
+
+def kl_gain_logs(
+    start: Mapping[str, th.distributions.Distribution],
+    new: Mapping[str, Agent],
+    lookahead: Mapping[str, Agent],
+    batch: RolloutBatch,
+) -> Logs:
+    """``KL(pi^{k+1} || pi^k) - KL(pi^{k+1} || pi~)`` per agent and averaged over agents, on the
+    real batch's observations (positive: pi~ pointed where the agents went)."""
+    after, predicted = action_distributions(new, batch), action_distributions(lookahead, batch)
+    logs, gains = {}, []
+    for agent in new:
+        to_start = mean_kl(after[agent], start[agent])
+        to_lookahead = mean_kl(after[agent], predicted[agent])
+        gains.append(to_start - to_lookahead)
+        logs.update({
+            f"{agent}/kl_gain": gains[-1],
+            f"{agent}/kl_new_start": to_start,
+            f"{agent}/kl_new_lookahead": to_lookahead,
+        })  # fmt: skip
+    logs["kl_gain"] = float(np.mean(gains))
+    return logs
 
 
 @th.no_grad()
@@ -651,10 +453,10 @@ def action_distributions(
     out = {}
     for agent, model in models.items():
         part, device = batch.agents[agent], model.policy.device
-        flat = th.as_tensor(part.obs.reshape(batch.size, *part.obs.shape[2:]), device=device)
+        flat = th.as_tensor(flatten(part.obs), device=device)
         mask = None
         if part.action_mask is not None:
-            mask = th.as_tensor(part.action_mask.reshape(batch.size, -1), device=device)
+            mask = th.as_tensor(flatten(part.action_mask), device=device)
         out[agent] = action_distribution(model, flat, mask).distribution
     return out
 

@@ -74,6 +74,12 @@ class RolloutBatch:
         return self.reward.size
 
 
+def flatten(x: np.ndarray) -> np.ndarray:
+    """``(T, n, ...)`` -> ``(T * n, ...)``: the steps of every env copy on one axis, time-major (a view
+    where numpy can make one)."""
+    return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
+
+
 @th.no_grad()
 def sample_actions(
     models: Mapping[str, Agent],

@@ -15,8 +15,9 @@ import time
 import warnings
 from collections import deque
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
@@ -27,8 +28,8 @@ from tqdm.auto import tqdm
 
 from marl_lookahead.algos import state
 from marl_lookahead.algos.critic import CentralCritic
-from marl_lookahead.algos.diagnostics import Diagnostics
-from marl_lookahead.algos.lookahead import Lookahead, LookaheadConfig, action_distributions
+from marl_lookahead.algos.diagnostics import Diagnostics, floor_logs, step_logs
+from marl_lookahead.algos.lookahead import Lookahead, LookaheadConfig, action_distributions, kl_gain_logs, update_logs
 from marl_lookahead.algos.policies import (
     Agent,
     agent_models,
@@ -44,6 +45,38 @@ from marl_lookahead.algos.utils import check_positive, timed
 from marl_lookahead.envs.vector import MAKE_VEC_BACKENDS, NonFiniteEnvError, VecParallelEnv, make_vec
 
 LOG_FORMATS = ("stdout", "csv", "tensorboard", "json", "log")
+
+
+@dataclass
+class IterationStats:
+    """What one iteration did: returned by :meth:`Trainer._iteration`, logged by :meth:`Trainer._record`.
+
+    :param batch: the real rollout (sampled by mu).
+    :param update: the stats of the real update psi(mu, pi^k).
+    :param lookahead: ``lookahead/`` values of the lookahead (twin fit and rollout, scale, buffer,
+        kl_gain, ...), in the order they were measured.
+    :param diagnostics: ``lookahead/`` values of the step diagnostics and the noise floor.
+    :param times: wall time of each phase, in seconds.
+    """
+
+    batch: RolloutBatch | None = None
+    update: UpdateStats | None = None
+    lookahead: dict[str, float] = field(default_factory=dict)
+    diagnostics: dict[str, float] = field(default_factory=dict)
+    times: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def lookahead_logs(self) -> dict[str, float]:
+        """``lookahead`` and ``diagnostics`` together (what is logged under ``lookahead/``)."""
+        return {**self.lookahead, **self.diagnostics}
+
+
+class LookaheadStep(NamedTuple):
+    """What the lookahead phase hands the real phase: mu, pi~ (before scaling) and pi~'s update stats."""
+
+    behaviour: dict[str, Agent]
+    policies: dict[str, Agent]
+    update: UpdateStats
 
 
 class Trainer:
@@ -173,28 +206,31 @@ class Trainer:
             shared = shared_hyperparameters(self.models, gamma=gamma, gae_lambda=gae_lambda, n_steps=n_steps)
             check_positive("n_steps", shared["n_steps"], integer=True)
             self.n_steps = int(shared["n_steps"])
-            self.update_config = UpdateConfig(algo, shared["gamma"], shared["gae_lambda"], self.fixed_order)
+            # psi(pi^k, pi^k): the plain real update, the lookahead's update and the plain noise floor
+            self.on_policy_config = UpdateConfig(algo, shared["gamma"], shared["gae_lambda"], self.fixed_order)
             self.critic_from_agents: dict[str, int] = {}  # critic fields defaulted to the agents' values
             self.critic = None if algo == "ippo" else self._build_critic(critic_kwargs or {}, device)
             self.log_dir, self.log_formats, self.verbose = log_dir, tuple(log_formats), verbose
             self.logger = self._make_logger()
+            self.batched_actors = bool(batched_actors)
+            self.collector = RolloutCollector(self.vec_env, seed=seed, batched_actors=self.batched_actors)
             self.lookahead: Lookahead | None = None
             self.diagnostics: Diagnostics | None = None  # step diagnostics and the noise floor
             if self.lookahead_config is not None:
                 self._check_lookahead_algo()
                 if self.lookahead_config.lookahead_steps > 0:
                     self.lookahead = Lookahead(
-                        self.lookahead_config, env, self.env_kwargs, seed, self.n_envs * self.n_steps
-                    )
-                    self.lookahead_update_config = self.lookahead_config.update_config(self.update_config)
+                        self.lookahead_config, env, self.env_kwargs, seed, self.n_envs * self.n_steps,
+                        real=self.collector,
+                    )  # fmt: skip
+                    # psi(mu, pi^k) with mu = pi~: the real update of a lookahead iteration
+                    self.off_policy_config = self.lookahead_config.off_policy_config(self.on_policy_config)
                 if self.lookahead is not None or self.lookahead_config.diagnostic_every > 0:
                     self.diagnostics = Diagnostics(self.lookahead_config.diagnostic_every, seed)
         except Exception:
             self.vec_env.close()
             raise
-        self.batched_actors = bool(batched_actors)
-        self.collector = RolloutCollector(self.vec_env, seed=seed, batched_actors=self.batched_actors)
-        self.times: dict[str, float] = {}  # wall time of each phase of the last iteration
+        self.last_iteration = IterationStats()  # what the last iteration did (empty before the first)
         self.num_timesteps, self.iteration = 0, 0
         self.episodes: deque[tuple[float, int]] = deque(maxlen=stats_window_size)
         self.successes: deque[float] = deque(maxlen=stats_window_size)  # of episodes that report one
@@ -272,13 +308,14 @@ class Trainer:
                 parts = state.trainer_parts(self)
                 last_good = state.snapshot(parts)  # what a non-finite value returns to
                 try:
-                    batch, stats = self._iteration(callback)
+                    stats = self._iteration(callback)
                 except (NonFiniteError, NonFiniteEnvError) as error:
                     state.stop_on_non_finite(self, error, last_good)
-                self._record(batch, stats, start_steps, start_time)
+                self.last_iteration = stats
+                self._record(stats, start_steps, start_time)
                 if self.iteration % log_interval == 0:
                     self.logger.dump(step=self.num_timesteps)
-                bar.update(batch.size)
+                bar.update(stats.batch.size)
                 if self.episodes:
                     bar.set_postfix(ep_rew_mean=f"{self._ep_rew_mean():.3g}")
                 callback.update_locals(locals())
@@ -291,70 +328,88 @@ class Trainer:
             model.num_timesteps = self.num_timesteps
         return self
 
-    def _iteration(self, callback: BaseCallback) -> tuple[RolloutBatch, UpdateStats]:
-        """Iteration k of the paper's Algorithm 1 (Algorithm 2 with HAPPO).
+    def _iteration(self, callback: BaseCallback) -> IterationStats:
+        """Iteration k of the paper's Algorithm 1 (Algorithm 2 with HAPPO): the lookahead phase makes the
+        behaviour policy mu, the real phase collects with mu and updates pi^{k+1} = psi(mu, pi^k).
 
-        Plain (also during warm-up): mu = pi^k, then pi^{k+1} = psi(pi^k, pi^k). Lookahead: fit the twin,
-        pi~ = psi(pi^k, pi^k) on twin data (L rounds, each from the newest pi~), mu = pi~, then
-        pi^{k+1} = psi(pi~, pi^k) on the real data. The levers of :class:`LookaheadConfig` change only
-        how pi~ is made (K members, their data and hyperparameters, a critic copy) and mu (pi^k + alpha
-        (pi~ - pi^k), the shared order's first agent at pi^k); the diagnostics use copies and their own RNG.
+        Plain (also during warm-up): mu = pi^k. Lookahead: mu = pi~ = psi(pi^k, pi^k) on twin data.
         """
-        self.times = {}
-        behaviour, config = self.models, self.update_config  # mu = pi^k
+        stats = IterationStats()
         active = self.lookahead is not None and self.lookahead.ready(self.num_timesteps)
         if self.lookahead is not None:
-            self.lookahead.logs = {"active": float(active)}
-        diagnostics = self.diagnostics
-        if diagnostics is not None:
-            diagnostics.logs = {}
+            stats.lookahead["active"] = float(active)
         order = None  # HAPPO's order, drawn here when the lookahead and the real pass share it
         if active and self.lookahead_config.shared_order:
-            order = update_order(list(self.models), self.update_config, self.rng)
-        if active:
-            with timed(self.times, "model_fit"):
-                self.lookahead.fit_model()  # line 4: update the environment model on the buffer
-            lookahead = self.models
-            for _ in range(self.lookahead_config.lookahead_steps):  # line 5 (L > 1: paper C.2)
-                lookahead, lookahead_stats = self.lookahead.lookahead_policies(
-                    lookahead, self.critic, self.collector, self.rng, self.update_config, order, self.times
-                )
-            behaviour = self.lookahead.behaviour(self.models, lookahead, order)  # mu (pi~ at scale 1)
-            config = self.lookahead_update_config
+            order = update_order(list(self.models), self.on_policy_config, self.rng)
+        lookahead = self._lookahead_phase(order, stats) if active else None
+        self._real_phase(lookahead, order, callback, stats)
+        self.iteration += 1
+        return stats
+
+    def _lookahead_phase(self, order: Sequence[str] | None, stats: IterationStats) -> LookaheadStep:
+        """Lines 4-5: fit the twin on the buffer, then pi~ = psi(pi^k, pi^k) on its data (L rounds, each
+        from the newest pi~; paper C.2) and mu from pi~. The levers of :class:`LookaheadConfig` change
+        only how pi~ is made (K members, their data and hyperparameters, a critic copy) and mu
+        (pi^k + alpha (pi~ - pi^k), the shared order's first agent at pi^k)."""
+        look = self.lookahead
+        with timed(stats.times, "model_fit"):
+            stats.lookahead.update(look.twin.fit())
+        policies = self.models
+        for _ in range(self.lookahead_config.lookahead_steps):
+            policies, update_stats, logs = look.lookahead_policies(
+                policies, self.critic, self.rng, self.on_policy_config, order, stats.times
+            )
+            stats.lookahead.update(logs)
+        behaviour, logs = look.behaviour(self.models, policies, order)
+        stats.lookahead.update(logs)
+        return LookaheadStep(behaviour, policies, update_stats)
+
+    def _real_phase(
+        self, lookahead: LookaheadStep | None, order: Sequence[str] | None, callback: BaseCallback,
+        stats: IterationStats,
+    ) -> None:  # fmt: skip
+        """Lines 6-7: collect with mu (pi^k without a lookahead step), pi^{k+1} = psi(mu, pi^k), add the
+        real data to the twin; then the lookahead's measurements (on copies, with their own RNG)."""
+        behaviour = self.models if lookahead is None else lookahead.behaviour
+        config = self.on_policy_config if lookahead is None else self.off_policy_config
         callback.on_rollout_start()
-        with timed(self.times, "real_rollout"):
-            batch, episodes, successes = self.collector.collect(behaviour, self.n_steps)  # line 6: mu
+        with timed(stats.times, "real_rollout"):
+            batch, episodes, successes = self.collector.collect(behaviour, self.n_steps)
+        stats.batch = batch
         self.num_timesteps += batch.size
         self.episodes.extend(episodes)
         self.successes.extend(successes)
         callback.update_locals(locals())
         callback.on_rollout_end()
+        diagnostics = self.diagnostics
         floor = diagnostics is not None and diagnostics.due(self.iteration)
-        start = action_distributions(self.models, batch) if active or floor else None
+        start = action_distributions(self.models, batch) if lookahead is not None or floor else None
         if floor:
-            with timed(self.times, "diagnostics"):  # throw-away updates on the two halves, own RNG
+            with timed(stats.times, "diagnostics"):  # throw-away updates on the two halves, own RNG
                 halves = diagnostics.floor_policies(self.models, self.critic, batch, config, order)
-        with timed(self.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
-            self.models, stats = update(self.models, self.critic, batch, config, self.rng, order=order)
+        with timed(stats.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
+            self.models, stats.update = update(self.models, self.critic, batch, config, self.rng, order=order)
         if self.lookahead is not None:
-            self.lookahead.add(batch, self.models)  # line 7: add the real trajectories to the buffer
-        if active:
-            self.lookahead.log_updates(lookahead_stats, stats)
-            self.lookahead.log_kl_gain(start, self.models, behaviour, batch)
-            alpha_star = diagnostics.log_steps(start, self.models, lookahead, batch)
-            self.lookahead.observe_scale(alpha_star)  # used by lookahead_scale="auto" from the next one
+            stats.lookahead.update(self.lookahead.twin.add(batch, self.models))
+        if lookahead is not None:
+            stats.lookahead.update(update_logs(lookahead.update, stats.update))
+            stats.lookahead.update(kl_gain_logs(start, self.models, behaviour, batch))
+            stats.diagnostics.update(step_logs(start, self.models, lookahead.policies, batch))
+            self.lookahead.observe_scale(stats.diagnostics["scale_star"])  # lookahead_scale="auto"
         if floor:
-            with timed(self.times, "diagnostics"):
-                diagnostics.log_floor(start, halves, batch)
-        self.iteration += 1
-        return batch, stats
+            with timed(stats.times, "diagnostics"):
+                stats.diagnostics.update(floor_logs(start, halves, batch))
 
     @property
     def lookahead_logs(self) -> dict[str, float]:
         """The last iteration's ``lookahead/`` values: the lookahead's (twin, kl_gain, scale, ...) and
         the diagnostics' (step_cosine, scale_star and, when measured, the noise floor)."""
-        logs = {} if self.lookahead is None else dict(self.lookahead.logs)
-        return logs if self.diagnostics is None else {**logs, **self.diagnostics.logs}
+        return self.last_iteration.lookahead_logs
+
+    @property
+    def times(self) -> dict[str, float]:
+        """Wall time of each phase of the last iteration, in seconds."""
+        return self.last_iteration.times
 
     def _set_progress(self, end: int) -> None:
         """SB3's schedule clock: progress remaining goes 1 -> 0 over the current ``learn`` call's end."""
@@ -381,8 +436,8 @@ class Trainer:
     def _ep_rew_mean(self) -> float:
         return float(np.mean([r for r, _ in self.episodes]))
 
-    def _record(self, batch: RolloutBatch, stats: UpdateStats, start_steps: int, start_time: float) -> None:
-        log = self.logger.record
+    def _record(self, iteration: IterationStats, start_steps: int, start_time: float) -> None:
+        batch, stats, log = iteration.batch, iteration.update, self.logger.record
         if self.episodes:
             log("rollout/ep_rew_mean", self._ep_rew_mean())
             log("rollout/ep_len_mean", float(np.mean([n for _, n in self.episodes])))
@@ -410,10 +465,10 @@ class Trainer:
             log("train/explained_variance", stats.critic["explained_variance"])
         if self.algo == "happo":
             log("train/order", " ".join(stats.order), exclude=("tensorboard", "csv"))
-        for key, value in self.lookahead_logs.items():
+        for key, value in iteration.lookahead_logs.items():
             log(f"lookahead/{key}", value)
         if self.lookahead is not None or self.diagnostics is not None:
-            for phase, seconds in self.times.items():
+            for phase, seconds in iteration.times.items():
                 log(f"lookahead/time_{phase}", seconds)
 
     # ------------------------------------------------------------------ evaluation
@@ -438,8 +493,8 @@ class Trainer:
             algo=self.algo,
             n_envs=self.n_envs,
             n_steps=self.n_steps,
-            gamma=self.update_config.gamma,
-            gae_lambda=self.update_config.gae_lambda,
+            gamma=self.on_policy_config.gamma,
+            gae_lambda=self.on_policy_config.gae_lambda,
             fixed_order=self.fixed_order,
             lookahead=None if self.lookahead_config is None else self.lookahead_config.to_dict(),
             critic_kwargs=(
