@@ -45,9 +45,9 @@ def record_advantages(monkeypatch):
     seen = []
     original = update_module._train_actor
 
-    def wrapped(agent, model, obs, actions, ref_logp, weight, factor, advantages, *rest):
-        seen.append((agent, len(advantages), advantages.double().numpy().copy()))
-        return original(agent, model, obs, actions, ref_logp, weight, factor, advantages, *rest)
+    def wrapped(agent, model, samples, rng):
+        seen.append((agent, len(samples), samples.advantages.double().numpy().copy()))
+        return original(agent, model, samples, rng)
 
     monkeypatch.setattr(update_module, "_train_actor", wrapped)
     return seen

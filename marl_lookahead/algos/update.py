@@ -21,8 +21,8 @@ start_i and, at sampling time, mu_i) is the masked one, under the mask stored wi
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -34,7 +34,7 @@ from stable_baselines3.common.utils import explained_variance, update_learning_r
 from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.policies import Agent, action_distribution, evaluate_actions
 from marl_lookahead.algos.returns import ADVANTAGE_MODES, vtrace
-from marl_lookahead.algos.rollout import RolloutBatch
+from marl_lookahead.algos.rollout import RolloutBatch, flatten
 from marl_lookahead.algos.utils import check_fraction, check_positive, minibatches
 
 ALGOS = ("ippo", "mappo", "happo")
@@ -147,7 +147,7 @@ def update(
     stats = UpdateStats(rho={"mean": float(rho.mean()), "max": float(rho.max())})
     stats.rho["truncated_fraction"] = float(np.mean(rho > config.rho_bar))
 
-    keep = th.as_tensor(batch.valid.reshape(-1))
+    keep = th.as_tensor(flatten(batch.valid))
 
     def rows(x: th.Tensor) -> th.Tensor:
         return x[keep.to(x.device)]
@@ -168,13 +168,15 @@ def update(
             ref_logp, weight = logp_mu, th.ones_like(logp_mu)
         m = factor if config.factor_clip is None else factor.clamp(1 / config.factor_clip, config.factor_clip)
         targets, advantages = estimates[agent]
-        value_head = None  # IPPO trains the agent's own value head on its targets alongside the actor
-        if config.algo == "ippo" and train_critic:
-            value_head = (rows(_flat(targets, model)), rows(_flat(values[agent], model)))
-        stats.agents[agent] = _train_actor(
-            agent, model, rows(obs), rows(actions), rows(ref_logp), rows(weight), rows(m.to(ref_logp)),
-            rows(_flat(advantages, model)), rng, value_head, None if mask is None else rows(mask),
+        samples = AgentSamples(
+            rows(obs), rows(actions), rows(ref_logp), rows(weight), rows(m.to(ref_logp)),
+            rows(_flat(advantages, model)), None if mask is None else rows(mask),
         )  # fmt: skip
+        if config.algo == "ippo" and train_critic:  # the agent's own value head, alongside the actor
+            samples = replace(
+                samples, value_targets=rows(_flat(targets, model)), old_values=rows(_flat(values[agent], model))
+            )
+        stats.agents[agent] = _train_actor(agent, model, samples, rng)
         new_logp = _log_prob(model, obs, actions, mask)
         d = (new_logp - start_logp[agent]).double()
         stats.agents[agent].update(
@@ -312,7 +314,7 @@ def _fit_values(
 ) -> dict[str, float]:
     """Fit the centralized critic on the V-trace targets of the valid steps (IPPO: report what the
     value heads did)."""
-    valid = batch.valid.ravel()
+    valid = flatten(batch.valid)
     if config.algo == "ippo":
         agents = list(values)
         predicted = np.concatenate([values[a].ravel()[valid] for a in agents])
@@ -320,54 +322,80 @@ def _fit_values(
         loss = np.mean([stats.agents[a]["value_loss"] for a in agents])
         return {"loss": float(loss), "explained_variance": float(explained_variance(predicted, targets))}
     targets = next(iter(estimates.values()))[0]
-    result = critic.fit(batch.state.reshape(batch.size, -1)[valid], targets.ravel()[valid], rng)
+    result = critic.fit(flatten(batch.state)[valid], flatten(targets)[valid], rng)
     _check_finite("critic", critic.parameters(), "parameters")
     return result
 
 
-def _train_actor(
-    agent: str,
-    model: Agent,
-    obs: th.Tensor,
-    actions: th.Tensor,
-    ref_logp: th.Tensor,
-    weight: th.Tensor,
-    factor: th.Tensor,
-    advantages: th.Tensor,
-    rng: np.random.Generator,
-    value_targets: tuple[th.Tensor, th.Tensor] | None,
-    mask: th.Tensor | None = None,
-) -> dict[str, float]:
-    """Minibatch epochs of one agent's clipped surrogate (plus its value head for IPPO); ``mask``
-    (N, A) bool: the distributions are masked by each step's stored action mask."""
+@dataclass(frozen=True)
+class AgentSamples:
+    """One agent's training rows of psi: flat ``(N, ...)`` tensors over the batch's valid steps.
+
+    :param obs: observations.
+    :param actions: the sampled actions.
+    :param ref_logp: the log-probs the ratio r_i is measured against (pi^k's; mu's with
+        ``clip_around="behaviour"``).
+    :param weight: the behaviour weight w_i.
+    :param factor: HAPPO's factor M (1 for MAPPO / IPPO).
+    :param advantages: the V-trace advantages.
+    :param mask: ``(N, A)`` bool action masks (envs with masks), else None.
+    :param value_targets: IPPO: the value head's V-trace targets (None: the value head is not trained).
+    :param old_values: IPPO: its values before the update (for ``clip_range_vf``).
+    """
+
+    obs: th.Tensor
+    actions: th.Tensor
+    ref_logp: th.Tensor
+    weight: th.Tensor
+    factor: th.Tensor
+    advantages: th.Tensor
+    mask: th.Tensor | None = None
+    value_targets: th.Tensor | None = None
+    old_values: th.Tensor | None = None
+
+    def __len__(self) -> int:
+        return len(self.advantages)
+
+    def minibatches(self, batch_size: int, rng: np.random.Generator) -> Iterator[AgentSamples]:
+        """Shuffled minibatches of ``batch_size`` rows covering every row once (the last may be smaller)."""
+        columns = [f.name for f in fields(self)]
+        for idx in minibatches(len(self), batch_size, rng):
+            idx = th.as_tensor(idx, device=self.advantages.device)
+            yield AgentSamples(**{
+                name: None if getattr(self, name) is None else getattr(self, name)[idx] for name in columns
+            })  # fmt: skip
+
+
+def _train_actor(agent: str, model: Agent, samples: AgentSamples, rng: np.random.Generator) -> dict[str, float]:
+    """Minibatch epochs of one agent's clipped surrogate (plus its value head when ``samples`` has
+    value targets, IPPO); with masks, the distributions are masked by each step's stored action mask."""
     policy = model.policy
     policy.set_training_mode(True)
     progress = model._current_progress_remaining
     update_learning_rate(policy.optimizer, model.lr_schedule(progress))
     eps = model.clip_range(progress)
     eps_vf = model.clip_range_vf(progress) if model.clip_range_vf is not None else None
+    advantages = samples.advantages
     if model.normalize_advantage and len(advantages) > 1:
-        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        samples = replace(samples, advantages=(advantages - advantages.mean()) / (advantages.std() + 1e-8))
     policy_losses, value_losses, entropies, clip_fractions = [], [], [], []
     stop = False
     for _ in range(model.n_epochs):
-        for idx in minibatches(len(advantages), model.batch_size, rng):
-            idx = th.as_tensor(idx, device=advantages.device)
-            mask_idx = None if mask is None else mask[idx]
-            if value_targets is None:
-                dist = action_distribution(model, obs[idx], mask_idx)
-                logp, entropy = dist.log_prob(actions[idx]), dist.entropy()
+        for rows in samples.minibatches(model.batch_size, rng):
+            if rows.value_targets is None:
+                dist = action_distribution(model, rows.obs, rows.mask)
+                logp, entropy = dist.log_prob(rows.actions), dist.entropy()
             else:
-                values, logp, entropy = evaluate_actions(model, obs[idx], actions[idx], mask_idx)
-            log_ratio = logp - ref_logp[idx]
+                values, logp, entropy = evaluate_actions(model, rows.obs, rows.actions, rows.mask)
+            log_ratio = logp - rows.ref_logp
             ratio = th.exp(log_ratio)
-            adv = advantages[idx]
+            adv = rows.advantages
             surrogate = th.min(ratio * adv, th.clamp(ratio, 1 - eps, 1 + eps) * adv)
-            policy_loss = -(factor[idx] * weight[idx] * surrogate).mean()
+            policy_loss = -(rows.factor * rows.weight * surrogate).mean()
             entropy_mean = entropy.mean() if entropy is not None else -logp.mean()
             loss = policy_loss - model.ent_coef * entropy_mean
-            if value_targets is not None:
-                target, old = value_targets[0][idx], value_targets[1][idx]
+            if rows.value_targets is not None:
+                target, old = rows.value_targets, rows.old_values
                 values = values.flatten()
                 if eps_vf is not None:
                     values = old + th.clamp(values - old, -eps_vf, eps_vf)
@@ -409,15 +437,15 @@ def _agent_tensors(
 ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor | None]:
     """Flat ``(N, ...)`` tensors of one agent's observations, actions, behaviour log-probs and action
     masks (``(N, A)`` bool, None on unmasked envs)."""
-    part, n, device = batch.agents[agent], batch.size, model.policy.device
-    obs = th.as_tensor(part.obs.reshape(n, *part.obs.shape[2:]), device=device)
-    actions = th.as_tensor(part.actions.reshape(n, *part.actions.shape[2:]), device=device)
+    part, device = batch.agents[agent], model.policy.device
+    obs = th.as_tensor(flatten(part.obs), device=device)
+    actions = th.as_tensor(flatten(part.actions), device=device)
     if isinstance(model.action_space, spaces.Discrete):
         actions = actions.long()
-    logp = th.as_tensor(part.log_prob.reshape(n), device=device, dtype=th.float32)
+    logp = th.as_tensor(flatten(part.log_prob), device=device, dtype=th.float32)
     mask = None
     if part.action_mask is not None:
-        mask = th.as_tensor(part.action_mask.reshape(n, -1), device=device, dtype=th.bool)
+        mask = th.as_tensor(flatten(part.action_mask), device=device, dtype=th.bool)
     return obs, actions, logp, mask
 
 
@@ -429,13 +457,12 @@ def _log_prob(model: Agent, obs: th.Tensor, actions: th.Tensor, mask: th.Tensor 
 @th.no_grad()
 def _predict_values(model: Agent, obs: np.ndarray) -> np.ndarray:
     """The agent's own SB3 value head on ``(T, n, *obs_shape)`` -> ``(T, n)`` float64."""
-    t, n = obs.shape[:2]
-    flat = th.as_tensor(obs.reshape(t * n, *obs.shape[2:]), device=model.policy.device)
-    return model.policy.predict_values(flat).double().cpu().numpy().reshape(t, n)
+    flat = th.as_tensor(flatten(obs), device=model.policy.device)
+    return model.policy.predict_values(flat).double().cpu().numpy().reshape(obs.shape[:2])
 
 
 def _flat(array: np.ndarray, model: Agent) -> th.Tensor:
-    return th.as_tensor(array.ravel(), dtype=th.float32, device=model.policy.device)
+    return th.as_tensor(flatten(array), dtype=th.float32, device=model.policy.device)
 
 
 def _check_finite(agent: str, parameters: Any, what: str) -> None:
