@@ -86,7 +86,7 @@ def test_vector_entry_point_is_make_vecs_default_backend():
             assert isinstance(vec, ml.VecParallelEnv) and vec.backend == "sync"
         with pytest.raises(ValueError, match="step_timeout=1.0 needs backend='async', got backend='native'"):
             ml.make_vec("test/Native-v0", 2, step_timeout=1.0)
-        with pytest.raises(ValueError, match=r"one of \('sync', 'async', 'native'\) for 'test/Native-v0'"):
+        with pytest.raises(ValueError, match=r"one of \('sync', 'async', 'ray', 'native'\) for 'test/Native-v0'"):
             ml.make_vec("test/Native-v0", 2, backend="threads")
         with pytest.raises(ValueError, match="has no native vector env"):
             registry.spec("toy/TwoVariable-v0").make_vec(2)

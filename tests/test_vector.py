@@ -94,7 +94,7 @@ def test_bad_n_envs(n_envs):
 
 
 def test_bad_backend_and_id():
-    allowed = r"backend must be None or one of \('sync', 'async'\) for 'toy/TwoVariable-v0'"
+    allowed = r"backend must be None or one of \('sync', 'async', 'ray'\) for 'toy/TwoVariable-v0'"
     with pytest.raises(ValueError, match=allowed):
         ml.make_vec("toy/TwoVariable-v0", 2, backend="threads")
     with pytest.raises(ValueError, match="got 'native' \\(this env has no native vector env\\)"):
