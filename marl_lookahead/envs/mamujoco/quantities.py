@@ -72,9 +72,9 @@ class QuantityReader:
                 field,
                 fn,
                 clip,
-                _as_slice([q.index for _, q in members]),
+                as_slice([q.index for _, q in members]),
                 np.array([q.minus for _, q in members], dtype=np.int64) if has_minus else None,
-                _as_slice([p for p, _ in members]),
+                as_slice([p for p, _ in members]),
             )
             for (field, fn, clip, has_minus), members in groups.items()
         ]
@@ -106,7 +106,7 @@ class QuantityReader:
         return out
 
 
-def _as_slice(indices: list[int]) -> slice | np.ndarray:
+def as_slice(indices: list[int]) -> slice | np.ndarray:
     """A run of consecutive indices as a slice (a view instead of a gather), else an int64 array."""
     if indices == list(range(indices[0], indices[0] + len(indices))):
         return slice(indices[0], indices[0] + len(indices))

@@ -52,7 +52,7 @@ class BatchedRobot:
 def square_sum(values: np.ndarray) -> np.ndarray:
     """``np.sum(np.square(row))`` of every row of ``(B, n)``: on a C-ordered array numpy reduces each row
     as it reduces one vector (pairwise), so the sums are bit-identical (not so on other layouts)."""
-    return np.sum(np.square(np.ascontiguousarray(values)), axis=1)
+    return np.add.reduce(np.square(np.ascontiguousarray(values)), axis=1)  # np.sum without its wrapper
 
 
 def norms(rows: np.ndarray) -> np.ndarray:

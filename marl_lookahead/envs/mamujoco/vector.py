@@ -11,7 +11,7 @@ import numpy as np
 from gymnasium import spaces
 
 from marl_lookahead.envs.mamujoco.env import MaMuJoCoEnv
-from marl_lookahead.envs.mamujoco.quantities import QuantityReader, dense_tendon_jacobian
+from marl_lookahead.envs.mamujoco.quantities import QuantityReader, as_slice, dense_tendon_jacobian
 from marl_lookahead.envs.mamujoco.rewards import batched_robot
 from marl_lookahead.envs.vector import ON_NON_FINITE, NonFiniteChecks, batch_actions
 
@@ -73,14 +73,14 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         self._fields = {n: np.zeros((self.num_envs, self._field_size(n))) for n in names}
         self._datas, self._ctrls = datas, [d.ctrl for d in datas]
         self._low, self._high = probe._low, probe._high
-        self._act_index = {agent: probe.act_indices(agent) for agent in self.possible_agents}
+        self._act_index = {agent: as_slice(probe.act_indices(agent).tolist()) for agent in self.possible_agents}
         self._obs_index = probe._obs_index if probe._onehots is None else None
         self._onehots = probe._onehots
         self._t = np.zeros(self.num_envs, dtype=np.int64)
         self._state: np.ndarray | None = None
         self.n_threads = int(n_threads)
-        chunks = np.array_split(np.arange(self.num_envs), min(self.n_threads, self.num_envs))
-        self._chunks = [chunk for chunk in chunks if chunk.size]
+        bounds = np.linspace(0, self.num_envs, min(self.n_threads, self.num_envs) + 1).astype(int)
+        self._chunks = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]  # copies per thread
         self._pool = ThreadPoolExecutor(len(self._chunks)) if len(self._chunks) > 1 else None
 
     def observation_space(self, agent: str) -> spaces.Space:
@@ -119,9 +119,10 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         obs = self._observations(self._state) if reset_infos else {a: v.copy() for a, v in final_obs.items()}
         state = self._state.copy()
         # observations are gathers of the state (plus one-hot ids): a finite state means finite ones
-        finite = np.isfinite(rewards).all() and np.isfinite(state).all() and np.isfinite(final_state).all()
+        finite = (np.isfinite(rewards).all() and np.isfinite(final_state).all()
+                  and (not reset_infos or np.isfinite(state).all()))
         bad = {} if finite else self._non_finite(obs, state, (rewards, final_obs, final_state, done))
-        mask = self._count(bad)
+        mask = self._count(bad) if bad else np.zeros(self.num_envs, dtype=bool)
         if bad and self.on_non_finite == "raise":
             self._raise_non_finite(bad, "step")
         info = _batched(step_info, done, reset_infos, self.num_envs)
@@ -205,7 +206,7 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
     def _step_physics(self, joint: np.ndarray) -> None:
         """Gymnasium's ``do_simulation`` for every copy, then all copies' fields into the batch arrays."""
         if self._pool is None:
-            self._step_copies(range(self.num_envs), joint)
+            self._step_copies(slice(None), joint)
         else:
             list(self._pool.map(self._step_copies, self._chunks, [joint] * len(self._chunks)))
         for name, views in self._views_by_field.items():  # one C-level copy per field
@@ -214,12 +215,12 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
             for i in range(self.num_envs):
                 self._read_tendon_jacobian(i)
 
-    def _step_copies(self, copies: Any, joint: np.ndarray) -> None:
-        model, n, datas, ctrls = self._model, self._frame_skip, self._datas, self._ctrls
-        for i in copies:
-            ctrls[i][:] = joint[i]
-            mujoco.mj_step(model, datas[i], nstep=n)
-            mujoco.mj_rnePostConstraint(model, datas[i])
+    def _step_copies(self, copies: slice, joint: np.ndarray) -> None:
+        model, n = self._model, self._frame_skip
+        for ctrl, data, row in zip(self._ctrls[copies], self._datas[copies], joint[copies]):
+            ctrl[:] = row
+            mujoco.mj_step(model, data, nstep=n)
+            mujoco.mj_rnePostConstraint(model, data)
 
     def _read_copy(self, i: int) -> None:
         for name, views in self._views_by_field.items():
