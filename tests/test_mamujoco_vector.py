@@ -130,7 +130,7 @@ def test_bad_actions_are_refused_before_any_copy_steps():
 
 @pytest.mark.parametrize("on_non_finite", ["raise", "reset"])
 def test_non_finite_rewards_raise_or_reset_the_copy(on_non_finite, monkeypatch):
-    from marl_lookahead.envs.vector import NonFiniteEnvError
+    from marl_lookahead.envs.checks import NonFiniteEnvError
 
     with ml.make_vec("mamujoco/HalfCheetah-2x3-v0", 3, seed=0, on_non_finite=on_non_finite) as vec:
         vec.reset()

@@ -13,7 +13,8 @@ from pettingzoo.test import parallel_api_test  # noqa: E402
 
 import marl_lookahead as ml  # noqa: E402
 from marl_lookahead.envs.smax import MAPS, SMAXEnv, SMAXVecEnv  # noqa: E402
-from marl_lookahead.envs.vector import NonFiniteEnvError, VecParallelEnv  # noqa: E402
+from marl_lookahead.envs.checks import NonFiniteEnvError  # noqa: E402
+from marl_lookahead.envs.vector import VecParallelEnv  # noqa: E402
 from stubs import assert_copy_matches  # noqa: E402
 
 MAX_STEPS = 16  # random play on 3m ends some episodes by a wipe-out, others at this time limit

@@ -23,7 +23,7 @@ from sb3_contrib.common.maskable.policies import MaskableActorCriticPolicy
 from stable_baselines3 import PPO
 from stable_baselines3.common.policies import ActorCriticPolicy
 
-from marl_lookahead.envs.vector import infos_have_action_masks
+from marl_lookahead.envs.checks import infos_have_action_masks
 
 SUPPORTED_ACTION_SPACES = (spaces.Box, spaces.Discrete)
 SHARED_HYPERPARAMETERS = ("gamma", "gae_lambda", "n_steps")

@@ -12,7 +12,8 @@ from gymnasium import spaces
 
 from marl_lookahead.algos.batched import BatchedActors
 from marl_lookahead.algos.policies import Agent, action_distribution, draw_actions
-from marl_lookahead.envs.vector import VecParallelEnv, make_vec
+from marl_lookahead.envs.contract import VectorEnv
+from marl_lookahead.envs.vector import make_vec
 
 
 @dataclass
@@ -120,7 +121,7 @@ def env_actions(models: Mapping[str, Agent], actions: Mapping[str, np.ndarray]) 
 
 
 class RolloutCollector:
-    """Steps a :class:`VecParallelEnv` with the agents' policies and records :class:`RolloutBatch` es.
+    """Steps a :class:`~marl_lookahead.envs.contract.VectorEnv` with the agents' policies and records :class:`RolloutBatch` es.
 
     Keeps the envs' current observations (and action masks, on masked envs) between calls (episodes
     continue across rollouts) and the returns and lengths of the episodes in progress. With a vector
@@ -131,7 +132,7 @@ class RolloutCollector:
     rounding, not bit for bit).
     """
 
-    def __init__(self, vec_env: VecParallelEnv, seed: int | None = None, batched_actors: bool = False) -> None:
+    def __init__(self, vec_env: VectorEnv, seed: int | None = None, batched_actors: bool = False) -> None:
         self.vec_env, self.batched_actors = vec_env, bool(batched_actors)
         self.reset(seed)
 

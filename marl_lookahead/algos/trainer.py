@@ -42,7 +42,9 @@ from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluat
 from marl_lookahead.algos.state import AGENT_CLASSES  # noqa: F401 (the demo and pretrained/ import it here)
 from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update, update_order
 from marl_lookahead.algos.utils import check_positive, timed
-from marl_lookahead.envs.vector import MAKE_VEC_BACKENDS, NonFiniteEnvError, VecParallelEnv, make_vec
+from marl_lookahead.envs.checks import NonFiniteEnvError
+from marl_lookahead.envs.contract import VectorEnv
+from marl_lookahead.envs.vector import MAKE_VEC_BACKENDS, make_vec
 
 LOG_FORMATS = ("stdout", "csv", "tensorboard", "json", "log")
 
@@ -189,7 +191,7 @@ class Trainer:
         if seed is not None:
             th.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
-        self.vec_env: VecParallelEnv = make_vec(
+        self.vec_env: VectorEnv = make_vec(
             env, self.n_envs, backend=vec_backend, seed=seed, step_timeout=step_timeout,
             on_non_finite=on_non_finite, envs_per_actor=envs_per_actor, on_worker_failure=on_worker_failure,
             **self.env_kwargs,
@@ -429,7 +431,7 @@ class Trainer:
         callback.init_callback(self)
         return callback
 
-    def get_env(self) -> VecParallelEnv:
+    def get_env(self) -> VectorEnv:
         """The training envs (what SB3 callbacks see as ``training_env``)."""
         return self.vec_env
 

@@ -291,7 +291,7 @@ def fit_logs(report: FitReport) -> Logs:
 
 
 class _NumpyTwin:
-    """A :class:`BatchedModelEnv` in the numpy layout of ``VecParallelEnv`` (what
+    """A :class:`BatchedModelEnv` in the numpy layout of a ``VectorEnv`` (what
     :class:`RolloutCollector` steps); keeps the mean ensemble disagreement of each step."""
 
     def __init__(self, twin: BatchedModelEnv) -> None:

@@ -8,9 +8,9 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from marl_lookahead.envs.checks import ON_NON_FINITE, NonFiniteChecks, batch_action
 from marl_lookahead.envs.smax.core import MAX_SEED, View, check_seed
 from marl_lookahead.envs.smax.env import SMAXEnv
-from marl_lookahead.envs.vector import ON_NON_FINITE, NonFiniteChecks, batch_action
 
 
 class SMAXVecEnv(NonFiniteChecks):
