@@ -16,14 +16,14 @@ from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, gae, pr
 
 trainer_module = importlib.import_module("marl_lookahead.algos.trainer")
 lookahead_module = importlib.import_module("marl_lookahead.algos.lookahead")
-update_module = importlib.import_module("marl_lookahead.algos.update")  # the package exports update()
+update_module = importlib.import_module("marl_lookahead.algos.update")
 TARGET = {"toy/TwoVariable-v0": 3.8, "toy/CookPurchaser-v0": 1.0}
 
 
 def record_updates(monkeypatch):
     """Wrap the trainer's psi: every call's batch, start / resulting policies (copies) and critic values."""
     calls = []
-    original = trainer_module.update
+    original = trainer_module.update_in_place
 
     def wrapped(start, critic, batch, config, rng, train_critic=True, order=None):
         call = dict(batch=copy.deepcopy(batch), config=config, train_critic=train_critic, order=order)
@@ -35,8 +35,8 @@ def record_updates(monkeypatch):
         calls.append(call)
         return new, stats
 
-    monkeypatch.setattr(trainer_module, "update", wrapped)  # the real pass
-    monkeypatch.setattr(lookahead_module, "update", wrapped)  # the lookahead pass
+    monkeypatch.setattr(trainer_module, "update_in_place", wrapped)  # the real pass
+    monkeypatch.setattr(lookahead_module, "update_in_place", wrapped)  # the lookahead pass
     return calls
 
 
@@ -155,7 +155,7 @@ def digest(trainer):
 
 @pytest.mark.parametrize("algo", ["mappo", "happo"])
 def test_lookahead_copy_never_changes_real_actors_critic_or_optimizers(monkeypatch, algo):
-    original = trainer_module.update
+    original = trainer_module.update_in_place
     checks = []
     with toy_trainer("toy/TwoVariable-v0", algo, lookahead=True) as trainer:
 
@@ -167,8 +167,8 @@ def test_lookahead_copy_never_changes_real_actors_critic_or_optimizers(monkeypat
                 checks.append(before == digest(trainer))
             return result
 
-        monkeypatch.setattr(trainer_module, "update", wrapped)
-        monkeypatch.setattr(lookahead_module, "update", wrapped)
+        monkeypatch.setattr(trainer_module, "update_in_place", wrapped)
+        monkeypatch.setattr(lookahead_module, "update_in_place", wrapped)
         trainer.learn(3 * trainer.n_envs)
     assert checks == [True, True]
 

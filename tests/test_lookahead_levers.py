@@ -35,7 +35,7 @@ def record(monkeypatch):
     """Every psi call of the lookahead pass and the real pass: its role, order, batch, start / result
     policies (copies), the start models' hyperparameters and the critic it read."""
     calls = []
-    original = trainer_module.update
+    original = trainer_module.update_in_place
 
     def wrapped(start, critic, batch, config, rng, train_critic=True, order=None):
         call = dict(lookahead=not train_critic, batch=copy.deepcopy(batch), critic=critic)
@@ -48,8 +48,8 @@ def record(monkeypatch):
         calls.append(call)
         return new, stats
 
-    monkeypatch.setattr(trainer_module, "update", wrapped)
-    monkeypatch.setattr(lookahead_module, "update", wrapped)
+    monkeypatch.setattr(trainer_module, "update_in_place", wrapped)
+    monkeypatch.setattr(lookahead_module, "update_in_place", wrapped)
     return calls
 
 

@@ -17,7 +17,7 @@ from marl_lookahead.algos import (
     Trainer,
     UpdateConfig,
     agent_models,
-    update,
+    update_in_place,
 )
 from marl_lookahead.algos.twin import _NumpyTwin
 from marl_lookahead.algos.rollout import RolloutCollector, sample_actions
@@ -166,7 +166,7 @@ def test_update_uses_the_stored_masks(algo):
     expected = hand_log_prob(models["agent_0"], *(x.numpy() for x in flat), mask.numpy())
     np.testing.assert_allclose(_log_prob(models["agent_0"], *flat, mask).numpy(), expected, atol=1e-5)
     critic, config = CentralCritic(3, net_arch=[8]), UpdateConfig(algo)
-    _, stats = update(models, critic, batch, config, np.random.default_rng(0))
+    _, stats = update_in_place(models, critic, batch, config, np.random.default_rng(0))
     # mu = start: start log-probs under the same masks as the behaviour's give a joint ratio of exactly 1
     assert stats.rho["mean"] == pytest.approx(1.0, abs=1e-6)
     assert stats.rho["max"] == pytest.approx(1.0, abs=1e-6)
@@ -177,7 +177,7 @@ def test_update_uses_the_stored_masks(algo):
         batch.state, batch.next_state, batch.reward, batch.terminated, batch.truncated,
     )  # fmt: skip
     with pytest.raises(ValueError, match="agent_0: a MaskablePPO model needs a batch with action masks"):
-        update(models, critic, bare, config, np.random.default_rng(0))
+        update_in_place(models, critic, bare, config, np.random.default_rng(0))
 
 
 def test_plain_ppo_on_a_masked_env_and_maskable_on_an_unmasked_env_are_rejected():

@@ -14,7 +14,7 @@ from marl_lookahead.algos import NonFiniteError, Trainer, agent_models
 from marl_lookahead.algos.policies import clone_models
 from marl_lookahead.algos.returns import vtrace
 from marl_lookahead.algos.rollout import RolloutCollector
-from marl_lookahead.algos.update import UpdateConfig, update
+from marl_lookahead.algos.update import UpdateConfig, update_in_place
 from marl_lookahead.checkpoint import verify_checkpoint
 from marl_lookahead.envs import register
 from marl_lookahead.envs.vector import make_vec
@@ -125,14 +125,14 @@ def test_collector_marks_reset_steps_invalid_and_update_ignores_them():
 
     def updated(reward):
         batch.reward[4, 1] = reward
-        policies, _ = update(clone_models(models), None, batch, UpdateConfig("ippo"), np.random.default_rng(0))
+        policies, _ = update_in_place(clone_models(models), None, batch, UpdateConfig("ippo"), np.random.default_rng(0))
         return [p.detach().clone() for m in policies.values() for p in m.policy.parameters()]
 
     assert all(th.equal(a, b) for a, b in zip(updated(0.0), updated(1e6)))  # the step is not learned from
 
     batch.valid[...] = False
     with pytest.raises(ValueError, match="all 16 steps of the batch are marked invalid"):
-        update(clone_models(models), None, batch, UpdateConfig("ippo"), np.random.default_rng(0))
+        update_in_place(clone_models(models), None, batch, UpdateConfig("ippo"), np.random.default_rng(0))
 
 
 def test_new_settings_are_saved_overridable_and_run_config_keys(tmp_path):

@@ -19,7 +19,7 @@ from marl_lookahead.algos import (
     agent_models,
     clone_models,
     gae,
-    update,
+    update_in_place,
     vtrace,
 )
 from marl_lookahead.algos.rollout import sample_actions
@@ -154,7 +154,7 @@ def test_mappo_on_policy_is_the_standard_clipped_objective(n_epochs):
     for agent, model in models.items():
         obs, actions, mu = flat(batch.agents[agent], model)
         expected[agent] = reference_step(model, obs, actions, mu, adv, 1.0, 1.0, n_epochs)
-    new, stats = update(models, critic, batch, UpdateConfig("mappo"), np.random.default_rng(0))
+    new, stats = update_in_place(models, critic, batch, UpdateConfig("mappo"), np.random.default_rng(0))
     assert new["agent_0"] is models["agent_0"]
     for agent in models:
         assert_same_actor(new[agent], expected[agent], atol=2e-6)
@@ -190,7 +190,7 @@ def test_single_agent_happo_equals_sb3_ppo_train():
     theirs.rollout_buffer = buffer
     theirs.set_logger(Logger(None, []))
     theirs.train()
-    update(models, critic, batch, UpdateConfig("happo"), np.random.default_rng(0))
+    update_in_place(models, critic, batch, UpdateConfig("happo"), np.random.default_rng(0))
     assert_same_actor(ours, theirs, atol=1e-5)
 
 
@@ -208,7 +208,7 @@ def test_happo_factor_is_product_of_preceding_updated_ratios(clip_around, factor
     cfg = UpdateConfig(
         "happo", fixed_order=True, clip_around=clip_around, is_clip=1.2, factor_clip=factor_clip
     )
-    _, stats = update(models, critic, batch, cfg, np.random.default_rng(0))
+    _, stats = update_in_place(models, critic, batch, cfg, np.random.default_rng(0))
     assert stats.order == ["agent_0", "agent_1", "agent_2"]
     log_factor = th.zeros(T * N_ENVS)
     for agent in stats.order:
@@ -235,9 +235,9 @@ def test_happo_draws_a_fresh_order_and_mappo_keeps_agents_order():
     models = make_models(n_agents=3)
     batch, critic = make_batch(models), make_critic()
     rng = np.random.default_rng(0)
-    orders = {tuple(update(models, critic, batch, UpdateConfig("happo"), rng)[1].order) for _ in range(6)}
+    orders = {tuple(update_in_place(models, critic, batch, UpdateConfig("happo"), rng)[1].order) for _ in range(6)}
     assert len(orders) > 1
-    assert update(models, critic, batch, UpdateConfig("mappo"), rng)[1].order == [
+    assert update_in_place(models, critic, batch, UpdateConfig("mappo"), rng)[1].order == [
         "agent_0",
         "agent_1",
         "agent_2",
@@ -253,7 +253,7 @@ def test_per_agent_hyperparameters_are_honoured():
     a1.clip_range = lambda progress: 0.1 * progress
     for model in models.values():
         model._current_progress_remaining = 0.25
-    _, stats = update(
+    _, stats = update_in_place(
         models, make_critic(), make_batch(models), UpdateConfig("mappo"), np.random.default_rng(0)
     )
     steps = {a: {int(s["step"]) for s in m.policy.optimizer.state.values()} for a, m in models.items()}
@@ -267,7 +267,7 @@ def test_zero_learning_rate_agent_does_not_move():
     models = make_models(n_agents=2)
     models["agent_1"].lr_schedule = lambda _: 0.0
     before = copy.deepcopy(actor_params(models["agent_1"]))
-    update(models, make_critic(), make_batch(models), UpdateConfig("happo"), np.random.default_rng(0))
+    update_in_place(models, make_critic(), make_batch(models), UpdateConfig("happo"), np.random.default_rng(0))
     for key, value in before.items():
         assert th.equal(value, actor_params(models["agent_1"])[key])
 
@@ -283,7 +283,7 @@ def test_throwaway_copy_leaves_real_actors_and_critic_untouched():
         critic.optimizer,
     )
     clones = clone_models(models)
-    new, _ = update(
+    new, _ = update_in_place(
         clones, critic, batch, UpdateConfig("happo"), np.random.default_rng(0), train_critic=False
     )
     assert (
@@ -304,12 +304,12 @@ def test_discrete_actions_and_ippo_value_heads():
     assert batch.agents["agent_0"].actions.dtype == np.int64
     value_before = copy.deepcopy(models["agent_0"].policy.value_net.state_dict())
     with pytest.raises(ValueError, match="algo='ippo' needs no critic"):
-        update(models, make_critic(), batch, UpdateConfig("ippo"), np.random.default_rng(0))
-    _, stats = update(models, None, batch, UpdateConfig("ippo"), np.random.default_rng(0))
+        update_in_place(models, make_critic(), batch, UpdateConfig("ippo"), np.random.default_rng(0))
+    _, stats = update_in_place(models, None, batch, UpdateConfig("ippo"), np.random.default_rng(0))
     assert not th.equal(value_before["weight"], models["agent_0"].policy.value_net.weight)
     assert np.isfinite(stats.critic["loss"]) and "value_loss" in stats.agents["agent_1"]
     with pytest.raises(ValueError, match="algo='mappo' needs a critic"):
-        update(models, None, batch, UpdateConfig("mappo"), np.random.default_rng(0))
+        update_in_place(models, None, batch, UpdateConfig("mappo"), np.random.default_rng(0))
 
 
 def test_non_finite_loss_names_the_agent():
@@ -317,7 +317,7 @@ def test_non_finite_loss_names_the_agent():
     batch = make_batch(models)
     batch.reward[0, 0] = np.nan
     with pytest.raises(NonFiniteError, match="agent_0: the actor loss is nan") as info:
-        update(
+        update_in_place(
             models, make_critic(), batch, UpdateConfig("happo", fixed_order=True), np.random.default_rng(0)
         )
     assert info.value.agent == "agent_0"
@@ -340,10 +340,10 @@ def test_off_policy_options_run_and_report_rho():
     models = make_models(n_agents=2)
     batch = make_batch(models, behaviour_noise=0.5)
     cfg = UpdateConfig("mappo", advantage="lambda", rho_bar=2.0, c_bar=0.5, is_clip=3.0)
-    _, stats = update(models, make_critic(), batch, cfg, np.random.default_rng(0))
+    _, stats = update_in_place(models, make_critic(), batch, cfg, np.random.default_rng(0))
     assert stats.rho["max"] > 2.0 and 0 < stats.rho["truncated_fraction"] < 1
     assert 1.0 < stats.agents["agent_0"]["weight_max"] <= 3.0
-    _, exact = update(
+    _, exact = update_in_place(
         make_models(n_agents=2), make_critic(), batch, UpdateConfig("mappo"), np.random.default_rng(0)
     )
     assert exact.agents["agent_0"]["weight_max"] > 2.0  # is_clip=None keeps the exact ratio start_i / mu_i
@@ -353,5 +353,5 @@ def test_ippo_without_critic_training_leaves_value_heads_alone():
     models = make_models(n_agents=2, discrete=True)
     before = copy.deepcopy(models["agent_1"].policy.value_net.state_dict())
     rng = np.random.default_rng(0)
-    _, stats = update(models, None, make_batch(models), UpdateConfig("ippo"), rng, train_critic=False)
+    _, stats = update_in_place(models, None, make_batch(models), UpdateConfig("ippo"), rng, train_critic=False)
     assert th.equal(before["weight"], models["agent_1"].policy.value_net.weight) and stats.critic == {}

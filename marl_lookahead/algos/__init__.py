@@ -8,7 +8,7 @@ from marl_lookahead.algos.presets import preset_envs, presets
 from marl_lookahead.algos.returns import gae, vtrace
 from marl_lookahead.algos.rollout import AgentBatch, RolloutBatch, RolloutCollector, evaluate_policies
 from marl_lookahead.algos.trainer import Trainer
-from marl_lookahead.algos.update import NonFiniteError, UpdateConfig, UpdateStats, update
+from marl_lookahead.algos.update import NonFiniteError, UpdateConfig, UpdateStats, update_in_place
 
 __all__ = [
     "AgentBatch",
@@ -28,6 +28,6 @@ __all__ = [
     "gae",
     "preset_envs",
     "presets",
-    "update",
+    "update_in_place",
     "vtrace",
 ]

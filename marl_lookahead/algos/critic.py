@@ -12,7 +12,7 @@ from torch import nn
 
 from marl_lookahead.algos.utils import check_positive, minibatches
 
-ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
+ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}  # also the presets' activation_fn
 
 
 class ValueNorm(nn.Module):

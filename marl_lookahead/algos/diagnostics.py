@@ -28,7 +28,7 @@ from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.lookahead import action_distributions, mean_kl
 from marl_lookahead.algos.policies import Agent, clone_models
 from marl_lookahead.algos.rollout import AgentBatch, RolloutBatch
-from marl_lookahead.algos.update import UpdateConfig, update
+from marl_lookahead.algos.update import UpdateConfig, update_in_place
 
 Steps = dict[str, th.Tensor]  # {agent: (N, D) displacement rows}
 
@@ -130,7 +130,7 @@ class Diagnostics:
         ``batch``; call before the real update (they read the critic, never fit it)."""
         halves = split_by_env(batch)
         return tuple(
-            update(clone_models(start), critic, half, config, self.rng, train_critic=False, order=order)[0]
+            update_in_place(clone_models(start), critic, half, config, self.rng, train_critic=False, order=order)[0]
             for half in halves
         )  # type: ignore[return-value]
 

@@ -29,7 +29,7 @@ from marl_lookahead.algos.policies import Agent, action_distribution, clone_mode
 from marl_lookahead.algos.returns import ADVANTAGE_MODES
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, flatten
 from marl_lookahead.algos.twin import LearnedTwin, Logs, OracleTwin, Twin
-from marl_lookahead.algos.update import CLIP_AROUND, UpdateConfig, UpdateStats, fit_critic, update
+from marl_lookahead.algos.update import CLIP_AROUND, UpdateConfig, UpdateStats, fit_critic, update_in_place
 from marl_lookahead.algos.utils import check_positive, timed
 
 MODELS = ("learned", "oracle")
@@ -304,7 +304,9 @@ class Lookahead:
                     reader = copy.deepcopy(critic)
                     logs["lookahead_critic_loss"] = fit_critic(start, reader, batch, config, rng)["loss"]
                 clones = self._clones(start, batch.size)
-                member, member_stats = update(clones, reader, batch, config, rng, train_critic=False, order=order)
+                member, member_stats = update_in_place(
+                    clones, reader, batch, config, rng, train_critic=False, order=order
+                )
             members.append(member)
             stats = stats or member_stats
         return average_policies(members), stats, logs
@@ -352,13 +354,13 @@ class Lookahead:
         return mu, {"scale": alpha}
 
     # ------------------------------------------------------------------ checkpoints
-    def save(self, folder: Path) -> None:
-        """Write the "auto" scale's EMA (JSON) and the twin's files."""
+    def write(self, folder: Path) -> None:
+        """Write the "auto" scale's EMA (JSON) and the twin's files into a checkpoint folder."""
         (folder / SCALE_FILE).write_text(json.dumps(self.scale_state))
         self.twin.write(folder)
 
-    def load(self, folder: Path) -> None:
-        """Restore :meth:`save`'s files into this (freshly built) lookahead (a checkpoint from before
+    def read(self, folder: Path) -> None:
+        """Restore :meth:`write`'s files into this (freshly built) lookahead (a checkpoint from before
         the "auto" scale existed has no scale file: the EMA starts afresh)."""
         if (folder / SCALE_FILE).is_file():
             self.scale_state = json.loads((folder / SCALE_FILE).read_text())

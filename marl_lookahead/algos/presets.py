@@ -8,12 +8,11 @@ from importlib import resources
 from typing import Any
 
 import yaml
-from torch import nn
 
+from marl_lookahead.algos.critic import ACTIVATIONS
 from marl_lookahead.algos.update import ALGOS
 
 CONFIG_FILES = ("mamujoco.yaml", "toy.yaml", "discrete.yaml")
-_ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
 
 def presets(env_id: str, algo: str = "happo", regime: str | None = None) -> dict[str, dict[str, Any]]:
@@ -44,7 +43,7 @@ def presets(env_id: str, algo: str = "happo", regime: str | None = None) -> dict
     preset["trainer"]["algo"] = algo
     policy_kwargs = preset["ppo"].get("policy_kwargs", {})
     if "activation_fn" in policy_kwargs:
-        policy_kwargs["activation_fn"] = _ACTIVATIONS[policy_kwargs["activation_fn"]]
+        policy_kwargs["activation_fn"] = ACTIVATIONS[policy_kwargs["activation_fn"]]
     return preset
 
 

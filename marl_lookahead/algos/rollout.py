@@ -121,7 +121,8 @@ def env_actions(models: Mapping[str, Agent], actions: Mapping[str, np.ndarray]) 
 
 
 class RolloutCollector:
-    """Steps a :class:`~marl_lookahead.envs.contract.VectorEnv` with the agents' policies and records :class:`RolloutBatch` es.
+    """Steps a vector env (:class:`~marl_lookahead.envs.contract.VectorEnv`) with the agents' policies
+    and records :class:`RolloutBatch` es.
 
     Keeps the envs' current observations (and action masks, on masked envs) between calls (episodes
     continue across rollouts) and the returns and lengths of the episodes in progress. With a vector

@@ -79,7 +79,7 @@ def trainer_parts(trainer: Trainer) -> list[Part]:
         ))  # fmt: skip
     if trainer.lookahead is not None:
         look = trainer.lookahead
-        parts.append(Part("lookahead", look.state_dict, look.load_state_dict, write=look.save, read=look.load))
+        parts.append(Part("lookahead", look.state_dict, look.load_state_dict, write=look.write, read=look.read))
     parts += [_counters(trainer), _envs(trainer), _rngs(trainer)]
     return parts
 

@@ -40,7 +40,7 @@ from marl_lookahead.algos.policies import (
 )
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
 from marl_lookahead.algos.state import AGENT_CLASSES  # noqa: F401 (the demo and pretrained/ import it here)
-from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update, update_order
+from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update_in_place, update_order
 from marl_lookahead.algos.utils import check_positive, timed
 from marl_lookahead.envs.checks import NonFiniteEnvError
 from marl_lookahead.envs.contract import VectorEnv
@@ -390,7 +390,7 @@ class Trainer:
             with timed(stats.times, "diagnostics"):  # throw-away updates on the two halves, own RNG
                 halves = diagnostics.floor_policies(self.models, self.critic, batch, config, order)
         with timed(stats.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
-            self.models, stats.update = update(self.models, self.critic, batch, config, self.rng, order=order)
+            self.models, stats.update = update_in_place(self.models, self.critic, batch, config, self.rng, order=order)
         if self.lookahead is not None:
             stats.lookahead.update(self.lookahead.twin.add(batch, self.models))
         if lookahead is not None:
@@ -451,7 +451,7 @@ class Trainer:
                 outside = (part.actions < space.low) | (part.actions > space.high)
                 log(f"rollout/{agent}/clipped_action_fraction", float(outside.mean()))
         elapsed = max(time.perf_counter() - start_time, 1e-9)
-        if getattr(self.vec_env, "backend", None) == "ray":  # env actors restarted so far (their lost steps are left out)
+        if getattr(self.vec_env, "backend", None) == "ray":  # env actors restarted so far (lost steps left out)
             log("rollout/worker_restarts", self.vec_env.worker_restarts)
         if self.on_non_finite == "reset":  # env copies reset in this rollout for NaN/inf numbers
             log("rollout/non_finite_resets", int((~batch.valid).sum()))

@@ -113,7 +113,7 @@ class UpdateStats:
     rho: dict[str, float] = field(default_factory=dict)
 
 
-def update(
+def update_in_place(
     start_policies: Mapping[str, Agent],
     critic: CentralCritic | None,
     batch: RolloutBatch,
