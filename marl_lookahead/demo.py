@@ -99,7 +99,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
     print(f"Figure 3 plot: {fig3.png}")
     print(f"HalfCheetah evaluations: {curves}; runs: {out / 'hc-happo'}, {out / 'hc-lookahead-happo'}; "
           f"table: {summary}")
-    print(f"video: {gif}" if gif is not None else f"video: none ({problem})")
+    print(f"video: {gif}" if gif is not None else "video: none (no headless GL; see the line above)")
     print(f"next: marl-lookahead eval {out / 'hc-lookahead-happo' / 'seed-0'} --episodes 5 --video hc.gif")
     return {"figure3": fig3.ratios, "halfcheetah": rows, "gif": None if gif is None else str(gif)}
 
