@@ -40,7 +40,7 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
-import torch
+import torch as th
 from torch import nn
 from torch.nn import functional as F
 
@@ -100,9 +100,9 @@ class ModelStep:
     """One predicted step for B rows: next states (B, S) in the input dtype, rewards (B,) and the
     ensemble disagreement (B,)."""
 
-    next_states: torch.Tensor
-    rewards: torch.Tensor
-    disagreement: torch.Tensor
+    next_states: th.Tensor
+    rewards: th.Tensor
+    disagreement: th.Tensor
 
 
 class _DynamicsModule(nn.Module):
@@ -114,7 +114,7 @@ class _DynamicsModule(nn.Module):
         hidden: Sequence[int],
         termination_hidden: Sequence[int] | None,
         reward_head: str,
-        generator: torch.Generator,
+        generator: th.Generator,
     ) -> None:
         super().__init__()
         s = signature.state_dim
@@ -130,9 +130,9 @@ class _DynamicsModule(nn.Module):
         self.state_norm = Normalizer((s,))
         self.target_norm = Normalizer((targets,), constant_scale=1e-6)
         for name in ("state_low", "state_high"):
-            self.register_buffer(name, torch.zeros(s))
-        self.register_buffer("elites", torch.arange(elites))
-        self.register_buffer("fitted", torch.tensor(False))
+            self.register_buffer(name, th.zeros(s))
+        self.register_buffer("elites", th.arange(elites))
+        self.register_buffer("fitted", th.tensor(False))
 
 
 class DynamicsEnsemble(Trainable):
@@ -179,11 +179,11 @@ class DynamicsEnsemble(Trainable):
             "seed": seed,
         }
         self.signature = signature
-        self.generator = torch.Generator().manual_seed(seed)
+        self.generator = th.Generator().manual_seed(seed)
         self.net = _DynamicsModule(
             signature, members, elites, hidden, termination_hidden, reward_head, self.generator
         )
-        self.optimizer = torch.optim.AdamW(self.net.parameters(), lr=lr, weight_decay=weight_decay)
+        self.optimizer = th.optim.AdamW(self.net.parameters(), lr=lr, weight_decay=weight_decay)
         self.projection = (
             None
             if projection_hidden is None
@@ -238,16 +238,16 @@ class DynamicsEnsemble(Trainable):
         self.signature.require_same(buffer.signature, "the buffer", "the dynamics ensemble")
         started = time.perf_counter()
         data = buffer.all()
-        states, next_states = torch.as_tensor(data.state), torch.as_tensor(data.next_state)
-        inputs = torch.cat([states, self.signature.encode_actions(data.actions, len(data))], dim=1)
-        true_rewards = torch.as_tensor(data.reward)
+        states, next_states = th.as_tensor(data.state), th.as_tensor(data.next_state)
+        inputs = th.cat([states, self.signature.encode_actions(data.actions, len(data))], dim=1)
+        true_rewards = th.as_tensor(data.reward)
         net = self.net
         targets = next_states - states
         if net.reward is None:
-            targets = torch.cat([targets, true_rewards[:, None]], dim=1)
+            targets = th.cat([targets, true_rewards[:, None]], dim=1)
         net.input_norm.fit(inputs)
         net.target_norm.fit(targets)
-        seen = torch.cat([states, next_states])
+        seen = th.cat([states, next_states])
         net.state_norm.fit(seen)
         net.state_low.copy_(seen.min(0).values)
         net.state_high.copy_(seen.max(0).values)
@@ -258,7 +258,7 @@ class DynamicsEnsemble(Trainable):
 
         beta = self.config["nll_beta"]
 
-        def nll(rows: torch.Tensor, beta: float = 0.0) -> torch.Tensor:
+        def nll(rows: th.Tensor, beta: float = 0.0) -> th.Tensor:
             batch = x[rows] if rows.dim() == 2 else x[rows].expand(members, -1, -1)
             return gaussian_nll(*net.gaussian(batch), y[rows], beta=beta)
 
@@ -269,10 +269,10 @@ class DynamicsEnsemble(Trainable):
             lambda: nll(hold),
             *budget,
         )
-        with torch.no_grad():
+        with th.no_grad():
             mean, _ = net.gaussian(x[hold].expand(members, -1, -1))
             member_mse = ((mean - y[hold]) ** 2).mean(dim=(1, 2))
-            elites = torch.argsort(member_mse)[: self.config["elites"]]
+            elites = th.argsort(member_mse)[: self.config["elites"]]
             net.elites.copy_(elites)
             prediction = mean[elites].mean(0)
             s = self.signature.state_dim
@@ -285,7 +285,7 @@ class DynamicsEnsemble(Trainable):
         accuracy = None
         if net.termination is not None:
             accuracy = self._fit_termination(
-                net.state_norm(next_states), torch.as_tensor(data.terminated), train, hold, budget
+                net.state_norm(next_states), th.as_tensor(data.terminated), train, hold, budget
             )
         net.fitted.fill_(True)
         projection = None
@@ -309,14 +309,14 @@ class DynamicsEnsemble(Trainable):
         )
 
     def _fit_reward(
-        self, x: torch.Tensor, rewards: torch.Tensor, train: torch.Tensor, hold: torch.Tensor, budget: tuple
-    ) -> torch.Tensor:
+        self, x: th.Tensor, rewards: th.Tensor, train: th.Tensor, hold: th.Tensor, budget: tuple
+    ) -> th.Tensor:
         """Fit the two-hot reward classifiers on normalized inputs ``x`` (N, in) and raw rewards (N,);
         returns the elites' mean prediction on the holdout rows (H,)."""
         head, members = self.net.reward, self.net.gaussian.members
         targets = head.two_hot(rewards)
 
-        def cross_entropy(rows: torch.Tensor) -> torch.Tensor:
+        def cross_entropy(rows: th.Tensor) -> th.Tensor:
             batch = x[rows] if rows.dim() == 2 else x[rows].expand(members, -1, -1)
             return head.cross_entropy(head(batch), targets[rows])
 
@@ -327,23 +327,23 @@ class DynamicsEnsemble(Trainable):
             lambda: cross_entropy(hold),
             *budget,
         )
-        with torch.no_grad():
+        with th.no_grad():
             elites = self.net.elites
             return head.expected(head(x[hold].expand(len(elites), -1, -1), elites)).mean(0)
 
     def _fit_termination(
         self,
-        z: torch.Tensor,
-        terminated: torch.Tensor,
-        train: torch.Tensor,
-        hold: torch.Tensor,
+        z: th.Tensor,
+        terminated: th.Tensor,
+        train: th.Tensor,
+        hold: th.Tensor,
         budget: tuple,
     ) -> float:
         """Fit the termination classifiers on normalized next states ``z``; returns holdout accuracy."""
-        head, labels = self.net.termination, terminated.to(torch.float32)
+        head, labels = self.net.termination, terminated.to(th.float32)
         members = self.net.gaussian.members
 
-        def bce(rows: torch.Tensor) -> torch.Tensor:
+        def bce(rows: th.Tensor) -> th.Tensor:
             rows = rows if rows.dim() == 2 else rows.expand(members, -1)
             logits = head(z[rows])[..., 0]
             return F.binary_cross_entropy_with_logits(logits, labels[rows], reduction="none").mean(-1)
@@ -351,17 +351,17 @@ class DynamicsEnsemble(Trainable):
         train_members(
             list(head.parameters()), self.optimizer, lambda idx: bce(train[idx]), lambda: bce(hold), *budget
         )
-        with torch.no_grad():
-            predicted = torch.sigmoid(head(z[hold].expand(members, -1, -1))[..., 0]).mean(0) > 0.5
+        with th.no_grad():
+            predicted = th.sigmoid(head(z[hold].expand(members, -1, -1))[..., 0]).mean(0) > 0.5
         return float((predicted == terminated[hold]).float().mean())
 
-    @torch.no_grad()
+    @th.no_grad()
     def step(
         self,
-        states: torch.Tensor,
-        actions: torch.Tensor,
+        states: th.Tensor,
+        actions: th.Tensor,
         sample: bool = True,
-        generator: torch.Generator | None = None,
+        generator: th.Generator | None = None,
     ) -> ModelStep:
         """Predict one step from states (B, S) and encoded joint actions (B, A) (see
         :meth:`EnvSignature.encode_actions`). ``sample=True``: each row uses one elite drawn at random
@@ -371,44 +371,44 @@ class DynamicsEnsemble(Trainable):
         self.require_fitted()
         net = self.net
         elites = net.elites
-        x = net.input_norm(torch.cat([states.to(torch.float32), actions], dim=1))
+        x = net.input_norm(th.cat([states.to(th.float32), actions], dim=1))
         members = x.expand(len(elites), -1, -1)
         mean, logvar = net.gaussian(members, elites)
         # two-hot head: each elite's expected reward (E', B)
         expected = None if net.reward is None else net.reward.expected(net.reward(members, elites))
         if sample:
-            rows = torch.arange(len(x))
-            pick = torch.randint(len(elites), (len(x),), generator=generator)
-            noise = torch.randn(mean.shape[1:], generator=generator)
-            z = mean[pick, rows] + torch.exp(0.5 * logvar[pick, rows]) * noise
+            rows = th.arange(len(x))
+            pick = th.randint(len(elites), (len(x),), generator=generator)
+            noise = th.randn(mean.shape[1:], generator=generator)
+            z = mean[pick, rows] + th.exp(0.5 * logvar[pick, rows]) * noise
             rewards = None if expected is None else expected[pick, rows]
         else:
             z = mean.mean(0)
             rewards = None if expected is None else expected.mean(0)
-        disagreement = ((mean - mean.mean(0)) ** 2).mean(dim=(0, 2)).sqrt()  # torch.var is slow on CPU here
+        disagreement = ((mean - mean.mean(0)) ** 2).mean(dim=(0, 2)).sqrt()  # th.var is slow on CPU here
         delta = net.target_norm.inverse(z)
         s = self.signature.state_dim
         rewards = delta[:, s] if rewards is None else rewards
         return ModelStep(states + delta[:, :s].to(states.dtype), rewards, disagreement)
 
-    @torch.no_grad()
-    def is_terminal(self, states: torch.Tensor) -> torch.Tensor:
+    @th.no_grad()
+    def is_terminal(self, states: th.Tensor) -> th.Tensor:
         """Learned termination of states (B, S): the members' mean probability > 0.5, bool (B,)."""
         self.require_fitted()
         if self.net.termination is None:
             raise RuntimeError("this ensemble has no termination classifiers (termination_hidden=None)")
-        z = self.net.state_norm(states.to(torch.float32))
+        z = self.net.state_norm(states.to(th.float32))
         logits = self.net.termination(z.expand(self.net.gaussian.members, -1, -1))[..., 0]
-        return torch.sigmoid(logits).mean(0) > 0.5
+        return th.sigmoid(logits).mean(0) > 0.5
 
     def predict(
-        self, states: Any, actions: Any, sample: bool = True, generator: torch.Generator | None = None
+        self, states: Any, actions: Any, sample: bool = True, generator: th.Generator | None = None
     ) -> tuple[Any, Any, Any]:
         """``(next_states (B, S), rewards (B,), disagreement (B,))`` for ``states`` (B, S) and
         ``actions`` ``{agent: (B, act_dim)}`` (Discrete: ``(B,)``); numpy in gives numpy out."""
         self.require_fitted()
         as_numpy = isinstance(states, np.ndarray)
-        states = torch.as_tensor(states)
+        states = th.as_tensor(states)
         if states.dim() != 2 or states.shape[1] != self.signature.state_dim:
             raise ValueError(
                 f"states must have shape (B, {self.signature.state_dim}), got {tuple(states.shape)}"
@@ -417,7 +417,7 @@ class DynamicsEnsemble(Trainable):
         result = (out.next_states, out.rewards, out.disagreement)
         return tuple(t.numpy() for t in result) if as_numpy else result
 
-    def state_range(self, margin: float) -> tuple[torch.Tensor, torch.Tensor]:
+    def state_range(self, margin: float) -> tuple[th.Tensor, th.Tensor]:
         """The range of states seen in the last fit, widened by ``margin`` times its width each side."""
         self.require_fitted()
         width = self.net.state_high - self.net.state_low
@@ -436,11 +436,11 @@ class DynamicsEnsemble(Trainable):
             self.projection.load_state_dict(state["projection"])
 
 
-def _reward_quality(predicted: torch.Tensor, true: torch.Tensor) -> dict[str, Any]:
+def _reward_quality(predicted: th.Tensor, true: th.Tensor) -> dict[str, Any]:
     """The reward fields of :class:`FitReport` for predicted and true holdout rewards (H,)."""
     spread = float(((true - true.mean()) ** 2).sum())
     nonzero = true != 0
-    hits = (torch.sign(predicted) == torch.sign(true)) & (predicted.abs() >= 0.5 * true.abs())
+    hits = (th.sign(predicted) == th.sign(true)) & (predicted.abs() >= 0.5 * true.abs())
     nan = float("nan")
     return {
         "reward_r2": float(1 - ((predicted - true) ** 2).sum() / spread) if spread > 1e-12 else nan,

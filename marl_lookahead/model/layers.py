@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
-import torch
+import torch as th
 from torch import nn
 from torch.nn import functional as F
 
@@ -19,23 +19,23 @@ from torch.nn import functional as F
 class EnsembleLinear(nn.Module):
     """``E`` independent affine maps: ``(E, B, in) -> (E, B, out)``."""
 
-    def __init__(self, members: int, in_features: int, out_features: int, generator: torch.Generator) -> None:
+    def __init__(self, members: int, in_features: int, out_features: int, generator: th.Generator) -> None:
         super().__init__()
         bound = 1.0 / math.sqrt(in_features)
         self.weight = nn.Parameter(_uniform((members, in_features, out_features), bound, generator))
         self.bias = nn.Parameter(_uniform((members, 1, out_features), bound, generator))
 
-    def forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
         if members is None:
-            return torch.baddbmm(self.bias, x, self.weight)
-        return torch.baddbmm(self.bias[members], x, self.weight[members])
+            return th.baddbmm(self.bias, x, self.weight)
+        return th.baddbmm(self.bias[members], x, self.weight[members])
 
 
 class EnsembleMLP(nn.Module):
     """``E`` MLPs with SiLU activations: ``(E', B, in) -> (E', B, out)`` for all members or a subset."""
 
     def __init__(
-        self, members: int, in_dim: int, out_dim: int, hidden: Sequence[int], generator: torch.Generator
+        self, members: int, in_dim: int, out_dim: int, hidden: Sequence[int], generator: th.Generator
     ) -> None:
         super().__init__()
         sizes = [in_dim, *hidden, out_dim]
@@ -43,7 +43,7 @@ class EnsembleMLP(nn.Module):
             EnsembleLinear(members, a, b, generator) for a, b in zip(sizes[:-1], sizes[1:])
         )
 
-    def forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
         for layer in self.layers[:-1]:
             x = F.silu(layer(x, members))
         return self.layers[-1](x, members)
@@ -58,20 +58,20 @@ class GaussianEnsemble(nn.Module):
     """
 
     def __init__(
-        self, members: int, in_dim: int, out_dim: int, hidden: Sequence[int], generator: torch.Generator
+        self, members: int, in_dim: int, out_dim: int, hidden: Sequence[int], generator: th.Generator
     ) -> None:
         super().__init__()
         self.mlp = EnsembleMLP(members, in_dim, 2 * out_dim, hidden, generator)
-        self.max_logvar = nn.Parameter(torch.full((members, 1, out_dim), 0.5))
-        self.min_logvar = nn.Parameter(torch.full((members, 1, out_dim), -10.0))
+        self.max_logvar = nn.Parameter(th.full((members, 1, out_dim), 0.5))
+        self.min_logvar = nn.Parameter(th.full((members, 1, out_dim), -10.0))
 
     @property
     def members(self) -> int:
         return self.max_logvar.shape[0]
 
     def forward(
-        self, x: torch.Tensor, members: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        self, x: th.Tensor, members: th.Tensor | None = None
+    ) -> tuple[th.Tensor, th.Tensor]:
         """``x`` (E', B, in) for all members or the ``members`` subset -> mean, logvar (E', B, out)."""
         mean, raw = self.mlp(x, members).chunk(2, dim=-1)
         low = self.min_logvar if members is None else self.min_logvar[members]
@@ -79,7 +79,7 @@ class GaussianEnsemble(nn.Module):
         logvar = high - F.softplus(high - raw)
         return mean, low + F.softplus(logvar - low)
 
-    def bound_penalty(self) -> torch.Tensor:
+    def bound_penalty(self) -> th.Tensor:
         """Per-member ``sum(max_logvar) - sum(min_logvar)``: (E,)."""
         return (self.max_logvar - self.min_logvar).sum(dim=(1, 2))
 
@@ -97,56 +97,56 @@ class TwoHotEnsemble(nn.Module):
     """
 
     def __init__(
-        self, members: int, in_dim: int, hidden: Sequence[int], generator: torch.Generator, bins: int = 255
+        self, members: int, in_dim: int, hidden: Sequence[int], generator: th.Generator, bins: int = 255
     ) -> None:
         super().__init__()
         self.mlp = EnsembleMLP(members, in_dim, bins, hidden, generator)
-        with torch.no_grad():
+        with th.no_grad():
             self.mlp.layers[-1].weight.zero_()
             self.mlp.layers[-1].bias.zero_()
-        self.register_buffer("bins", torch.linspace(-20.0, 20.0, bins), persistent=False)
+        self.register_buffer("bins", th.linspace(-20.0, 20.0, bins), persistent=False)
 
-    def forward(self, x: torch.Tensor, members: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
         """``x`` (E', B, in) for all members or the ``members`` subset -> logits (E', B, bins)."""
         return self.mlp(x, members)
 
-    def two_hot(self, rewards: torch.Tensor) -> torch.Tensor:
+    def two_hot(self, rewards: th.Tensor) -> th.Tensor:
         """Rewards (B,) -> two-hot targets (B, bins) whose bin-weighted mean is ``symlog(r)``."""
-        y = symlog(rewards.to(torch.float32)).clamp(float(self.bins[0]), float(self.bins[-1]))
-        upper = torch.searchsorted(self.bins, y).clamp(1, len(self.bins) - 1)
+        y = symlog(rewards.to(th.float32)).clamp(float(self.bins[0]), float(self.bins[-1]))
+        upper = th.searchsorted(self.bins, y).clamp(1, len(self.bins) - 1)
         low, high = self.bins[upper - 1], self.bins[upper]
         weight = ((y - low) / (high - low))[:, None]
-        target = torch.zeros(len(y), len(self.bins))
+        target = th.zeros(len(y), len(self.bins))
         target.scatter_(1, (upper - 1)[:, None], 1.0 - weight)
         target.scatter_add_(1, upper[:, None], weight)
         return target
 
-    def cross_entropy(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    def cross_entropy(self, logits: th.Tensor, target: th.Tensor) -> th.Tensor:
         """Per-member mean cross-entropy of logits (E, B, bins) against targets (B or E x B, bins): (E,)."""
         return -(target * F.log_softmax(logits, dim=-1)).sum(-1).mean(-1)
 
-    def expected(self, logits: torch.Tensor) -> torch.Tensor:
+    def expected(self, logits: th.Tensor) -> th.Tensor:
         """Logits (..., bins) -> predicted rewards (...): ``symexp`` of the expected bin."""
         return symexp((F.softmax(logits, dim=-1) * self.bins).sum(-1))
 
 
-def symlog(x: torch.Tensor) -> torch.Tensor:
+def symlog(x: th.Tensor) -> th.Tensor:
     """``sign(x) log(1 + |x|)``, elementwise."""
-    return torch.sign(x) * torch.log1p(x.abs())
+    return th.sign(x) * th.log1p(x.abs())
 
 
-def symexp(x: torch.Tensor) -> torch.Tensor:
+def symexp(x: th.Tensor) -> th.Tensor:
     """The inverse of :func:`symlog`: ``sign(x) (exp(|x|) - 1)``, elementwise."""
-    return torch.sign(x) * torch.expm1(x.abs())
+    return th.sign(x) * th.expm1(x.abs())
 
 
 def gaussian_nll(
-    mean: torch.Tensor,
-    logvar: torch.Tensor,
-    target: torch.Tensor,
-    mask: torch.Tensor | None = None,
+    mean: th.Tensor,
+    logvar: th.Tensor,
+    target: th.Tensor,
+    mask: th.Tensor | None = None,
     beta: float = 0.0,
-) -> torch.Tensor:
+) -> th.Tensor:
     """Per-member Gaussian negative log-likelihood (constant dropped): sum over dims, mean over the batch.
 
     ``mean``, ``logvar`` (E, B, D); ``target`` broadcastable to them; ``mask`` (..., D) of 0/1 selects dims.
@@ -155,9 +155,9 @@ def gaussian_nll(
     in the gradient (the "beta-NLL" of Seitzer et al., 2022): the minimizers stay those of the NLL, but
     dims the model can predict almost exactly no longer swamp the gradient of the others.
     """
-    per_dim = 0.5 * ((target - mean) ** 2 * torch.exp(-logvar) + logvar)
+    per_dim = 0.5 * ((target - mean) ** 2 * th.exp(-logvar) + logvar)
     if beta:
-        per_dim = per_dim * torch.exp(beta * logvar.detach())
+        per_dim = per_dim * th.exp(beta * logvar.detach())
     if mask is not None:
         per_dim = per_dim * mask
     return per_dim.sum(-1).mean(-1)
@@ -174,20 +174,20 @@ class Normalizer(nn.Module):
     def __init__(self, shape: Sequence[int], constant_scale: float = 1.0) -> None:
         super().__init__()
         self.constant_scale = constant_scale
-        self.register_buffer("mean", torch.zeros(*shape))
-        self.register_buffer("std", torch.ones(*shape))
+        self.register_buffer("mean", th.zeros(*shape))
+        self.register_buffer("std", th.ones(*shape))
 
-    def fit(self, data: torch.Tensor, dims: int | tuple[int, ...] = 0) -> None:
+    def fit(self, data: th.Tensor, dims: int | tuple[int, ...] = 0) -> None:
         self.mean.copy_(data.mean(dims, keepdim=True).reshape(self.mean.shape))
         std = data.std(dims, unbiased=False, keepdim=True).reshape(self.std.shape)
-        self.std.copy_(torch.where(std < 1e-6, torch.full_like(std, self.constant_scale), std))
+        self.std.copy_(th.where(std < 1e-6, th.full_like(std, self.constant_scale), std))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: th.Tensor) -> th.Tensor:
         return (x - self.mean) / self.std
 
-    def inverse(self, z: torch.Tensor) -> torch.Tensor:
+    def inverse(self, z: th.Tensor) -> th.Tensor:
         return z * self.std + self.mean
 
 
-def _uniform(shape: tuple[int, ...], bound: float, generator: torch.Generator) -> torch.Tensor:
-    return (torch.rand(shape, generator=generator) * 2.0 - 1.0) * bound
+def _uniform(shape: tuple[int, ...], bound: float, generator: th.Generator) -> th.Tensor:
+    return (th.rand(shape, generator=generator) * 2.0 - 1.0) * bound

@@ -12,7 +12,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
-import torch
+import torch as th
 from torch import nn
 
 from marl_lookahead.model.buffer import ReplayBuffer
@@ -21,7 +21,7 @@ from marl_lookahead.model.signature import EnvSignature
 MaskRule = Callable[[str, np.ndarray], np.ndarray]
 
 
-def rule_masks(rule: MaskRule, signature: EnvSignature, states: torch.Tensor) -> dict[str, torch.Tensor]:
+def rule_masks(rule: MaskRule, signature: EnvSignature, states: th.Tensor) -> dict[str, th.Tensor]:
     """``{agent: (B, A) bool}`` from the env's ``action_mask_from_state`` on ``states`` (B, S).
 
     Raises ``ValueError`` naming the agent when the rule returns another shape or a row that allows
@@ -38,7 +38,7 @@ def rule_masks(rule: MaskRule, signature: EnvSignature, states: torch.Tensor) ->
         if not mask.any(axis=1).all():
             row = int(np.flatnonzero(~mask.any(axis=1))[0])
             raise ValueError(f"env.action_mask_from_state({agent!r}, states) allows no action in row {row}")
-        masks[agent] = torch.as_tensor(mask)
+        masks[agent] = th.as_tensor(mask)
     return masks
 
 
@@ -68,20 +68,20 @@ class MaskClassifier(nn.Module):
         if boxes:
             raise ValueError(f"action masks need Discrete actions for every agent; {boxes} have Box actions")
         self.signature = signature
-        self.generator = torch.Generator()
+        self.generator = th.Generator()
         if seed is not None:
             self.generator.manual_seed(seed)
-        with torch.random.fork_rng(devices=[]):  # the global torch RNG is left untouched
-            torch.manual_seed(int(torch.randint(2**31, (1,), generator=self.generator)))
+        with th.random.fork_rng(devices=[]):  # the global torch RNG is left untouched
+            th.manual_seed(int(th.randint(2**31, (1,), generator=self.generator)))
             nets = {
                 agent: _mlp(signature.state_dim, hidden, spec.dim)
                 for agent, spec in zip(signature.agents, signature.actions)
             }
             self.nets = nn.ModuleDict(nets)
-        self.register_buffer("mean", torch.zeros(signature.state_dim))
-        self.register_buffer("std", torch.ones(signature.state_dim))
-        self.register_buffer("fitted", torch.zeros((), dtype=torch.bool))
-        self.optimizer = torch.optim.Adam(self.nets.parameters(), lr=lr)
+        self.register_buffer("mean", th.zeros(signature.state_dim))
+        self.register_buffer("std", th.ones(signature.state_dim))
+        self.register_buffer("fitted", th.zeros((), dtype=th.bool))
+        self.optimizer = th.optim.Adam(self.nets.parameters(), lr=lr)
 
     @property
     def is_fitted(self) -> bool:
@@ -94,13 +94,13 @@ class MaskClassifier(nn.Module):
         if not buffer.has_masks:
             raise ValueError("the buffer stores no action masks; build it with masks=True")
         data = buffer.all()
-        states = torch.as_tensor(data.state)
-        targets = {agent: torch.as_tensor(mask, dtype=torch.float32) for agent, mask in data.masks.items()}
+        states = th.as_tensor(data.state)
+        targets = {agent: th.as_tensor(mask, dtype=th.float32) for agent, mask in data.masks.items()}
         self.mean.copy_(states.mean(0))
         self.std.copy_(states.std(0, unbiased=False).clamp_min(1e-6))
         inputs = (states - self.mean) / self.std
         for _ in range(int(steps)):
-            idx = torch.randint(len(states), (batch_size,), generator=self.generator)
+            idx = th.randint(len(states), (batch_size,), generator=self.generator)
             loss = sum(
                 nn.functional.binary_cross_entropy_with_logits(net(inputs[idx]), targets[agent][idx])
                 for agent, net in self.nets.items()
@@ -111,10 +111,10 @@ class MaskClassifier(nn.Module):
         self.fitted.fill_(True)
         predicted = self.predict(states)
         wrong = [(predicted[agent] != targets[agent].bool()).float().mean() for agent in self.nets]
-        return float(torch.stack(wrong).mean())
+        return float(th.stack(wrong).mean())
 
-    @torch.no_grad()
-    def predict(self, states: torch.Tensor) -> dict[str, torch.Tensor]:
+    @th.no_grad()
+    def predict(self, states: th.Tensor) -> dict[str, th.Tensor]:
         """``{agent: (B, A) bool}`` masks for ``states`` (B, S): probability >= 0.5 allowed, and at least
         the most likely action in every row."""
         if not self.is_fitted:
@@ -125,7 +125,7 @@ class MaskClassifier(nn.Module):
             logits = net(inputs)
             mask = logits >= 0.0  # sigmoid(logit) >= 0.5
             best = nn.functional.one_hot(logits.argmax(1), logits.shape[1]).bool()
-            masks[agent] = torch.where(mask.any(1, keepdim=True), mask, best)
+            masks[agent] = th.where(mask.any(1, keepdim=True), mask, best)
         return masks
 
     def checkpoint(self) -> dict[str, Any]:

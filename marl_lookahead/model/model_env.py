@@ -25,7 +25,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-import torch
+import torch as th
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
@@ -67,7 +67,7 @@ class BatchedModelEnv:
         sample: bool = True,
         max_disagreement: float | None = None,
         clip_margin: float = 0.1,
-        dtype: torch.dtype = torch.float32,
+        dtype: th.dtype = th.float32,
         seed: int | None = None,
         mask_model: MaskClassifier | None = None,
     ) -> None:
@@ -103,7 +103,7 @@ class BatchedModelEnv:
                 "pass mask_model=MaskClassifier(signature) fitted on the buffer"
             )
         self.mask_model = None if self.mask_rule is not None or not buffer.has_masks else mask_model
-        self.action_masks: dict[str, torch.Tensor] | None = None
+        self.action_masks: dict[str, th.Tensor] | None = None
         self.signature, self.dynamics, self.buffer = signature, dynamics, buffer
         self.horizon, self.num_envs, self.start_window = int(horizon), int(batch_size), start_window
         self.sample, self.max_disagreement, self.clip_margin, self.dtype = (
@@ -116,15 +116,15 @@ class BatchedModelEnv:
         self.state_space = env.state_space
         self._observation_spaces = {a: env.observation_space(a) for a in self.possible_agents}
         self._action_spaces = {a: env.action_space(a) for a in self.possible_agents}
-        self._space_low = torch.as_tensor(env.state_space.low, dtype=dtype)
-        self._space_high = torch.as_tensor(env.state_space.high, dtype=dtype)
-        self.generator = torch.Generator()
+        self._space_low = th.as_tensor(env.state_space.low, dtype=dtype)
+        self._space_high = th.as_tensor(env.state_space.high, dtype=dtype)
+        self.generator = th.Generator()
         if seed is not None:
             self.generator.manual_seed(seed)
         self.counts = dict.fromkeys(COUNTERS, 0)
-        self._states: torch.Tensor | None = None
-        self._steps = torch.zeros(self.num_envs, dtype=torch.long)
-        self._pool = torch.zeros(0, signature.state_dim, dtype=dtype)
+        self._states: th.Tensor | None = None
+        self._steps = th.zeros(self.num_envs, dtype=th.long)
+        self._pool = th.zeros(0, signature.state_dim, dtype=dtype)
 
     def observation_space(self, agent: str) -> spaces.Space:
         return self._observation_spaces[agent]
@@ -132,7 +132,7 @@ class BatchedModelEnv:
     def action_space(self, agent: str) -> spaces.Space:
         return self._action_spaces[agent]
 
-    def state(self) -> torch.Tensor:
+    def state(self) -> th.Tensor:
         """Current states (B, S)."""
         if self._states is None:
             raise RuntimeError("call reset() before state()")
@@ -140,22 +140,22 @@ class BatchedModelEnv:
 
     def reset(
         self, seed: int | None = None, start_states: Any = None
-    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+    ) -> tuple[dict[str, th.Tensor], dict[str, th.Tensor]]:
         """Start every row: from ``start_states`` (B, S) if given, else from buffer states; reseeds
         the sampling RNG when ``seed`` is given."""
         self.dynamics.require_fitted()
         if seed is not None:
             self.generator.manual_seed(seed)
         window = len(self.buffer) if self.start_window is None else self.start_window
-        self._pool = torch.as_tensor(self.buffer.recent_states(window), dtype=self.dtype)
+        self._pool = th.as_tensor(self.buffer.recent_states(window), dtype=self.dtype)
         if start_states is None:
             states = self._draw(self.num_envs)
         else:
-            states = torch.as_tensor(start_states).to(self.dtype).clone()
+            states = th.as_tensor(start_states).to(self.dtype).clone()
             expected = (self.num_envs, self.signature.state_dim)
             if tuple(states.shape) != expected:
                 raise ValueError(f"start_states must have shape {expected}, got {tuple(states.shape)}")
-            if not bool(torch.isfinite(states).all()):
+            if not bool(th.isfinite(states).all()):
                 raise ValueError("start_states contains NaN or inf")
         self._states = states
         self._steps.zero_()
@@ -172,20 +172,20 @@ class BatchedModelEnv:
             states, self.signature.encode_actions(actions, self.num_envs), self.sample, self.generator
         )
         finite = (
-            torch.isfinite(out.next_states).all(1)
-            & torch.isfinite(out.rewards)
-            & torch.isfinite(out.disagreement)
+            th.isfinite(out.next_states).all(1)
+            & th.isfinite(out.rewards)
+            & th.isfinite(out.disagreement)
         )
-        next_states = torch.where(finite[:, None], out.next_states, states)
-        rewards = torch.where(finite, out.rewards, 0.0).to(self.dtype)
-        disagreement = torch.where(finite, out.disagreement, 0.0)
+        next_states = th.where(finite[:, None], out.next_states, states)
+        rewards = th.where(finite, out.rewards, 0.0).to(self.dtype)
+        disagreement = th.where(finite, out.disagreement, 0.0)
         low, high = (bound.to(self.dtype) for bound in self.dynamics.state_range(self.clip_margin))
-        low, high = torch.maximum(low, self._space_low), torch.minimum(high, self._space_high)
+        low, high = th.maximum(low, self._space_low), th.minimum(high, self._space_high)
         clipped = ((next_states < low) | (next_states > high)).any(1)
-        next_states = torch.clamp(next_states, low, high)
+        next_states = th.clamp(next_states, low, high)
         terminated = self._terminal(next_states) & finite
         self._steps += 1
-        cut = torch.zeros_like(finite)
+        cut = th.zeros_like(finite)
         if self.max_disagreement is not None:
             cut = (disagreement > self.max_disagreement) & finite & ~terminated
         truncated = ~terminated & ((self._steps >= self.horizon) | cut | ~finite)
@@ -220,7 +220,7 @@ class BatchedModelEnv:
         """Whether this twin gives action masks."""
         return self.mask_rule is not None or self.mask_model is not None
 
-    def masks_of(self, states: torch.Tensor) -> dict[str, torch.Tensor]:
+    def masks_of(self, states: th.Tensor) -> dict[str, th.Tensor]:
         """``{agent: (B, A) bool}`` action masks of ``states`` (B, S): the env's rule, else the
         classifier's prediction."""
         if self.mask_rule is not None:
@@ -229,20 +229,20 @@ class BatchedModelEnv:
             raise ValueError("this twin has no action masks (the env gives none)")
         return self.mask_model.predict(states)
 
-    def _set_masks(self, states: torch.Tensor, info: dict[str, Any]) -> None:
+    def _set_masks(self, states: th.Tensor, info: dict[str, Any]) -> None:
         if self.masked:
             self.action_masks = self.masks_of(states)
             info["action_masks"] = {agent: mask.clone() for agent, mask in self.action_masks.items()}
 
-    def _draw(self, k: int) -> torch.Tensor:
-        return self._pool[torch.randint(len(self._pool), (k,), generator=self.generator)]
+    def _draw(self, k: int) -> th.Tensor:
+        return self._pool[th.randint(len(self._pool), (k,), generator=self.generator)]
 
-    def _observe(self, states: torch.Tensor) -> dict[str, torch.Tensor]:
+    def _observe(self, states: th.Tensor) -> dict[str, th.Tensor]:
         if self.indices is not None:
             return {agent: states[:, idx] for agent, idx in self.indices.items()}
         return self.dynamics.projection.predict(states)
 
-    def _terminal(self, states: torch.Tensor) -> torch.Tensor:
+    def _terminal(self, states: th.Tensor) -> th.Tensor:
         if self.is_terminal is None:
             return self.dynamics.is_terminal(states)
         flags = np.asarray(self.is_terminal(states.numpy()))
@@ -251,9 +251,9 @@ class BatchedModelEnv:
                 f"env.is_terminal returned shape {flags.shape} for {len(states)} states; "
                 f"expected ({len(states)},)"
             )
-        return torch.as_tensor(flags.astype(bool))
+        return th.as_tensor(flags.astype(bool))
 
-    def _count(self, done: torch.Tensor, *flags: torch.Tensor) -> None:
+    def _count(self, done: th.Tensor, *flags: th.Tensor) -> None:
         self.counts["steps"] += self.num_envs
         self.counts["episodes"] += int(done.sum())
         for name, flag in zip(COUNTERS[2:], flags):
@@ -285,7 +285,7 @@ class ModelParallelEnv(ParallelEnv):
         seed: int | None = None,
         mask_model: MaskClassifier | None = None,
     ) -> None:
-        dtype = torch.float64 if np.dtype(env.state_space.dtype) == np.float64 else torch.float32
+        dtype = th.float64 if np.dtype(env.state_space.dtype) == np.float64 else th.float32
         self.batched = BatchedModelEnv(
             env, dynamics, buffer, horizon=horizon, batch_size=1, start_window=start_window, sample=sample,
             max_disagreement=max_disagreement, clip_margin=clip_margin, dtype=dtype, seed=seed,
@@ -300,8 +300,8 @@ class ModelParallelEnv(ParallelEnv):
         }
         self._state: np.ndarray | None = None
         # the next episode's first obs and masks, drawn by the batched env in the step that ended the last one
-        self._pending: dict[str, torch.Tensor] | None = None
-        self._pending_masks: dict[str, torch.Tensor] | None = None
+        self._pending: dict[str, th.Tensor] | None = None
+        self._pending_masks: dict[str, th.Tensor] | None = None
 
     @property
     def counts(self) -> dict[str, int]:
@@ -362,7 +362,7 @@ class ModelParallelEnv(ParallelEnv):
         )
 
     @staticmethod
-    def _add_masks(infos: dict[str, dict[str, Any]], masks: dict[str, torch.Tensor] | None) -> None:
+    def _add_masks(infos: dict[str, dict[str, Any]], masks: dict[str, th.Tensor] | None) -> None:
         """Put each agent's one-row mask into its info as ``action_mask`` (int8, 1 = allowed)."""
         if masks is not None:
             for agent, info in infos.items():
@@ -371,11 +371,11 @@ class ModelParallelEnv(ParallelEnv):
     def _numpy_state(self) -> np.ndarray:
         return self.batched.state()[0].numpy().astype(self.state_space.dtype)
 
-    def _numpy_obs(self, obs: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    def _numpy_obs(self, obs: dict[str, th.Tensor]) -> dict[str, np.ndarray]:
         return {a: value[0].numpy().astype(self.observation_space(a).dtype) for a, value in obs.items()}
 
 
-def _gather_indices(signature: EnvSignature, obs_indices: Any) -> dict[str, torch.Tensor]:
+def _gather_indices(signature: EnvSignature, obs_indices: Any) -> dict[str, th.Tensor]:
     """Check and convert the env's ``obs_indices(agent)`` arrays."""
     indices = {}
     for agent, dim in zip(signature.agents, signature.obs_dims):
@@ -385,5 +385,5 @@ def _gather_indices(signature: EnvSignature, obs_indices: Any) -> dict[str, torc
                 f"env.obs_indices({agent!r}) must be {dim} indices into a state of size "
                 f"{signature.state_dim}, got {idx.tolist()}"
             )
-        indices[agent] = torch.as_tensor(idx)
+        indices[agent] = th.as_tensor(idx)
     return indices

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
-import torch
+import torch as th
 from torch import nn
 from torch.nn import functional as F
 
@@ -33,24 +33,24 @@ class ProjectionReport:
 
 
 class _ProjectionModule(nn.Module):
-    def __init__(self, signature: EnvSignature, hidden: Sequence[int], generator: torch.Generator) -> None:
+    def __init__(self, signature: EnvSignature, hidden: Sequence[int], generator: th.Generator) -> None:
         super().__init__()
         n, width = len(signature.agents), max(signature.obs_dims)
         self.gaussian = GaussianEnsemble(1, signature.state_dim + n, width, hidden, generator)
         self.state_norm = Normalizer((signature.state_dim,))
         self.obs_norm = Normalizer((n, 1, width), constant_scale=1e-6)
-        mask = torch.zeros(n, 1, width)
+        mask = th.zeros(n, 1, width)
         for i, dim in enumerate(signature.obs_dims):
             mask[i, :, :dim] = 1.0
         self.register_buffer("mask", mask)
-        self.register_buffer("fitted", torch.tensor(False))
+        self.register_buffer("fitted", th.tensor(False))
 
-    def forward(self, states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, states: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """states (B, S) raw -> normalized obs mean, logvar (N, B, width)."""
         n, batch = self.mask.shape[0], states.shape[0]
         z = self.state_norm(states).unsqueeze(0).expand(n, batch, -1)
-        ids = torch.eye(n, dtype=z.dtype).unsqueeze(1).expand(n, batch, n)
-        mean, logvar = self.gaussian(torch.cat([z, ids], dim=-1).reshape(1, n * batch, -1))
+        ids = th.eye(n, dtype=z.dtype).unsqueeze(1).expand(n, batch, n)
+        mean, logvar = self.gaussian(th.cat([z, ids], dim=-1).reshape(1, n * batch, -1))
         return mean.reshape(n, batch, -1), logvar.reshape(n, batch, -1)
 
 
@@ -77,9 +77,9 @@ class ProjectionNet(Trainable):
             "seed": seed,
         }
         self.signature = signature
-        self.generator = torch.Generator().manual_seed(seed)
+        self.generator = th.Generator().manual_seed(seed)
         self.net = _ProjectionModule(signature, hidden, self.generator)
-        self.optimizer = torch.optim.AdamW(self.net.parameters(), lr=lr, weight_decay=weight_decay)
+        self.optimizer = th.optim.AdamW(self.net.parameters(), lr=lr, weight_decay=weight_decay)
         self._agents = signature.agents
         self._dims = signature.obs_dims
 
@@ -97,10 +97,10 @@ class ProjectionNet(Trainable):
         current weights (normalizers are refitted on the current buffer)."""
         self.signature.require_same(buffer.signature, "the buffer", "the projection net")
         data = buffer.all()
-        states = torch.as_tensor(data.next_state)
-        obs = torch.stack(
+        states = th.as_tensor(data.next_state)
+        obs = th.stack(
             [
-                F.pad(torch.as_tensor(data.next_obs[a]), (0, max(self._dims) - d))
+                F.pad(th.as_tensor(data.next_obs[a]), (0, max(self._dims) - d))
                 for a, d in zip(self._agents, self._dims)
             ]
         )  # (N, n, width)
@@ -111,11 +111,11 @@ class ProjectionNet(Trainable):
         train, hold = split_indices(len(states), holdout, max_holdout, self.generator)
         reg, beta = self.config["bound_reg"], self.config["nll_beta"]
 
-        def nll(rows: torch.Tensor, beta: float = 0.0) -> torch.Tensor:
+        def nll(rows: th.Tensor, beta: float = 0.0) -> th.Tensor:
             mean, logvar = net(states[rows])
             return gaussian_nll(mean, logvar, targets[:, rows], net.mask, beta).sum(0, keepdim=True)
 
-        def loss_fn(idx: torch.Tensor) -> torch.Tensor:
+        def loss_fn(idx: th.Tensor) -> th.Tensor:
             return nll(train[idx[0]], beta) + reg * net.gaussian.bound_penalty()
 
         result = train_members(
@@ -131,20 +131,20 @@ class ProjectionNet(Trainable):
             self.generator,
         )
         net.fitted.fill_(True)
-        with torch.no_grad():
+        with th.no_grad():
             mean, _ = net(states[hold])
             mse = float(((mean - targets[:, hold]) ** 2 * net.mask).sum() / (net.mask.sum() * len(hold)))
         return ProjectionReport(result.epochs, result.steps, result.train_loss, result.holdout_loss, mse)
 
-    @torch.no_grad()
+    @th.no_grad()
     def predict(
-        self, states: torch.Tensor, sample: bool = False, generator: torch.Generator | None = None
-    ) -> dict[str, torch.Tensor]:
+        self, states: th.Tensor, sample: bool = False, generator: th.Generator | None = None
+    ) -> dict[str, th.Tensor]:
         """Observations ``{agent: (B, o_i)}`` (dtype of ``states``) for global states (B, S):
         the Gaussian mean, or a draw from it with ``sample=True``."""
         self.require_fitted()
-        mean, logvar = self.net(states.to(torch.float32))
+        mean, logvar = self.net(states.to(th.float32))
         if sample:
-            mean = mean + torch.exp(0.5 * logvar) * torch.randn(mean.shape, generator=generator)
+            mean = mean + th.exp(0.5 * logvar) * th.randn(mean.shape, generator=generator)
         obs = self.net.obs_norm.inverse(mean).to(states.dtype)
         return {agent: obs[i, :, :dim] for i, (agent, dim) in enumerate(zip(self._agents, self._dims))}

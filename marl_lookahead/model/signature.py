@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any, Mapping
 
-import torch
+import torch as th
 from gymnasium import spaces
 
 
@@ -100,7 +100,7 @@ class EnvSignature:
                     f"(was it made for another env?)"
                 )
 
-    def check_actions(self, actions: Any, batch: int) -> dict[str, torch.Tensor]:
+    def check_actions(self, actions: Any, batch: int) -> dict[str, th.Tensor]:
         """Validate a batch of joint actions ``{agent: (batch, dim)}`` (Discrete: ``(batch,)`` ints).
 
         Accepts numpy arrays or torch tensors; returns torch tensors (float32 for Box, int64 for
@@ -119,7 +119,7 @@ class EnvSignature:
             for agent, spec in zip(self.agents, self.actions)
         }
 
-    def encode_actions(self, actions: Any, batch: int) -> torch.Tensor:
+    def encode_actions(self, actions: Any, batch: int) -> th.Tensor:
         """Check a batch of joint actions (see :meth:`check_actions`) and flatten it into the model
         input: ``(batch, action_input_dim)`` float32, Box clipped to its bounds, Discrete one-hot."""
         parts = []
@@ -127,15 +127,15 @@ class EnvSignature:
         for agent, spec in zip(self.agents, self.actions):
             value = checked[agent]
             if spec.kind == "box":
-                low, high = torch.tensor(spec.low), torch.tensor(spec.high)
-                parts.append(torch.clamp(value, low.to(torch.float32), high.to(torch.float32)))
+                low, high = th.tensor(spec.low), th.tensor(spec.high)
+                parts.append(th.clamp(value, low.to(th.float32), high.to(th.float32)))
             else:
-                parts.append(torch.nn.functional.one_hot(value - spec.start, spec.dim).to(torch.float32))
-        return torch.cat(parts, dim=1)
+                parts.append(th.nn.functional.one_hot(value - spec.start, spec.dim).to(th.float32))
+        return th.cat(parts, dim=1)
 
 
-def _check_one(agent: str, value: Any, spec: ActionSpec, batch: int) -> torch.Tensor:
-    tensor = torch.as_tensor(value)
+def _check_one(agent: str, value: Any, spec: ActionSpec, batch: int) -> th.Tensor:
+    tensor = th.as_tensor(value)
     if spec.kind == "box":
         if tuple(tensor.shape) != (batch, spec.dim):
             raise ValueError(
@@ -143,8 +143,8 @@ def _check_one(agent: str, value: Any, spec: ActionSpec, batch: int) -> torch.Te
             )
         if not (tensor.is_floating_point() or tensor.dtype in _INTEGER_DTYPES):
             raise ValueError(f"actions[{agent!r}] must be numeric, got dtype {tensor.dtype}")
-        tensor = tensor.to(torch.float32)
-        if not bool(torch.isfinite(tensor).all()):
+        tensor = tensor.to(th.float32)
+        if not bool(th.isfinite(tensor).all()):
             raise ValueError(f"actions[{agent!r}] contains NaN or inf")
         return tensor
     if tensor.dim() == 2 and tensor.shape[1] == 1:
@@ -154,11 +154,11 @@ def _check_one(agent: str, value: Any, spec: ActionSpec, batch: int) -> torch.Te
             f"actions[{agent!r}] (Discrete) must have shape ({batch},), got {tuple(tensor.shape)}"
         )
     if tensor.is_floating_point():
-        if not bool((tensor == torch.round(tensor)).all()):
+        if not bool((tensor == th.round(tensor)).all()):
             raise ValueError(f"actions[{agent!r}] (Discrete) must hold integers, got {tensor.tolist()[:8]}")
     elif tensor.dtype not in _INTEGER_DTYPES:
         raise ValueError(f"actions[{agent!r}] (Discrete) must hold integers, got dtype {tensor.dtype}")
-    tensor = tensor.to(torch.int64)
+    tensor = tensor.to(th.int64)
     low, high = spec.start, spec.start + spec.dim
     bad = (tensor < low) | (tensor >= high)
     if bool(bad.any()):
@@ -168,7 +168,7 @@ def _check_one(agent: str, value: Any, spec: ActionSpec, batch: int) -> torch.Te
     return tensor
 
 
-_INTEGER_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8, torch.bool)
+_INTEGER_DTYPES = (th.int8, th.int16, th.int32, th.int64, th.uint8, th.bool)
 
 
 def env_method(env: Any, name: str) -> Any:

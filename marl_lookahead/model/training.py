@@ -7,7 +7,7 @@ import os
 from dataclasses import dataclass
 from typing import Any, Callable
 
-import torch
+import torch as th
 from torch import nn
 
 from marl_lookahead.model.signature import EnvSignature
@@ -25,13 +25,13 @@ class TrainResult:
     steps: int
     train_loss: list[float]
     holdout_loss: list[float]
-    best_holdout: torch.Tensor
+    best_holdout: th.Tensor
     stopped_early: bool
 
 
 def split_indices(
-    n: int, holdout: float, max_holdout: int, generator: torch.Generator
-) -> tuple[torch.Tensor, torch.Tensor]:
+    n: int, holdout: float, max_holdout: int, generator: th.Generator
+) -> tuple[th.Tensor, th.Tensor]:
     """Random disjoint (train, holdout) index tensors over ``range(n)``; the holdout has
     ``clip(round(holdout * n), 1, max_holdout)`` rows and the train part at least one."""
     if not 0.0 < holdout < 1.0:
@@ -39,21 +39,21 @@ def split_indices(
     if n < 2:
         raise ValueError(f"fitting needs at least 2 transitions in the buffer, it has {n}")
     n_hold = min(max(1, round(holdout * n)), max_holdout, n - 1)
-    order = torch.randperm(n, generator=generator)
+    order = th.randperm(n, generator=generator)
     return order[n_hold:], order[:n_hold]
 
 
 def train_members(
     params: list[nn.Parameter],
-    optimizer: torch.optim.Optimizer,
-    loss_fn: Callable[[torch.Tensor], torch.Tensor],
-    holdout_fn: Callable[[], torch.Tensor],
+    optimizer: th.optim.Optimizer,
+    loss_fn: Callable[[th.Tensor], th.Tensor],
+    holdout_fn: Callable[[], th.Tensor],
     n_train: int,
     batch_size: int,
     max_epochs: int | None,
     max_steps: int | None,
     patience: int,
-    generator: torch.Generator,
+    generator: th.Generator,
     min_improvement: float = 0.01,
 ) -> TrainResult:
     """Minibatch training of ``E`` members at once, each on its own shuffle of the training rows.
@@ -70,7 +70,7 @@ def train_members(
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     members = params[0].shape[0]
-    with torch.no_grad():
+    with th.no_grad():
         best = holdout_fn()
     snapshot = [p.detach().clone() for p in params]
     result = TrainResult(0, 0, [], [float(best.mean())], best, False)
@@ -78,7 +78,7 @@ def train_members(
     while (max_epochs is None or result.epochs < max_epochs) and (
         max_steps is None or result.steps < max_steps
     ):
-        order = torch.argsort(torch.rand(members, n_train, generator=generator), dim=1)
+        order = th.argsort(th.rand(members, n_train, generator=generator), dim=1)
         losses = []
         for start in range(0, n_train, batch_size):
             if max_steps is not None and result.steps >= max_steps:
@@ -91,19 +91,19 @@ def train_members(
             result.steps += 1
         result.epochs += 1
         result.train_loss.append(sum(losses) / max(1, len(losses)))
-        with torch.no_grad():
+        with th.no_grad():
             current = holdout_fn()
             improved = current < best
             for param, kept in zip(params, snapshot):
                 kept[improved] = param.detach()[improved]
             gain = (best - current) / best.abs().clamp_min(1e-8)
-            best = torch.minimum(best, current)
+            best = th.minimum(best, current)
         result.holdout_loss.append(float(current.mean()))
         stale = 0 if bool((gain > min_improvement).any()) else stale + 1
         if stale > patience:
             result.stopped_early = True
             break
-    with torch.no_grad():
+    with th.no_grad():
         for param, kept in zip(params, snapshot):
             param.copy_(kept)
     result.best_holdout = best
@@ -121,8 +121,8 @@ class Trainable:
     signature: EnvSignature
     config: dict[str, Any]
     net: nn.Module
-    optimizer: torch.optim.Optimizer
-    generator: torch.Generator
+    optimizer: th.optim.Optimizer
+    generator: th.Generator
 
     @property
     def is_fitted(self) -> bool:
@@ -157,8 +157,8 @@ class Trainable:
         return model
 
     def save(self, path: str | os.PathLike) -> None:
-        torch.save(self.state_dict(), path)
+        th.save(self.state_dict(), path)
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "Trainable":
-        return cls.from_state_dict(torch.load(path, weights_only=True))
+        return cls.from_state_dict(th.load(path, weights_only=True))
