@@ -71,7 +71,12 @@ def _trained_weights(backend):
 
 
 def test_training_on_the_default_native_backend_is_bit_identical_to_sync():
-    native, sync = _trained_weights(None), _trained_weights("sync")
+    threads = th.get_num_threads()
+    th.set_num_threads(1)  # MKL may split a matmul differently between runs when it has several threads
+    try:
+        native, sync = _trained_weights(None), _trained_weights("sync")
+    finally:
+        th.set_num_threads(threads)
     assert native[1] == sync[1] and len(sync[1]) > 3
     assert native[0].keys() == sync[0].keys()
     for key, value in sync[0].items():
@@ -130,7 +135,7 @@ def test_bad_actions_are_refused_before_any_copy_steps():
 
 @pytest.mark.parametrize("on_non_finite", ["raise", "reset"])
 def test_non_finite_rewards_raise_or_reset_the_copy(on_non_finite, monkeypatch):
-    from marl_lookahead.envs.checks import NonFiniteEnvError
+    from marl_lookahead.envs.errors import NonFiniteEnvError
 
     with ml.make_vec("mamujoco/HalfCheetah-2x3-v0", 3, seed=0, on_non_finite=on_non_finite) as vec:
         vec.reset()

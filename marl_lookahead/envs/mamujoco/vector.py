@@ -115,9 +115,9 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         done = terminated | truncated
         final_obs, final_state = self._observations(state), state
         self._state = state.copy()
-        reset_infos = {int(i): self._reset_copy(int(i)) for i in np.flatnonzero(done)}
-        obs = self._observations(self._state) if reset_infos else {a: v.copy() for a, v in final_obs.items()}
-        state = self._state.copy()
+        ended = done.any()
+        reset_infos = {int(i): self._reset_copy(int(i)) for i in np.flatnonzero(done)} if ended else {}
+        obs, state = self._observations(self._state), self._state.copy()  # new gathers: own arrays
         # observations are gathers of the state (plus one-hot ids): a finite state means finite ones
         finite = (np.isfinite(rewards).all() and np.isfinite(final_state).all()
                   and (not reset_infos or np.isfinite(state).all()))
@@ -126,7 +126,7 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         if bad and self.on_non_finite == "raise":
             self._raise_non_finite(bad, "step")
         info = _batched(step_info, done, reset_infos, self.num_envs)
-        if done.any():
+        if ended:
             final = {"team": _masked(step_info, done), "_team": done.copy()}
             info.update(final_info=final, _final_info=done.copy(), _final_obs=done.copy())
         if bad and self.on_non_finite == "reset":
