@@ -13,7 +13,7 @@ from pettingzoo import ParallelEnv
 
 import marl_lookahead as ml
 from marl_lookahead.envs.registry import register
-from marl_lookahead.envs.checks import NonFiniteEnvError
+from marl_lookahead.envs.errors import NonFiniteEnvError
 from marl_lookahead.envs.vector import EnvTimeoutError, EnvWorkerError
 
 

@@ -13,7 +13,7 @@ from pettingzoo.test import parallel_api_test  # noqa: E402
 
 import marl_lookahead as ml  # noqa: E402
 from marl_lookahead.envs.smax import MAPS, SMAXEnv, SMAXVecEnv  # noqa: E402
-from marl_lookahead.envs.checks import NonFiniteEnvError  # noqa: E402
+from marl_lookahead.envs.errors import NonFiniteEnvError  # noqa: E402
 from marl_lookahead.envs.vector import VecParallelEnv  # noqa: E402
 from stubs import assert_copy_matches  # noqa: E402
 

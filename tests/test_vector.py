@@ -182,7 +182,7 @@ def test_env_state_snapshots_restore_every_copy(backend):
 
 def test_env_without_snapshots_says_so():
     from marl_lookahead.envs.toy import TwoVariable
-    from marl_lookahead.envs.vector import JointEnv
+    from marl_lookahead.envs.joint import JointEnv
 
     class Plain(TwoVariable):
         get_env_state = None

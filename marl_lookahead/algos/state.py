@@ -32,7 +32,7 @@ from stable_baselines3 import PPO
 from marl_lookahead.algos.update import NonFiniteError
 from marl_lookahead.algos.utils import from_json, to_json
 from marl_lookahead.checkpoint import verify_checkpoint, write_checkpoint
-from marl_lookahead.envs.checks import NonFiniteEnvError
+from marl_lookahead.envs.errors import NonFiniteEnvError
 
 if TYPE_CHECKING:
     from marl_lookahead.algos.trainer import Trainer

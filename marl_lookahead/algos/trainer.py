@@ -42,7 +42,7 @@ from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluat
 from marl_lookahead.algos.state import AGENT_CLASSES  # noqa: F401 (the demo and pretrained/ import it here)
 from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update_in_place, update_order
 from marl_lookahead.algos.utils import check_positive, timed
-from marl_lookahead.envs.checks import NonFiniteEnvError
+from marl_lookahead.envs.errors import NonFiniteEnvError
 from marl_lookahead.envs.contract import VectorEnv
 from marl_lookahead.envs.vector import MAKE_VEC_BACKENDS, make_vec
 

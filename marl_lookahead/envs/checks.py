@@ -1,7 +1,7 @@
 """Checks every vector backend shares (sync/async/ray, the native MA-MuJoCo and SMAX vector envs):
 NaN/inf detection in what the copies return, the batched action checks and action-mask detection.
 
-A leaf module (numpy and gymnasium only), so that the native vector envs do not import
+A leaf module (numpy, gymnasium and :mod:`~marl_lookahead.envs.errors`), so that the native vector envs do not import
 :mod:`marl_lookahead.envs.vector`.
 """
 
@@ -13,18 +13,9 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from marl_lookahead.envs.errors import NonFiniteEnvError
+
 ON_NON_FINITE = ("ignore", "reset", "raise")
-
-
-class NonFiniteEnvError(FloatingPointError):
-    """An env copy returned NaN or inf in an observation, the state or the reward.
-
-    :ivar index: the first such copy; ``what`` lists where the numbers were not finite.
-    """
-
-    def __init__(self, message: str, index: int | None = None, what: list[str] | None = None) -> None:
-        super().__init__(message)
-        self.index, self.what = index, list(what or [])
 
 
 class NonFiniteChecks:

@@ -1,6 +1,6 @@
 """Env copies in Ray actors: the ``"ray"`` backend of :class:`~marl_lookahead.envs.vector.VecParallelEnv`.
 
-:class:`RayVectorEnv` is a gymnasium ``VectorEnv`` of ``n`` :class:`~marl_lookahead.envs.vector.JointEnv`
+:class:`RayVectorEnv` is a gymnasium ``VectorEnv`` of ``n`` :class:`~marl_lookahead.envs.joint.JointEnv`
 copies held by ``ceil(n / envs_per_actor)`` Ray actors; actor ``a`` holds copies ``a*k .. a*k+k-1`` and
 steps them (with gymnasium's same-step auto-reset) in one remote call, all actors at once. Each copy's
 result comes back unbatched and is batched here exactly as ``SyncVectorEnv`` batches it, so results

@@ -1,6 +1,6 @@
 """Vectorized multi-agent envs on gymnasium's ``SyncVectorEnv`` / ``AsyncVectorEnv``.
 
-A :class:`JointEnv` adapter turns one PettingZoo ``ParallelEnv`` into a single-agent ``gym.Env`` whose
+A :class:`~marl_lookahead.envs.joint.JointEnv` adapter turns one PettingZoo ``ParallelEnv`` into a single-agent ``gym.Env`` whose
 observation is ``{"obs": {agent: obs}, "state": state}`` and whose action is ``{agent: action}``;
 gymnasium then batches, auto-resets (in the same step) and, for the async backend, runs the copies in
 worker processes. :class:`VecParallelEnv` hands the batch back in the multi-agent layout a trainer wants,
@@ -19,7 +19,6 @@ import sys
 import time
 from typing import Any, Callable
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
@@ -28,127 +27,12 @@ from pettingzoo import ParallelEnv
 
 from marl_lookahead.envs.checks import ON_NON_FINITE, NonFiniteChecks, batch_actions, infos_have_action_masks
 from marl_lookahead.envs.contract import ResetInfo, StepInfo
+from marl_lookahead.envs.errors import EnvTimeoutError, EnvWorkerError
+from marl_lookahead.envs.joint import JointEnv, no_snapshots
 
 BACKENDS = ("sync", "async", "ray")  # the backends of VecParallelEnv (Python-level copies)
 NATIVE_BACKEND = "native"  # an env's own vector env, registered as its spec's vector_entry_point
 MAKE_VEC_BACKENDS = (*BACKENDS, NATIVE_BACKEND)
-
-
-class EnvWorkerError(RuntimeError):
-    """An env copy raised an exception or its worker process died; the vector env is closed.
-
-    :ivar index: the env copy (None when unknown); ``indices``: all the copies concerned.
-    :ivar worker_traceback: the traceback text from the worker process (async backend), else None.
-    """
-
-    def __init__(self, message: str, index: int | None = None, indices: list[int] | None = None) -> None:
-        super().__init__(message)
-        self.index, self.worker_traceback = index, None
-        self.indices = list(indices) if indices is not None else ([] if index is None else [index])
-
-
-class EnvTimeoutError(TimeoutError):
-    """Worker processes did not answer within ``step_timeout``; they were killed, the vector env is closed.
-
-    :ivar indices: the env copies that did not answer.
-    """
-
-    def __init__(self, message: str, indices: list[int] | None = None) -> None:
-        super().__init__(message)
-        self.indices = list(indices or [])
-
-
-class JointEnv(gym.Env):
-    """One ``ParallelEnv`` seen as a ``gym.Env`` with Dict observation and action spaces.
-
-    The reward is the shared team reward. All agents must end their episode together. The info is
-    ``{"team": info}`` when every agent got the very same info dict (cooperative envs such as MA-MuJoCo
-    share one), else ``{"agents": {agent: info}}``; batching one shared dict instead of one per agent
-    keeps the vectorized step cheap. An exception of the wrapped env in ``reset``/``step`` is re-raised as
-    :class:`EnvWorkerError` naming copy ``index`` and the original exception.
-    """
-
-    def __init__(self, env: ParallelEnv, index: int = 0) -> None:
-        self.env, self.index = env, index
-        self.agents = list(env.possible_agents)
-        self.observation_space = spaces.Dict(
-            {
-                "obs": spaces.Dict({agent: env.observation_space(agent) for agent in self.agents}),
-                "state": env.state_space,
-            }
-        )
-        self.action_space = spaces.Dict({agent: env.action_space(agent) for agent in self.agents})
-        self.metadata = getattr(env, "metadata", {})
-        self.render_mode = getattr(env, "render_mode", None)
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        try:
-            obs, infos = self.env.reset(seed=seed, options=options)
-            return {"obs": obs, "state": self.env.state()}, self._joint_info(infos)
-        except Exception as error:
-            raise self._fault("reset", error) from error
-
-    def step(self, action: dict[str, Any]):
-        try:
-            return self._step(action)
-        except Exception as error:
-            raise self._fault("step", error) from error
-
-    def _fault(self, what: str, error: Exception) -> EnvWorkerError:
-        message = f"env {self.index} raised {type(error).__name__} in {what}: {error}"
-        return EnvWorkerError(message, self.index)
-
-    def _step(self, action: dict[str, Any]):
-        obs, rewards, terminations, truncations, infos = self.env.step(action)
-        first = self.agents[0]
-        terminated, truncated = terminations[first], truncations[first]
-        if any(terminations[a] != terminated or truncations[a] != truncated for a in self.agents):
-            raise ValueError(
-                f"agents ended their episode at different steps (terminations={terminations}, "
-                f"truncations={truncations}); vectorized envs need episodes that end for all agents together"
-            )
-        return (
-            {"obs": obs, "state": self.env.state()},
-            float(rewards[first]),
-            bool(terminated),
-            bool(truncated),
-            self._joint_info(infos),
-        )
-
-    def _joint_info(self, infos: dict[str, dict]) -> dict[str, dict]:
-        shared = infos[self.agents[0]]
-        if all(infos[agent] is shared for agent in self.agents):
-            return {"team": shared}
-        return {"agents": infos}
-
-    @property
-    def env_state(self) -> dict[str, Any]:
-        """The wrapped env's snapshot (see :meth:`VecParallelEnv.get_env_states`)."""
-        return _snapshot_method(self.env, "get_env_state")()
-
-    @env_state.setter
-    def env_state(self, snapshot: dict[str, Any]) -> None:
-        _snapshot_method(self.env, "set_env_state")(snapshot)
-
-    def render(self):
-        return self.env.render()
-
-    def close(self) -> None:
-        self.env.close()
-
-
-def _snapshot_method(env: ParallelEnv, name: str) -> Callable:
-    method = getattr(env, name, None)
-    if method is None:
-        raise _no_snapshots(type(env).__name__, name)
-    return method
-
-
-def _no_snapshots(env_name: str, name: str) -> ValueError:
-    return ValueError(
-        f"{env_name} has no {name}(); exact mid-episode resume needs envs with "
-        "get_env_state()/set_env_state() (MA-MuJoCo and the toy games have them)"
-    )
 
 
 class VecParallelEnv(NonFiniteChecks):
@@ -326,7 +210,7 @@ class VecParallelEnv(NonFiniteChecks):
         """One snapshot per copy (physics, RNG and step counter), from which
         :meth:`set_env_states` continues every episode exactly where it was."""
         if not self._snapshots:
-            raise _no_snapshots(self._env_name, "get_env_state")
+            raise no_snapshots(self._env_name, "get_env_state")
         return list(self._call("call", "env_state"))
 
     def set_env_states(self, snapshots: list[dict[str, Any]]) -> None:
@@ -334,7 +218,7 @@ class VecParallelEnv(NonFiniteChecks):
         if len(snapshots) != self.num_envs:
             raise ValueError(f"snapshots must hold one entry per env ({self.num_envs}), got {len(snapshots)}")
         if not self._snapshots:
-            raise _no_snapshots(self._env_name, "set_env_state")
+            raise no_snapshots(self._env_name, "set_env_state")
         self._call("set_attr", "env_state", list(snapshots))
 
     def render(self):
