@@ -381,8 +381,9 @@ def _run_ray(spec: dict[str, Any], todo: list[Trial], resume: bool,
             checkpoint_config=tune.CheckpointConfig(num_to_keep=spec["keep_checkpoints"]),
         )
         space = {"trial": tune.grid_search([{"config": t.config, "run_dir": t.run_dir} for t in todo])}
-        names = tune.TuneConfig(trial_name_creator=_trial_name, trial_dirname_creator=_trial_name)
-        tuner = tune.Tuner(trainable, param_space=space, tune_config=names, run_config=run_config)
+        tune_config = tune.TuneConfig(trial_name_creator=_trial_name, trial_dirname_creator=_trial_name,
+                                      reuse_actors=True)  # a trial process is reused: no import per trial
+        tuner = tune.Tuner(trainable, param_space=space, tune_config=tune_config, run_config=run_config)
     results = tuner.fit()
     failed = {}
     for result in results:
