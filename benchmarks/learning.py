@@ -13,10 +13,10 @@ it); ``lookahead-<algo>+<name>`` further applies ``--variants[name]``. Writes ``
 (algo, seed, steps, eval_return, eval_success, wall_s), ``<out>/summary.csv`` (algo, steps, mean, stderr,
 success, success_stderr, n_seeds, wall_s; success is NaN for envs without a success flag),
 ``<out>/curves.png`` and, for lookahead runs, ``<out>/lookahead.csv`` (every iteration's kl_gain, rho,
-model quality and wall-time split) and ``<out>/kl_gain.png``; prints the final returns, wall times, the wall time per real step
-of each lookahead kind relative to its plain algo, its time split and its mean kl_gain. The files are
-rewritten after every finished run, so an interrupted batch keeps what it finished; ``--include`` adds an
-earlier run's ``summary.csv`` (same machine, same presets) to the plot and the report.
+model quality and wall-time split) and ``<out>/kl_gain.png``; prints the final returns, wall times, the
+wall time per real step of each lookahead kind relative to its plain algo, its time split and its mean kl_gain.
+The files are rewritten after every finished run, so an interrupted batch keeps what it finished;
+``--include`` adds an earlier run's ``summary.csv`` (same machine, same presets) to the plot and the report.
 
 The runs go through the sweep engine of :mod:`marl_lookahead.sweep` (its process pool, its summary and
 its curves); ``marl-lookahead sweep`` is the resumable, Ray-backed way to run plain and lookahead kinds.

@@ -129,8 +129,8 @@ def main() -> None:
             flush=True,
         )
     print(
-        "\n| env | real steps/s | twin steps/s (B=%d) | twin / real | fit s/epoch/10k | fit total s (epochs) "
-        "| one-step dS MSE | state MSE k=1 / 5 / 10 |" % args.batch
+        f"\n| env | real steps/s | twin steps/s (B={args.batch:d}) | twin / real | fit s/epoch/10k "
+        "| fit total s (epochs) | one-step dS MSE | state MSE k=1 / 5 / 10 |"
     )
     print("|---|---|---|---|---|---|---|---|")
     for env_id, real, twin, per_epoch, report, delta_mse, errors in rows:

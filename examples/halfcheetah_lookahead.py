@@ -30,5 +30,6 @@ if __name__ == "__main__":
     for name, config in arms.items():
         result = runs.train_run(config, out / name / "seed-0", progress_bar=True)
         evaluation = result["evaluation"]
-        print(f"{name}: {result['steps']} steps, return {evaluation['mean_return']:.1f} +- {evaluation['std_return']:.1f}")
+        mean, std = evaluation["mean_return"], evaluation["std_return"]
+        print(f"{name}: {result['steps']} steps, return {mean:.1f} +- {std:.1f}")
     print("plot:", plot_runs([out / name for name in arms], out / "curves.png"))

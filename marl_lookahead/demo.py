@@ -75,9 +75,9 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
     gif = None
     if problem is None:
         tic = time.perf_counter()
+        titles = (f"fresh HAPPO, {steps // 1000}k steps", f"shipped HAPPO, {info['steps'] // 1_000_000}M steps")
         gif = _gif(out / "halfcheetah.gif", out / "hc-happo" / "seed-0" / runs.FINAL, models, info,
-                   titles=(f"fresh HAPPO, {steps // 1000}k steps", f"shipped HAPPO, {info['steps'] // 1_000_000}M steps"),
-                   max_steps=40 if quick else 300)
+                   titles=titles, max_steps=40 if quick else 300)
         gif_seconds = time.perf_counter() - tic
     else:
         print(f"GIF skipped: {problem}")
@@ -150,7 +150,7 @@ def _plot(path: Path, fresh: dict[str, list[dict[str, Any]]], info: dict[str, An
 def _gif(path: Path, fresh_dir: Path, shipped: dict[str, Any], info: dict[str, Any], titles: tuple[str, str],
          max_steps: int) -> Path:
     """The fresh run's final policy and the shipped one, the same seeded episode side by side."""
-    from marl_lookahead.algos.trainer import AGENT_CLASSES
+    from marl_lookahead.algos.state import AGENT_CLASSES
     from marl_lookahead.video import play, side_by_side, write_video
 
     classes = json.loads((fresh_dir / "trainer.json").read_text()).get("agent_classes", {})

@@ -49,7 +49,9 @@ def start_at(models: dict, action: float) -> None:
             model.policy.action_net.bias.fill_(action)
 
 
-def run_arm(arm: str, seed: int, budget: int, ppo: dict | None = None, trainer_kwargs: dict | None = None) -> list[dict]:
+def run_arm(
+    arm: str, seed: int, budget: int, ppo: dict | None = None, trainer_kwargs: dict | None = None
+) -> list[dict]:
     """One run of ``arm`` (one of :data:`ARMS`); a row per iteration (the first row is the start)."""
     if arm not in ARMS:
         raise ValueError(f"arm must be one of {ARMS}, got {arm!r}")

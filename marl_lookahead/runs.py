@@ -8,8 +8,8 @@ the SB3 logs (``progress.csv``, tensorboard events), ``evaluations.csv`` (determ
 atomically with a manifest (:mod:`marl_lookahead.checkpoint`).
 
 Resuming takes the newest checkpoint that verifies (moving the ones that do not to ``rejected/``,
-with the reason printed), drops the ``progress.csv`` and ``evaluations.csv`` rows past it and continues. SIGINT or SIGTERM
-during training finishes the iteration, writes a checkpoint and raises :class:`TrainingInterrupted`.
+with the reason printed), drops the ``progress.csv`` and ``evaluations.csv`` rows past it and continues. SIGINT or
+SIGTERM during training finishes the iteration, writes a checkpoint and raises :class:`TrainingInterrupted`.
 """
 
 from __future__ import annotations

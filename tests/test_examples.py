@@ -31,7 +31,8 @@ def test_demo_quick(tmp_path):
     result = subprocess.run([sys.executable, "-m", "marl_lookahead", "demo", "--quick"], cwd=tmp_path,
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
-    assert "Figure 3: samples to R>=3.8" in result.stdout and "hc-lookahead-happo (8k steps) evaluation" in result.stdout
+    assert "Figure 3: samples to R>=3.8" in result.stdout
+    assert "hc-lookahead-happo (8k steps) evaluation" in result.stdout
     assert (tmp_path / "runs/demo/figure3/toy_lookahead.png").stat().st_size > 10_000
     assert (tmp_path / "runs/demo/halfcheetah.png").stat().st_size > 10_000
     rows = {row["part"]: row for row in csv.DictReader((tmp_path / "runs/demo/summary.csv").open())}

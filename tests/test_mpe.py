@@ -156,8 +156,9 @@ def test_mpe2_with_a_changed_api_names_version_and_range(monkeypatch):
     monkeypatch.setitem(sys.modules, "mpe2.simple_spread_v4", None)  # as if mpe2 had renamed it again
     monkeypatch.setitem(sys.modules, "mpe2.simple_spread_v3", None)
     version = optional.installed_version("mpe2")
-    with pytest.raises(optional.IncompatiblePackageError,
-                       match=rf"needs mpe2>=1.0,<1.3, but mpe2 {version} is installed: ModuleNotFoundError: import of mpe2.simple_spread_v4") as raised:
+    expected = (rf"needs mpe2>=1.0,<1.3, but mpe2 {version} is installed: "
+                r"ModuleNotFoundError: import of mpe2.simple_spread_v4")
+    with pytest.raises(optional.IncompatiblePackageError, match=expected) as raised:
         ml.make("mpe/simple_spread-v3")
     assert "not installed" not in str(raised.value)
 

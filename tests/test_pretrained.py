@@ -51,7 +51,8 @@ def test_export_leaves_out_the_optimizer_state_only(tmp_path):
     reloaded = PPO.load(tmp_path / "p" / "agent_0.zip", device="cpu")
     assert not reloaded.policy.optimizer.state_dict()["state"]
     obs = np.ones(1, dtype=np.float32)
-    assert reloaded.predict(obs, deterministic=True)[0] == pytest.approx(models["agent_0"].predict(obs, deterministic=True)[0])
+    expected = models["agent_0"].predict(obs, deterministic=True)[0]
+    assert reloaded.predict(obs, deterministic=True)[0] == pytest.approx(expected)
     assert (tmp_path / "p" / "info.yaml").read_text().endswith("agents:\n  agent_0: PPO\n  agent_1: PPO\n")
     with pytest.raises(ValueError, match=r"no shipped policy 'nothing'; shipped: \['halfcheetah-2x3-happo'"):
         pretrained.info("nothing")

@@ -142,7 +142,7 @@ def test_win_is_terminated_with_success_and_time_limit_truncates(env):
     outcomes = []
     for seed in range(4):
         obs, infos = env.reset(seed=seed)
-        for step in range(1, MAX_STEPS + 1):
+        for step in range(1, MAX_STEPS + 1):  # noqa: B007 (read after the loop)
             obs, reward, terminated, truncated, infos = env.step(_focus_fire(infos))
             assert "success" not in infos["agent_0"] or terminated["agent_0"] or truncated["agent_0"]
             if terminated["agent_0"] or truncated["agent_0"]:
@@ -163,7 +163,7 @@ def test_episode_end_mapping(env):
     ends = {"terminated": 0, "truncated": 0}
     for seed in range(6):
         obs, infos = env.reset(seed=seed)
-        for step in range(1, MAX_STEPS + 1):
+        for step in range(1, MAX_STEPS + 1):  # noqa: B007 (read after the loop)
             obs, _, terminated, truncated, infos = env.step(_random_actions(
                 {a: i["action_mask"] for a, i in infos.items()}, rng))
             if terminated["agent_0"] or truncated["agent_0"]:

@@ -19,7 +19,8 @@ def _random_actions(vec, rng):
 def _step_by_hand(env_id, n_envs, seed, actions_seq, **kwargs):
     """Reference: n single envs stepped in a Python loop with the same semantics as make_vec."""
     envs = [ml.make(env_id, **kwargs) for _ in range(n_envs)]
-    obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(envs)]
+    for i, env in enumerate(envs):
+        env.reset(seed=seed + i)
     records = []
     for actions in actions_seq:
         step = []
@@ -188,4 +189,4 @@ def test_env_without_snapshots_says_so():
         get_env_state = None
 
     with pytest.raises(ValueError, match="get_env_state"):
-        JointEnv(Plain()).env_state
+        _ = JointEnv(Plain()).env_state

@@ -106,7 +106,8 @@ class RayVectorEnv(VectorEnv):
 
         ray = init_ray(address)
         self.num_envs = len(env_fns)
-        self.chunks = [range(i, min(i + envs_per_actor, self.num_envs)) for i in range(0, self.num_envs, envs_per_actor)]
+        starts = range(0, self.num_envs, envs_per_actor)
+        self.chunks = [range(i, min(i + envs_per_actor, self.num_envs)) for i in starts]
         self.seed, self.step_timeout, self.on_worker_failure = seed, step_timeout, on_worker_failure
         self.max_restarts, self.worker_restarts = max_restarts, 0
         remote = ray.remote(max_restarts=max_restarts, max_task_retries=0)(EnvActor)
@@ -271,7 +272,8 @@ class RayVectorEnv(VectorEnv):
             return ray.get(ref, timeout=timeout)
         except GetTimeoutError:
             self.close()
-            raise EnvTimeoutError(f"{self._copies(a)} did not {what} within {timeout} s", list(self.chunks[a])) from None
+            message = f"{self._copies(a)} did not {what} within {timeout} s"
+            raise EnvTimeoutError(message, list(self.chunks[a])) from None
         except RayTaskError as error:
             self.close()
             raise EnvWorkerError(f"{self._copies(a)} failed to {what}: {error.cause!r}", self.chunks[a][0]) from None

@@ -1,13 +1,13 @@
 """Vectorized multi-agent envs on gymnasium's ``SyncVectorEnv`` / ``AsyncVectorEnv``.
 
-A :class:`~marl_lookahead.envs.joint.JointEnv` adapter turns one PettingZoo ``ParallelEnv`` into a single-agent ``gym.Env`` whose
-observation is ``{"obs": {agent: obs}, "state": state}`` and whose action is ``{agent: action}``;
-gymnasium then batches, auto-resets (in the same step) and, for the async backend, runs the copies in
-worker processes. :class:`VecParallelEnv` hands the batch back in the multi-agent layout a trainer wants,
-checks the actions before any copy sees them, and turns faults of the copies (an exception, a hung or
-dead worker, NaN/inf numbers) into clear errors or per-copy resets. It implements the vector-env
-contract of :mod:`~marl_lookahead.envs.contract`; the checks it shares with the native vector envs
-are in :mod:`~marl_lookahead.envs.checks`.
+A :class:`~marl_lookahead.envs.joint.JointEnv` adapter turns one PettingZoo ``ParallelEnv`` into a
+single-agent ``gym.Env`` whose observation is ``{"obs": {agent: obs}, "state": state}`` and whose action
+is ``{agent: action}``; gymnasium then batches, auto-resets (in the same step) and, for the async
+backend, runs the copies in worker processes. :class:`VecParallelEnv` hands the batch back in the
+multi-agent layout a trainer wants, checks the actions before any copy sees them, and turns faults of
+the copies (an exception, a hung or dead worker, NaN/inf numbers) into clear errors or per-copy resets.
+It implements the vector-env contract of :mod:`~marl_lookahead.envs.contract`; the checks it shares with
+the native vector envs are in :mod:`~marl_lookahead.envs.checks`.
 """
 
 from __future__ import annotations
@@ -464,9 +464,10 @@ def make_vec(
 
     ``backend``: ``"sync"`` (copies stepped in this process), ``"async"`` (one worker process per
     copy), ``"ray"`` (copies in Ray actors of ``envs_per_actor`` copies each, on the running Ray, the
-    cluster at ``address`` / ``RAY_ADDRESS`` or an embedded one), ``"native"`` (the env's own vector env, e.g. SMAX's one jitted, vmapped call; only for
-    envs registered with a ``vector_entry_point``) or None: ``"native"`` where the env has one, else
-    ``"sync"``. Every backend returns the :class:`VecParallelEnv` duck type.
+    cluster at ``address`` / ``RAY_ADDRESS`` or an embedded one), ``"native"`` (the env's own vector env,
+    e.g. SMAX's one jitted, vmapped call; only for envs registered with a ``vector_entry_point``) or None:
+    ``"native"`` where the env has one, else ``"sync"``. Every backend implements
+    :class:`~marl_lookahead.envs.contract.VectorEnv`.
 
     ``seed`` seeds copy ``i`` with ``seed + i`` at the first :meth:`VecParallelEnv.reset`;
     ``step_timeout``, ``start_method`` (async, ray), ``on_non_finite`` and the Ray actor options

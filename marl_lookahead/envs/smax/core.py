@@ -252,7 +252,7 @@ class SMAXCore:
 
     def unstack(self, tree: Any, n: int) -> list:
         """Split a batched pytree (numpy leaves) into ``n`` per-copy pytrees."""
-        return [self._jax.tree.map(lambda leaf: leaf[i], tree) for i in range(n)]
+        return [self._jax.tree.map(lambda leaf: leaf[i], tree) for i in range(n)]  # noqa: B023 (called at once)
 
 
 @functools.lru_cache(maxsize=None)
