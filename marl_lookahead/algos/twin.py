@@ -17,7 +17,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch as th
@@ -35,6 +35,7 @@ MASK_FIRST_FIT_STEPS = 500  # gradient steps of the mask classifier's first fit 
 Logs = dict[str, float]
 
 
+@runtime_checkable
 class Twin(Protocol):
     """A stand-in for the real env that pi^k is rolled out in to compute pi~."""
 
