@@ -369,7 +369,8 @@ def _run_ray(spec: dict[str, Any], todo: list[Trial], resume: bool,
     folder = sweep_dir(spec)
     os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")  # frequent on toys
     trainable = tune.with_resources(_tune_trial, {k: v for k, v in spec["resources"].items() if v})
-    callbacks = [_summary_callback(folder, todo, echo)]
+    _announce[0] = echo
+    callbacks = [_summary_callback(folder, todo)]
     path = str(folder / TUNE_DIR)
     if resume and tune.Tuner.can_restore(path):
         echo(f"restoring the Tune experiment in {path}")
@@ -447,14 +448,22 @@ def restore_checkpoint(checkpoint: Any, run_dir: Path) -> None:
         shutil.copytree(local, target)
 
 
-def _summary_callback(folder: Path, todo: list[Trial], echo: Callable[[str], None]) -> Any:
+_announce: list[Callable[[str], None]] = [print]  # where the Tune callback reports (set by _run_ray)
+
+
+def _report(line: str) -> None:
+    _announce[0](line)
+
+
+def _summary_callback(folder: Path, todo: list[Trial]) -> Any:
     """A Tune callback writing the sweep's summary after every finished trial (defined here so that
-    this module imports without Ray)."""
+    this module imports without Ray). Tune pickles it with the experiment, so it holds no ``echo``:
+    it reports through :func:`_report`."""
     from ray import tune
 
     class Summary(tune.Callback):
         def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
-            echo(f"finished {trial.config['trial']['run_dir']}")
+            _report(f"finished {trial.config['trial']['run_dir']}")
             write_summary(folder, todo)
 
     return Summary()
