@@ -145,6 +145,29 @@ def test_critic_fits_a_value_function(options):
     assert critic.predict(states.reshape(16, 16, 3)).shape == (16, 16)
 
 
+@pytest.mark.parametrize("options", [{}, {"clip_range_vf": 0.2}, {"value_norm": False}])
+def test_critic_fit_with_given_values_equals_its_own_forward(options):
+    """fit(values=predict(states)) skips one forward pass and changes nothing, bit for bit."""
+    rng = np.random.default_rng(0)
+    states, targets = rng.normal(size=(64, 3)), rng.normal(size=64)
+    critics = []
+    for given in (False, True):
+        th.manual_seed(0)
+        critic = CentralCritic(3, net_arch=[16], batch_size=16, **options)
+        for seed in range(3):  # later fits run on moved value-norm statistics
+            values = critic.predict(states) if given else None
+            stats = critic.fit(states, targets, np.random.default_rng(seed), values=values)
+        critics.append((critic, stats))
+    (plain, plain_stats), (reused, reused_stats) = critics
+    assert reused_stats == plain_stats
+    for key, tensor in plain.state_dict().items():
+        assert th.equal(tensor, reused.state_dict()[key]), key
+    calls = []
+    reused.register_forward_hook(lambda *_: calls.append(1))
+    reused.fit(states, targets, rng, values=reused.predict(states))
+    assert len(calls) == 1 + reused.config["n_epochs"] * 4  # predict, then one per minibatch: no extra pass
+
+
 def test_critic_checkpoint_restores_exactly():
     th.manual_seed(0)
     rng = np.random.default_rng(0)

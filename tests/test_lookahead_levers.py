@@ -311,6 +311,20 @@ def test_noise_floor_of_two_identical_halves_is_perfect_alignment():
     assert to_start > 0 and logs["kl_gain_floor"] == pytest.approx(to_start, rel=1e-3)
 
 
+def test_shared_distributions_run_each_distinct_model_once():
+    with toy_trainer("toy/TwoVariable-v0", "happo") as trainer:
+        batch, _, _ = trainer.collector.collect(trainer.models, trainer.n_steps)
+        models = trainer.models
+        clones = clone_models(models)
+        mixed = {"agent_0": models["agent_0"], "agent_1": clones["agent_1"]}
+        own, both, other = lookahead_module.shared_distributions(batch, models, mixed, clones)
+        assert both["agent_0"] is own["agent_0"] and both["agent_1"] is other["agent_1"]
+        for models_set, shared in ((models, own), (mixed, both), (clones, other)):
+            alone = lookahead_module.action_distributions(models_set, batch)
+            for agent in alone:
+                assert lookahead_module.mean_kl(alone[agent], shared[agent]) == 0.0
+
+
 def test_plain_happo_with_diagnostics_logs_the_floor_and_trains_exactly_as_plain():
     env = "toy/TwoVariable-v0"
     runs = {}

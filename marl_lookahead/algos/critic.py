@@ -140,17 +140,24 @@ class CentralCritic(nn.Module):
             v = self.value_norm.denormalize(v)
         return v.double().cpu().numpy().reshape(x.shape[:-1])
 
-    def fit(self, states: np.ndarray, targets: np.ndarray, rng: np.random.Generator) -> dict[str, float]:
+    def fit(
+        self, states: np.ndarray, targets: np.ndarray, rng: np.random.Generator, values: np.ndarray | None = None
+    ) -> dict[str, float]:
         """Regress V(states) on ``targets`` for ``n_epochs``; ``states (N, S)``, ``targets (N,)``.
 
+        :param values: ``(N,)`` this critic's current :meth:`predict` of ``states``, when the caller
+            has it (the update computed it for the advantages): saves one forward pass; None: computed.
         :return: ``{"loss", "explained_variance"}`` (the latter of the pre-update prediction).
         """
         cfg = self.config
         x = th.as_tensor(states, dtype=th.float32, device=self.device)
         y = th.as_tensor(targets, dtype=th.float32, device=self.device)
         with th.no_grad():
-            old = self(x)
-            old_values = old if self.value_norm is None else self.value_norm.denormalize(old)
+            if values is None:
+                old = self(x)
+                old_values = old if self.value_norm is None else self.value_norm.denormalize(old)
+            else:  # predict's float64 of float32 values: the float32 cast is exact
+                old_values = old = th.as_tensor(values, dtype=th.float32, device=self.device)
             if self.value_norm is not None:
                 self.value_norm.update(y)
                 old = self.value_norm.normalize(old_values)  # in the updated statistics' units

@@ -152,12 +152,11 @@ def floor_logs(
 
 def step_logs(
     start: Mapping[str, th.distributions.Distribution],
-    new: Mapping[str, Agent],
-    lookahead: Mapping[str, Agent],
-    batch: RolloutBatch,
+    new: Mapping[str, th.distributions.Distribution],
+    lookahead: Mapping[str, th.distributions.Distribution],
 ) -> dict[str, float]:
     """``step_cosine`` of the real step (pi^k -> ``new``) with the lookahead step (pi^k ->
-    ``lookahead``, pi~ before any scaling) and ``scale_star`` = alpha*."""
-    real = steps(start, action_distributions(new, batch))
-    ahead = steps(start, action_distributions(lookahead, batch))
+    ``lookahead``, pi~ before any scaling) and ``scale_star`` = alpha*, from the
+    :func:`~marl_lookahead.algos.lookahead.action_distributions` of the three on the real batch."""
+    real, ahead = steps(start, new), steps(start, lookahead)
     return {"step_cosine": cosine(real, ahead), "scale_star": best_scale(real, ahead)}

@@ -393,15 +393,14 @@ def update_logs(lookahead_stats: UpdateStats, real_stats: UpdateStats) -> Logs:
 
 def kl_gain_logs(
     start: Mapping[str, th.distributions.Distribution],
-    new: Mapping[str, Agent],
-    lookahead: Mapping[str, Agent],
-    batch: RolloutBatch,
+    after: Mapping[str, th.distributions.Distribution],
+    predicted: Mapping[str, th.distributions.Distribution],
 ) -> Logs:
-    """``KL(pi^{k+1} || pi^k) - KL(pi^{k+1} || pi~)`` per agent and averaged over agents, on the
-    real batch's observations (positive: pi~ pointed where the agents went)."""
-    after, predicted = action_distributions(new, batch), action_distributions(lookahead, batch)
+    """``KL(pi^{k+1} || pi^k) - KL(pi^{k+1} || pi~)`` per agent and averaged over agents, from the
+    :func:`action_distributions` of pi^k (``start``), pi^{k+1} (``after``) and the behaviour
+    (``predicted``) on the real batch (positive: pi~ pointed where the agents went)."""
     logs, gains = {}, []
-    for agent in new:
+    for agent in after:
         to_start = mean_kl(after[agent], start[agent])
         to_lookahead = mean_kl(after[agent], predicted[agent])
         gains.append(to_start - to_lookahead)
@@ -460,6 +459,22 @@ def action_distributions(
         if part.action_mask is not None:
             mask = th.as_tensor(flatten(part.action_mask), device=device)
         out[agent] = action_distribution(model, flat, mask).distribution
+    return out
+
+
+def shared_distributions(
+    batch: RolloutBatch, *model_sets: Mapping[str, Agent]
+) -> list[dict[str, th.distributions.Distribution]]:
+    """:func:`action_distributions` of each ``{agent: model}`` set on ``batch``, with one forward pass per
+    distinct model object (sets often share models, e.g. the behaviour and pi~); call it only when none
+    of the models changes between the sets."""
+    known: dict[int, th.distributions.Distribution] = {}
+    out = []
+    for models in model_sets:
+        for agent, model in models.items():
+            if id(model) not in known:
+                known[id(model)] = action_distributions({agent: model}, batch)[agent]
+        out.append({agent: known[id(model)] for agent, model in models.items()})
     return out
 
 

@@ -29,7 +29,9 @@ from tqdm.auto import tqdm
 from marl_lookahead.algos import state
 from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.diagnostics import Diagnostics, floor_logs, step_logs
-from marl_lookahead.algos.lookahead import Lookahead, LookaheadConfig, action_distributions, kl_gain_logs, update_logs
+from marl_lookahead.algos.lookahead import (
+    Lookahead, LookaheadConfig, action_distributions, kl_gain_logs, shared_distributions, update_logs,
+)
 from marl_lookahead.algos.policies import (
     Agent,
     agent_models,
@@ -395,8 +397,10 @@ class Trainer:
             stats.lookahead.update(self.lookahead.twin.add(batch, self.models))
         if lookahead is not None:
             stats.lookahead.update(update_logs(lookahead.update, stats.update))
-            stats.lookahead.update(kl_gain_logs(start, self.models, behaviour, batch))
-            stats.diagnostics.update(step_logs(start, self.models, lookahead.policies, batch))
+            # one forward pass per distinct model: mu is pi~ itself for every agent at alpha = 1
+            after, predicted, ahead = shared_distributions(batch, self.models, behaviour, lookahead.policies)
+            stats.lookahead.update(kl_gain_logs(start, after, predicted))
+            stats.diagnostics.update(step_logs(start, after, ahead))
             self.lookahead.observe_scale(stats.diagnostics["scale_star"])  # lookahead_scale="auto"
         if floor:
             with timed(stats.times, "diagnostics"):

@@ -322,7 +322,8 @@ def _fit_values(
         loss = np.mean([stats.agents[a]["value_loss"] for a in agents])
         return {"loss": float(loss), "explained_variance": float(explained_variance(predicted, targets))}
     targets = next(iter(estimates.values()))[0]
-    result = critic.fit(flatten(batch.state)[valid], flatten(targets)[valid], rng)
+    v = next(iter(values.values()))  # V(s_t) before the fit, computed for the advantages
+    result = critic.fit(flatten(batch.state)[valid], flatten(targets)[valid], rng, values=flatten(v)[valid])
     _check_finite("critic", critic.parameters(), "parameters")
     return result
 
