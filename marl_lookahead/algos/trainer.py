@@ -41,7 +41,6 @@ from marl_lookahead.algos.policies import (
     shared_hyperparameters,
 )
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
-from marl_lookahead.algos.state import AGENT_CLASSES  # noqa: F401 (the demo and pretrained/ import it here)
 from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update_in_place, update_order
 from marl_lookahead.algos.utils import check_positive, timed
 from marl_lookahead.envs.errors import NonFiniteEnvError
