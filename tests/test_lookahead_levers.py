@@ -102,6 +102,9 @@ def test_first_agent_start_samples_the_first_agent_with_pi_k(monkeypatch):
     calls = record(monkeypatch)
     with chain_trainer("happo", shared_order=True, first_agent="start") as trainer:
         trainer.learn(32)
+        logs = trainer.lookahead_logs
+    last_first = calls[-1]["order"][0]  # its predictor is pi^k itself: no gain, whatever the real step
+    assert logs[f"{last_first}/kl_gain"] == 0.0 and logs[f"{last_first}/kl_new_start"] > 0
     for lookahead, real in (it for it in iterations(calls) if len(it) == 2):
         first, second = real["order"]
         batch = real["batch"]

@@ -346,11 +346,13 @@ class Lookahead:
         self, start: Mapping[str, Agent], lookahead: Mapping[str, Agent], order: Sequence[str] | None
     ) -> tuple[dict[str, Agent], Logs]:
         """mu for the real rollout: pi^k + alpha (pi~ - pi^k) (pi~ itself at alpha = 1); with
-        ``first_agent="start"`` the order's first agent acts with pi^k. Returns ``(mu, {"scale": alpha})``."""
+        ``first_agent="start"`` the order's first agent acts with a copy of pi^k (a copy, so that mu stays
+        pi^k after the real update changes the start policies in place). Returns ``(mu, {"scale": alpha})``."""
         alpha = self.scale
         mu = dict(lookahead) if alpha == 1.0 else interpolate_policies(start, lookahead, alpha)
         if self.config.first_agent == "start":
-            mu[order[0]] = start[order[0]]
+            first = order[0]
+            mu[first] = clone_models({first: start[first]})[first]
         return mu, {"scale": alpha}
 
     # ------------------------------------------------------------------ checkpoints
