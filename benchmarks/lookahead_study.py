@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import hashlib
 import json
 import math
 import os
@@ -267,7 +266,7 @@ def summarize_group(runs: list[dict], env: str, steps: int) -> list[dict]:
         row.update(zip(("final_mean", "final_se"), mean_and_stderr(finals)))
         row.update(zip(("auc_mean", "auc_se"), mean_and_stderr(aucs)))
         for key in ("kl_gain", "kl_gain_floor", "step_cosine", "step_cosine_floor"):
-            values = [it[key] for r in seeds.values() for it in r["iterations"] if key in it]
+            values = [value_of(it, key, r["arm_spec"]) for r in seeds.values() for it in r["iterations"] if key in it]
             row[key] = float(np.mean(values)) if values else math.nan
         ref = plain_arm(next(iter(seeds.values()))["arm_spec"])
         both = sorted(set(seeds) & set(per_step.get(ref, {})))
@@ -277,6 +276,20 @@ def summarize_group(runs: list[dict], env: str, steps: int) -> list[dict]:
         )  # fmt: skip
         rows.append(row)
     return rows
+
+
+def value_of(iteration: dict, key: str, arm: dict) -> float:
+    """``iteration[key]``, but ``kl_gain`` of a ``first_agent="start"`` run recorded before commit
+    88f54cd is recomputed: there the first agent's mu was the model the real update then changed in
+    place, so its KL(new || mu) is exactly 0 and its gain read KL(new || start) instead of 0; the
+    per-agent logs give the right mean (NaN for runs that kept none)."""
+    if key != "kl_gain" or arm["config"].get("first_agent") != "start":
+        return iteration[key]
+    agents = [k.removesuffix("/kl_gain") for k in iteration if k.endswith("/kl_gain")]
+    if not agents:
+        return math.nan
+    gains = [0.0 if iteration[f"{a}/kl_new_lookahead"] == 0.0 else iteration[f"{a}/kl_gain"] for a in agents]
+    return float(np.mean(gains))
 
 
 def write_outputs(out: Path, results: Path) -> list[dict]:
@@ -290,18 +303,10 @@ def write_outputs(out: Path, results: Path) -> list[dict]:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
-    curves = [
-        dict(run_key(r), commit=r["commits"][-1][:12], **c)
-        for r in runs
-        for c in r["curve"]
-    ]
+    curves = [dict(run_key(r), commit=r["commits"][-1][:12], **c) for r in runs for c in r["curve"]]
     write_csv(results / "lookahead-study-curves.csv", curves)
     keys = ("steps", "active", *DIAGNOSTICS)
-    iterations = [
-        dict(run_key(r), **{k: it.get(k, "") for k in keys})
-        for r in runs
-        for it in r["iterations"]
-    ]
+    iterations = [dict(run_key(r), **{k: it.get(k, "") for k in keys}) for r in runs for it in r["iterations"]]
     if iterations:
         write_csv(out / "iterations.csv", iterations)
     plot(runs, results / "lookahead-study.png")
@@ -388,9 +393,7 @@ def plot(runs: list[dict], path: Path) -> None:
 
 # ---------------------------------------------------------------------------------------- main
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="mamujoco/HalfCheetah-2x3-v0")
     parser.add_argument("--arms", default=None, help=f"comma-separated (default: all), from {list(ARMS)}")
     parser.add_argument(
