@@ -74,6 +74,10 @@ ARMS: dict[str, dict] = {
     "combo-ensemble": {"lookahead": True, "regime": None, "config": {
         "lookahead_ensemble": 4, "shared_order": True, "first_agent": "start", "lookahead_scale": "auto",
     }},
+    # K = 4 within the 2x budget: each member a third of the epochs (combo-ensemble cost 3.1x in-run)
+    "ensemble-4-e5-auto": {"lookahead": True, "regime": None, "config": {
+        "lookahead_ensemble": 4, "lookahead_epochs": 5, "lookahead_scale": "auto",
+    }},
 }  # fmt: skip
 COLUMNS = (
     "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain",
