@@ -14,7 +14,7 @@ DEMO_ARGS ?=
 LATEST := .venv-latest
 export MUJOCO_GL ?= egl
 
-.PHONY: demo test install install-test gl test-latest constraints constraints-freeze grf test-grf smax test-smax clean
+.PHONY: demo test lint install install-test gl test-latest constraints constraints-freeze grf test-grf smax test-smax clean
 
 $(VENV)/.installed: pyproject.toml $(CONSTRAINTS)
 	$(PYTHON) -m venv $(VENV)
@@ -34,7 +34,12 @@ install-test: $(VENV)/.installed-test
 demo: $(VENV)/.installed gl
 	$(VENV)/bin/marl-lookahead demo $(DEMO_ARGS)
 
-test: $(VENV)/.installed-test gl
+# The style holds without review: ruff's lint rules and its formatting (configured in pyproject.toml).
+lint: $(VENV)/.installed-test
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+
+test: $(VENV)/.installed-test gl lint
 	$(PY) -m pytest -q
 
 SUDO := $(shell [ $$(id -u) = 0 ] || echo sudo)

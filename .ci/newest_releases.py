@@ -18,8 +18,9 @@ from marl_lookahead.optional import requirements
 
 def newest_release(name: str) -> Version | None:
     """The newest final release of ``name`` on the configured index, or None when it cannot be asked."""
-    result = subprocess.run([sys.executable, "-m", "pip", "index", "versions", name],
-                            capture_output=True, text=True, timeout=180)
+    result = subprocess.run(
+        [sys.executable, "-m", "pip", "index", "versions", name], capture_output=True, text=True, timeout=180
+    )
     for line in result.stdout.splitlines():
         if line.startswith("Available versions:"):
             versions = []
@@ -34,8 +35,9 @@ def newest_release(name: str) -> Version | None:
 
 
 def main() -> int:
-    bounded = [r for r in (*requirements(), *requirements("test"))
-               if any(s.operator in ("<", "<=") for s in r.specifier)]
+    bounded = [
+        r for r in (*requirements(), *requirements("test")) if any(s.operator in ("<", "<=") for s in r.specifier)
+    ]
     outside = 0
     for requirement in bounded:
         newest = newest_release(requirement.name)
@@ -43,11 +45,12 @@ def main() -> int:
             print(f"{requirement.name}: could not read its releases from the index")
             outside += 1
         elif not requirement.specifier.contains(newest):
-            print(f"{requirement.name} {newest} is released, outside our range {requirement.specifier} "
-                  "(pyproject.toml): widen it and run `make test-latest`")
+            print(
+                f"{requirement.name} {newest} is released, outside our range {requirement.specifier} "
+                "(pyproject.toml): widen it and run `make test-latest`"
+            )
             outside += 1
-    print(f"newest releases: {len(bounded) - outside} of {len(bounded)} bounded requirements are inside "
-          "their ranges")
+    print(f"newest releases: {len(bounded) - outside} of {len(bounded)} bounded requirements are inside their ranges")
     return 1 if outside else 0
 
 

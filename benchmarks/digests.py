@@ -110,8 +110,9 @@ def run(case: str) -> dict[str, str]:
             cfg["trainer"]["critic_kwargs"].update(n_epochs=2, batch_size=200)
         settings = LOOKAHEAD["learned" if case == "resume" else case] if case in (*LOOKAHEAD, "resume") else None
         lookahead = LookaheadConfig(**settings) if settings else False
-        trainer = Trainer(ENV, agent_models(ENV, seed=3, **cfg["ppo"]), seed=3, verbose=0,
-                          lookahead=lookahead, **cfg["trainer"])
+        trainer = Trainer(
+            ENV, agent_models(ENV, seed=3, **cfg["ppo"]), seed=3, verbose=0, lookahead=lookahead, **cfg["trainer"]
+        )
         if case == "resume":  # save mid-run, load, go on: the checkpoint's files and the resumed run
             trainer.learn(600)
             with tempfile.TemporaryDirectory() as folder:

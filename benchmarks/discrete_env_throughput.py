@@ -24,9 +24,9 @@ import time
 from typing import Any
 
 import numpy as np
+from env_throughput import POOL, best_of, time_parallel  # run as a script from benchmarks/
 
 import marl_lookahead as ml
-from env_throughput import POOL, best_of, time_parallel  # run as a script from benchmarks/
 
 
 def _time_gym(env: Any, actions: np.ndarray, steps: int) -> float:
@@ -50,8 +50,13 @@ def measure_mpe(steps: int, rounds: int) -> dict[str, float]:
 
     ours, direct = ml.make("mpe/simple_spread-v3"), mpe2_module(3).parallel_env()
     per_agent, _ = _actions(ours.possible_agents, 5)
-    return best_of({"ours": lambda: time_parallel(ours, per_agent, steps),
-                     "direct": lambda: time_parallel(direct, per_agent, steps)}, rounds)
+    return best_of(
+        {
+            "ours": lambda: time_parallel(ours, per_agent, steps),
+            "direct": lambda: time_parallel(direct, per_agent, steps),
+        },
+        rounds,
+    )
 
 
 def measure_grf(steps: int, rounds: int) -> dict[str, float] | None:
@@ -60,28 +65,34 @@ def measure_grf(steps: int, rounds: int) -> dict[str, float] | None:
     except ImportError:
         return None
     ours = ml.make("grf/academy_3_vs_1_with_keeper-v0")
-    direct = football.create_environment(env_name="academy_3_vs_1_with_keeper", representation="simple115v2",
-                                         number_of_left_players_agent_controls=3)
+    direct = football.create_environment(
+        env_name="academy_3_vs_1_with_keeper", representation="simple115v2", number_of_left_players_agent_controls=3
+    )
     per_agent, joint = _actions(ours.possible_agents, 19)
-    return best_of({"ours": lambda: time_parallel(ours, per_agent, steps),
-                     "direct": lambda: _time_gym(direct, joint, steps)}, rounds)
+    return best_of(
+        {"ours": lambda: time_parallel(ours, per_agent, steps), "direct": lambda: _time_gym(direct, joint, steps)},
+        rounds,
+    )
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds (best reported)")
     parser.add_argument("--quick", action="store_true", help="1 round at 1/10 of the steps")
     args = parser.parse_args()
     rounds, scale = (1, 0.1) if args.quick else (args.rounds, 1.0)
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
-          f"python {platform.python_version()}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, "
+        f"python {platform.python_version()}"
+    )
     print(f"{rounds} interleaved rounds, best round; joint steps/s (higher is better)\n")
     header = f"{'env':40s}{'ours':>10s}{'direct':>10s}{'ours/direct':>13s}"
     print(header)
     print("-" * len(header))
-    cases = [("mpe/simple_spread-v3 (mpe2)", measure_mpe, 20000),
-             ("grf/academy_3_vs_1_with_keeper-v0", measure_grf, 2000)]
+    cases = [
+        ("mpe/simple_spread-v3 (mpe2)", measure_mpe, 20000),
+        ("grf/academy_3_vs_1_with_keeper-v0", measure_grf, 2000),
+    ]
     for name, measure, steps in cases:
         rates = measure(max(20, int(steps * scale)), rounds)
         if rates is None:

@@ -30,7 +30,7 @@ import os
 import platform
 import time
 import warnings
-from typing import Callable
+from collections.abc import Callable
 
 import gymnasium
 import numpy as np
@@ -79,8 +79,13 @@ def measure(scenario: str, agent_conf: str, steps: int, rounds: int, upstream: C
     raw = gymnasium.make(f"{scenario}-v5")
     unwrapped = gymnasium.make(f"{scenario}-v5").unwrapped
     rng = np.random.default_rng(0)
-    per_agent = [{a: rng.uniform(ours.action_space(a).low, ours.action_space(a).high).astype(np.float32)
-                  for a in ours.possible_agents} for _ in range(POOL)]
+    per_agent = [
+        {
+            a: rng.uniform(ours.action_space(a).low, ours.action_space(a).high).astype(np.float32)
+            for a in ours.possible_agents
+        }
+        for _ in range(POOL)
+    ]
     joint = np.zeros((POOL, raw.action_space.shape[0]), np.float32)
     for row, actions in zip(joint, per_agent):
         for agent, action in actions.items():
@@ -115,8 +120,13 @@ def measure_vector(env_id: str, steps: int, rounds: int) -> dict[str, float]:
     for backend in ("sync", "async"):
         with make_vec(env_id, 2, backend=backend, seed=0) as vec:
             rng = np.random.default_rng(0)
-            actions = [{a: rng.uniform(-1, 1, (2,) + vec.action_space(a).shape).astype(np.float32)
-                        for a in vec.possible_agents} for _ in range(100)]
+            actions = [
+                {
+                    a: rng.uniform(-1, 1, (2,) + vec.action_space(a).shape).astype(np.float32)
+                    for a in vec.possible_agents
+                }
+                for _ in range(100)
+            ]
             vec.reset()
             rates = []
             for _ in range(rounds):
@@ -150,8 +160,10 @@ def measure_vector20(scenario: str, agent_conf: str, steps: int, rounds: int, n:
         vec.reset()
     dummy.reset()
     rng = np.random.default_rng(0)
-    per_agent = [{a: rng.uniform(-1, 1, (n, *native.action_space(a).shape)).astype(np.float32)
-                  for a in native.possible_agents} for _ in range(steps)]
+    per_agent = [
+        {a: rng.uniform(-1, 1, (n, *native.action_space(a).shape)).astype(np.float32) for a in native.possible_agents}
+        for _ in range(steps)
+    ]
     order = np.concatenate([native.envs[0].act_indices(a) for a in native.possible_agents])
     joint = [np.empty((n, order.size), np.float32) for _ in range(steps)]
     for rows, actions in zip(joint, per_agent):
@@ -175,6 +187,7 @@ def measure_vector20(scenario: str, agent_conf: str, steps: int, rounds: int, n:
                     run(i)
                 seconds.append((time.perf_counter() - wall, time.process_time() - cpu))
             return np.array(seconds)
+
         return once
 
     def bare(i: int) -> None:
@@ -196,8 +209,11 @@ def measure_vector20(scenario: str, agent_conf: str, steps: int, rounds: int, n:
             for name, once in columns.items():
                 samples[name].append(once())
         best = {name: np.min(blocks, axis=0).sum(axis=0) for name, blocks in samples.items()}  # (wall, CPU)
-        return {f"{name} {clock}": n * steps / seconds[k] for name, seconds in best.items()
-                for k, clock in enumerate(("wall", "cpu"))}
+        return {
+            f"{name} {clock}": n * steps / seconds[k]
+            for name, seconds in best.items()
+            for k, clock in enumerate(("wall", "cpu"))
+        }
     finally:
         for vec in (native, threaded, sync, dummy):
             vec.close()
@@ -208,8 +224,11 @@ def print_vector20(rounds: int, scale: float) -> None:
     wall second (where a second thread can help), and the ratios on both clocks."""
     print("\nvector step of 20 copies (issue 17): env steps/s, same physics states and actions on every side")
     names = ["native", "sync", "DummyVecEnv", "bare mj_step"]
-    print(f"{'env':16s}{'clock':>6s}" + "".join(f"{name:>14s}" for name in names)
-          + f"{'2 threads':>11s}{'nat/Dummy':>11s}{'nat/bare':>10s}  target")
+    print(
+        f"{'env':16s}{'clock':>6s}"
+        + "".join(f"{name:>14s}" for name in names)
+        + f"{'2 threads':>11s}{'nat/Dummy':>11s}{'nat/bare':>10s}  target"
+    )
     for scenario, agent_conf, steps in VECTOR20:
         rates = measure_vector20(scenario, agent_conf, max(10, int(steps * scale)), rounds)
         for clock in ("cpu", "wall"):
@@ -217,8 +236,11 @@ def print_vector20(rounds: int, scale: float) -> None:
             threads = f"{rates['native 2 threads wall']:11.0f}" if clock == "wall" else f"{'-':>11s}"
             to_dummy, to_bare = rate["native"] / rate["DummyVecEnv"], rate["native"] / rate["bare mj_step"]
             met = "met" if to_dummy >= 1.1 and to_bare >= 0.85 else "NOT met"
-            print(f"{scenario + ' ' + agent_conf:16s}{clock:>6s}" + "".join(f"{rate[name]:14.0f}" for name in names)
-                  + f"{threads}{to_dummy:11.2f}{to_bare:10.2f}  >=1.1x Dummy, >=0.85x bare: {met}")
+            print(
+                f"{scenario + ' ' + agent_conf:16s}{clock:>6s}"
+                + "".join(f"{rate[name]:14.0f}" for name in names)
+                + f"{threads}{to_dummy:11.2f}{to_bare:10.2f}  >=1.1x Dummy, >=0.85x bare: {met}"
+            )
 
 
 def main() -> None:
@@ -234,8 +256,10 @@ def main() -> None:
         return
     upstream = _gymnasium_robotics()
 
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, python "
-          f"{platform.python_version()}, gymnasium {gymnasium.__version__}, mujoco {__import__('mujoco').__version__}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cpus, python "
+        f"{platform.python_version()}, gymnasium {gymnasium.__version__}, mujoco {__import__('mujoco').__version__}"
+    )
     print(f"{rounds} interleaved rounds per env, best round; steps/s (higher is better)\n")
     header = f"{'env':22s}{'raw':>9s}{'unwr.':>9s}{'ours':>9s}{'g-r':>9s}{'ours/raw':>10s}{'ours/g-r':>10s}  target"
     print(header)
@@ -249,14 +273,18 @@ def main() -> None:
         if target:
             met = to_raw >= target[0] and (np.isnan(to_upstream) or to_upstream >= target[1])
             verdict = f">={target[0]}x raw, >={target[1]}x g-r: {'met' if met else 'NOT met'}"
-        print(f"{scenario + ' ' + agent_conf:22s}{rates['raw']:9.0f}{rates['unwr.']:9.0f}{rates['ours']:9.0f}"
-              f"{rates.get('g-r', float('nan')):9.0f}{to_raw:10.2f}{to_upstream:10.2f}  {verdict}")
+        print(
+            f"{scenario + ' ' + agent_conf:22s}{rates['raw']:9.0f}{rates['unwr.']:9.0f}{rates['ours']:9.0f}"
+            f"{rates.get('g-r', float('nan')):9.0f}{to_raw:10.2f}{to_upstream:10.2f}  {verdict}"
+        )
 
     print("\nvectorized, 2 workers: env steps/s (2 x vector steps/s)")
     for env_id, steps in [("mamujoco/HalfCheetah-2x3-v0", 4000), ("mamujoco/Ant-2x4-v0", 1500)]:
         rates = measure_vector(env_id, max(20, int(steps * scale)), rounds)
-        print(f"{env_id:30s} sync {rates['sync']:8.0f}   async {rates['async']:8.0f}   "
-              f"async/sync {rates['async'] / rates['sync']:.2f}")
+        print(
+            f"{env_id:30s} sync {rates['sync']:8.0f}   async {rates['async']:8.0f}   "
+            f"async/sync {rates['async'] / rates['sync']:.2f}"
+        )
     print_vector20(rounds, scale)
 
 

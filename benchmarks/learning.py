@@ -105,6 +105,7 @@ def run_one(
         )
         recorder = lookahead_recorder(kind, seed, lookahead_rows) if lookahead else None
         learn = lambda n: trainer.learn(n, callback=recorder)  # noqa: E731
+
         def evaluate() -> tuple[float, float]:
             result = trainer.evaluate(eval_episodes, seed=10_000 + seed)
             return result["mean_return"], result.get("success_rate", math.nan)
@@ -197,9 +198,7 @@ def report_lookahead(kind: str, summary: list[dict], rows: list[dict]) -> None:
     mine = [r for r in summary if r["algo"] == kind]
     if plain:
         ratio = (mine[-1]["wall_s"] / mine[-1]["steps"]) / (plain[-1]["wall_s"] / plain[-1]["steps"])
-        print(
-            f"{kind}: training wall time per real step {ratio:.2f}x {algo}'s (whole runs, warm-up included)"
-        )
+        print(f"{kind}: training wall time per real step {ratio:.2f}x {algo}'s (whole runs, warm-up included)")
 
 
 def plot_kl_gain(rows: list[dict], env: str, path: Path) -> None:
@@ -240,9 +239,7 @@ def write_csv(path: Path, rows: list[dict]) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", required=True)
     parser.add_argument(
         "--algo",
@@ -255,12 +252,8 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--ppo", type=json.loads, default={}, help="JSON overriding the preset's PPO kwargs")
     parser.add_argument("--trainer", type=json.loads, default={}, help="JSON overriding its Trainer kwargs")
-    parser.add_argument(
-        "--lookahead", type=json.loads, default={}, help="JSON overriding its LookaheadConfig"
-    )
-    parser.add_argument(
-        "--variants", type=json.loads, default={}, help='JSON {"name": LookaheadConfig overrides}'
-    )
+    parser.add_argument("--lookahead", type=json.loads, default={}, help="JSON overriding its LookaheadConfig")
+    parser.add_argument("--variants", type=json.loads, default={}, help='JSON {"name": LookaheadConfig overrides}')
     parser.add_argument("--sb3-reference", default=None, help="single-agent gym id, e.g. HalfCheetah-v5")
     parser.add_argument("--workers", type=int, default=1, help="runs in parallel processes")
     parser.add_argument("--out", default="benchmarks/out/learning")
@@ -275,9 +268,7 @@ def main() -> None:
     bad = [a for a in algos if parse_kind(a)[0] not in ALGOS or (parse_kind(a)[2] and not parse_kind(a)[1])]
     bad += [a for a in algos if parse_kind(a)[2] not in (None, *args.variants)]
     if bad:
-        parser.error(
-            f"--algo {bad} not allowed; use {ALGOS}, lookahead-<algo> or lookahead-<algo>+<a --variants key>"
-        )
+        parser.error(f"--algo {bad} not allowed; use {ALGOS}, lookahead-<algo> or lookahead-<algo>+<a --variants key>")
     kinds = algos + ([f"sb3:{args.sb3_reference}"] if args.sb3_reference else [])
     clash = sorted({r["algo"] for r in args.include} & set(kinds))
     if clash:

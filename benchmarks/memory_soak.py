@@ -63,17 +63,23 @@ def main() -> None:
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as folder:
         samples = np.array(soak(args.env, args.iterations, args.checkpoint_every, Path(folder)))
-    counted = samples[args.warmup:]
+    counted = samples[args.warmup :]
     growth = counted[-1] - counted[0]
     slope = np.polyfit(np.arange(counted.size), counted, 1)[0] * 100
-    print(f"{args.env}, plain HAPPO, {args.iterations} iterations in {time.perf_counter() - start:.1f} s "
-          f"(checkpoint every {args.checkpoint_every})")
-    print(f"resident memory: {samples[0]:.1f} MB after iteration 1, {counted[0]:.1f} MB after iteration "
-          f"{args.warmup + 1}, {counted[-1]:.1f} MB at the end, peak {samples.max():.1f} MB")
+    print(
+        f"{args.env}, plain HAPPO, {args.iterations} iterations in {time.perf_counter() - start:.1f} s "
+        f"(checkpoint every {args.checkpoint_every})"
+    )
+    print(
+        f"resident memory: {samples[0]:.1f} MB after iteration 1, {counted[0]:.1f} MB after iteration "
+        f"{args.warmup + 1}, {counted[-1]:.1f} MB at the end, peak {samples.max():.1f} MB"
+    )
     for k in range(args.warmup, args.iterations, max(args.iterations // 10, 1)):
         print(f"  iteration {k + 1:>4}: {samples[k]:8.1f} MB")
-    print(f"growth_mb={growth:.2f} slope_mb_per_100_iterations={slope:.2f} target_mb={TARGET_MB:g} "
-          f"ok={growth < TARGET_MB}")
+    print(
+        f"growth_mb={growth:.2f} slope_mb_per_100_iterations={slope:.2f} target_mb={TARGET_MB:g} "
+        f"ok={growth < TARGET_MB}"
+    )
 
 
 if __name__ == "__main__":

@@ -43,8 +43,7 @@ def twin_steps_per_second(env, dyn, buffer, batch: int, calls: int) -> float:
     twin.reset()
     generator = torch.Generator().manual_seed(0)
     actions = {
-        a: torch.rand(batch, env.action_space(a).shape[0], generator=generator) * 2 - 1
-        for a in env.possible_agents
+        a: torch.rand(batch, env.action_space(a).shape[0], generator=generator) * 2 - 1 for a in env.possible_agents
     }
     for _ in range(3):
         twin.step(actions)
@@ -61,15 +60,11 @@ def held_out_segments(env, segments: int, length: int, seed: int):
     run.collect(env, steps=segments * length * 2, seed=seed)
     data = run.all()
     done = data.terminated | data.truncated
-    starts = [i for i in range(0, len(data) - length, length) if not done[i : i + length - 1].any()][
-        :segments
-    ]
+    starts = [i for i in range(0, len(data) - length, length) if not done[i : i + length - 1].any()][:segments]
     states = np.stack(
         [np.concatenate([data.state[i : i + length], data.next_state[i + length - 1][None]]) for i in starts]
     )
-    actions = {
-        a: np.stack([data.actions[a][i : i + length] for i in starts], axis=1) for a in env.possible_agents
-    }
+    actions = {a: np.stack([data.actions[a][i : i + length] for i in starts], axis=1) for a in env.possible_agents}
     return states, actions
 
 

@@ -85,14 +85,23 @@ def measure_envs(env_id: str, kwargs: dict, n: int, calls: int, rounds: int) -> 
 
 def measure_overhead(calls: int, rounds: int) -> dict[str, float]:
     """Seconds per vector step of one copy with no env cost: sync and ray."""
-    sides = {"sync": ml.make_vec("toy/SlowLanes-v0", 1, backend="sync", seed=0, step_cost=0.0),
-             "ray": ml.make_vec("toy/SlowLanes-v0", 1, backend="ray", seed=0, step_cost=0.0)}
+    sides = {
+        "sync": ml.make_vec("toy/SlowLanes-v0", 1, backend="sync", seed=0, step_cost=0.0),
+        "ray": ml.make_vec("toy/SlowLanes-v0", 1, backend="ray", seed=0, step_cost=0.0),
+    }
     return best_of(sides, lambda vec, rng: 1.0 / steps_per_second(vec, calls, rng), rounds, pick=min)
 
 
 def measure_sweeps(storage: str, steps: int) -> dict[str, float]:
-    spec = {"envs": ["toy/TwoVariable-v0"], "algos": ["mappo", "happo"], "seeds": 2, "steps": steps,
-            "eval": {"every": steps // 2, "episodes": 5}, "preset": "paper", "storage": storage}
+    spec = {
+        "envs": ["toy/TwoVariable-v0"],
+        "algos": ["mappo", "happo"],
+        "seeds": 2,
+        "steps": steps,
+        "eval": {"every": steps // 2, "episodes": 5},
+        "preset": "paper",
+        "storage": storage,
+    }
     out = {}
     for backend in ("local", "ray"):
         tic = time.perf_counter()
@@ -109,8 +118,10 @@ def main() -> None:
     parser.add_argument("--cores", type=int, default=16, help="cores per node in the estimate (c)")
     args = parser.parse_args()
     calls, rounds, sweep_steps = (20, 1, 512) if args.quick else (200, 3, 16384)
-    print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load average "
-          f"{os.getloadavg()[0]:.2f} at start")
+    print(
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load average "
+        f"{os.getloadavg()[0]:.2f} at start"
+    )
     tic = time.perf_counter()
     init_ray(num_cpus=2)
     print(f"embedded Ray started in {time.perf_counter() - tic:.1f} s")
@@ -124,25 +135,31 @@ def main() -> None:
     print(f"  2 actors vs 1: {rates['ray 2 actors'] / rates['ray 1 actor']:.2f}x ({efficiency:.0%} of linear)")
     overhead = measure_overhead(calls * 5, rounds)
     per_call = overhead["ray"] - overhead["sync"]
-    print(f"  per-call overhead of an actor step (1 copy, no env cost): {per_call * 1e3:.2f} ms "
-          f"(ray {overhead['ray'] * 1e3:.2f} ms vs sync {overhead['sync'] * 1e3:.3f} ms per step)")
+    print(
+        f"  per-call overhead of an actor step (1 copy, no env cost): {per_call * 1e3:.2f} ms "
+        f"(ray {overhead['ray'] * 1e3:.2f} ms vs sync {overhead['sync'] * 1e3:.3f} ms per step)"
+    )
 
     storage = tempfile.mkdtemp(prefix="scaling-")
     try:
         walls = measure_sweeps(storage, sweep_steps)
     finally:
         shutil.rmtree(storage, ignore_errors=True)
-    print(f"\n(b) sweep of 4 trials (toy/TwoVariable-v0, {sweep_steps} steps each, 2 at a time): local "
-          f"{walls['local']:.1f} s, ray {walls['ray']:.1f} s ({walls['ray'] / walls['local']:.2f}x local)")
+    print(
+        f"\n(b) sweep of 4 trials (toy/TwoVariable-v0, {sweep_steps} steps each, 2 at a time): local "
+        f"{walls['local']:.1f} s, ray {walls['ray']:.1f} s ({walls['ray'] / walls['local']:.2f}x local)"
+    )
 
     runs = GRF_TABLE["scenarios"] * GRF_TABLE["methods"] * GRF_TABLE["seeds"]
     total = runs * GRF_TABLE["steps"]
     per_core = rates["ray 1 actor"]  # one actor = one core stepping its copies
     cluster = args.nodes * args.cores * per_core * efficiency
-    print(f"\n(c) the paper's GRF table: {runs} runs x {GRF_TABLE['steps']:,} steps = {total:,} env steps; "
-          f"at {per_core:.0f} steps/s per core and {efficiency:.0%} efficiency on {args.nodes} nodes x {args.cores} "
-          f"cores: {cluster:,.0f} steps/s, {total / cluster / 3600:.1f} h env-bound "
-          f"({total / per_core / 3600:,.0f} h on one core)")
+    print(
+        f"\n(c) the paper's GRF table: {runs} runs x {GRF_TABLE['steps']:,} steps = {total:,} env steps; "
+        f"at {per_core:.0f} steps/s per core and {efficiency:.0%} efficiency on {args.nodes} nodes x {args.cores} "
+        f"cores: {cluster:,.0f} steps/s, {total / cluster / 3600:.1f} h env-bound "
+        f"({total / per_core / 3600:,.0f} h on one core)"
+    )
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -96,8 +96,10 @@ def main() -> None:
     for name, value in rows:
         print(f"  {name:<36} {value:>10.0f}")
     (_, a), (_, b), (_, c), (_, d) = rows
-    print(f"  ratio ours/direct, single: {b / a:.2f}   vector x{n}: {d / c:.2f}   "
-          f"native vector / our single env: {d / b:.1f}x")
+    print(
+        f"  ratio ours/direct, single: {b / a:.2f}   vector x{n}: {d / c:.2f}   "
+        f"native vector / our single env: {d / b:.1f}x"
+    )
 
 
 if __name__ == "__main__":

@@ -28,8 +28,9 @@ def main() -> None:
     args = parser.parse_args()
     th.set_num_threads(1)
     tic = time.perf_counter()
-    result = figure3.compare(args.seeds, args.budget, args.oracle, args.gap_iterations, args.out,
-                             args.ppo, args.trainer)
+    result = figure3.compare(
+        args.seeds, args.budget, args.oracle, args.gap_iterations, args.out, args.ppo, args.trainer
+    )
     print(f"{args.seeds} seeds, budget {args.budget} real samples, {time.perf_counter() - tic:.0f} s")
     lines = result.lines(args.gap_iterations)
     print("\n".join(lines[:-1]))

@@ -38,7 +38,7 @@ import json
 import math
 import statistics
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch as th
@@ -98,19 +98,27 @@ def time_learn(learn, steps: int, timer: PhaseTimer) -> tuple[float, float, floa
 CRITIC = dict(net_arch=[128, 128, 128], activation="relu", learning_rate=5e-4, max_grad_norm=10.0)
 
 
-def make_trainer(env: str, args: argparse.Namespace, algo: str = "happo", n_envs: int | None = None,
-                 lookahead: LookaheadConfig | bool = False, **options) -> Trainer:
+def make_trainer(
+    env: str,
+    args: argparse.Namespace,
+    algo: str = "happo",
+    n_envs: int | None = None,
+    lookahead: LookaheadConfig | bool = False,
+    **options,
+) -> Trainer:
     """A Trainer with the benchmark's PPO settings; the critic follows the agents' epochs/minibatches."""
     n_envs = n_envs or args.n_envs
     models = agent_models(env, seed=0, **shared_kwargs(args, n_envs))
-    return Trainer(env, models, algo, n_envs=n_envs, seed=0, critic_kwargs=CRITIC, verbose=0,
-                   lookahead=lookahead, **options)
+    return Trainer(
+        env, models, algo, n_envs=n_envs, seed=0, critic_kwargs=CRITIC, verbose=0, lookahead=lookahead, **options
+    )
 
 
 def make_ppo(sb3_env: str, args: argparse.Namespace, n_envs: int | None = None) -> PPO:
     n_envs = n_envs or args.n_envs
-    return PPO("MlpPolicy", make_vec_env(sb3_env, n_envs=n_envs, seed=0), seed=0, device="cpu",
-               **shared_kwargs(args, n_envs))
+    return PPO(
+        "MlpPolicy", make_vec_env(sb3_env, n_envs=n_envs, seed=0), seed=0, device="cpu", **shared_kwargs(args, n_envs)
+    )
 
 
 def learner(side: Trainer | PPO) -> Callable[[int, PhaseTimer], object]:
@@ -119,8 +127,9 @@ def learner(side: Trainer | PPO) -> Callable[[int, PhaseTimer], object]:
     return lambda steps, cb: side.learn(steps, callback=cb)
 
 
-def run_sides(sides: dict[str, Callable], untimed: dict[str, int], batches: dict[str, int],
-              args: argparse.Namespace) -> dict[str, list[tuple[float, float, float, dict[str, float]]]]:
+def run_sides(
+    sides: dict[str, Callable], untimed: dict[str, int], batches: dict[str, int], args: argparse.Namespace
+) -> dict[str, list[tuple[float, float, float, dict[str, float]]]]:
     """Warm each side up for ``untimed`` iterations, then ``args.repeats`` alternating timed runs of
     ``args.iterations`` iterations each (``batches``: env steps per iteration of each side)."""
     timer = PhaseTimer()
@@ -137,9 +146,15 @@ def scaling(args: argparse.Namespace) -> None:
     """Env steps/s of HAPPO and SB3 PPO against n_envs and against the number of agents."""
     rows = []  # (sweep, x, case, happo_sps, ppo_sps, happo_batched_sps)
     cases = [("n_envs", n, "mamujoco/HalfCheetah-2x3-v0", "HalfCheetah-v5", n) for n in args.scaling_envs]
-    cases += [("agents", None, env, sb3, args.n_envs) for env, sb3 in (
-        ("mamujoco/HalfCheetah-2x3-v0", "HalfCheetah-v5"), ("mamujoco/HalfCheetah-6x1-v0", "HalfCheetah-v5"),
-        ("mamujoco/Humanoid-9|8-v0", "Humanoid-v5"), ("mamujoco/Humanoid-17x1-v0", "Humanoid-v5"))]
+    cases += [
+        ("agents", None, env, sb3, args.n_envs)
+        for env, sb3 in (
+            ("mamujoco/HalfCheetah-2x3-v0", "HalfCheetah-v5"),
+            ("mamujoco/HalfCheetah-6x1-v0", "HalfCheetah-v5"),
+            ("mamujoco/Humanoid-9|8-v0", "Humanoid-v5"),
+            ("mamujoco/Humanoid-17x1-v0", "Humanoid-v5"),
+        )
+    ]
     for sweep, x, env, sb3, n_envs in cases:
         trainer, ppo = make_trainer(env, args, n_envs=n_envs), make_ppo(sb3, args, n_envs)
         batched = make_trainer(env, args, n_envs=n_envs, batched_actors=True)
@@ -148,8 +163,11 @@ def scaling(args: argparse.Namespace) -> None:
         results = run_sides(sides, {}, dict.fromkeys(sides, n_envs * args.n_steps), args)
         best = {name: max(r[0] for r in runs) for name, runs in results.items()}  # best run
         rows.append((sweep, x, env, best["happo"], best["ppo"], best["batched"]))
-        print(f"{sweep:7s} {x:4d}  {env:30s} HAPPO {best['happo']:8.0f}  SB3 PPO ({sb3}) {best['ppo']:8.0f}  "
-              f"ratio {best['happo'] / best['ppo']:.2f}  batched actors {best['batched']:8.0f}", flush=True)
+        print(
+            f"{sweep:7s} {x:4d}  {env:30s} HAPPO {best['happo']:8.0f}  SB3 PPO ({sb3}) {best['ppo']:8.0f}  "
+            f"ratio {best['happo'] / best['ppo']:.2f}  batched actors {best['batched']:8.0f}",
+            flush=True,
+        )
         for side in (trainer, batched):
             side.close()
         ppo.env.close()
@@ -167,8 +185,7 @@ def plot_scaling(rows: list[tuple], args: argparse.Namespace) -> None:
 
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
     envs = [r for r in rows if r[0] == "n_envs"]
-    for column, label in ((3, "HAPPO, HalfCheetah 2x3"), (5, "HAPPO, batched actors"),
-                          (4, "SB3 PPO, HalfCheetah-v5")):
+    for column, label in ((3, "HAPPO, HalfCheetah 2x3"), (5, "HAPPO, batched actors"), (4, "SB3 PPO, HalfCheetah-v5")):
         left.plot([r[1] for r in envs], [r[column] for r in envs], "o-", label=label)
     left.set(xscale="log", xlabel="n_envs", ylabel="env steps/s", title=f"{args.n_steps} steps per env per iteration")
     left.legend()
@@ -186,9 +203,7 @@ def plot_scaling(rows: list[tuple], args: argparse.Namespace) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="mamujoco/HalfCheetah-2x3-v0")
     parser.add_argument("--sb3-env", default="HalfCheetah-v5")
     parser.add_argument("--n-envs", type=int, default=20)
@@ -253,9 +268,7 @@ def main() -> None:
     if args.lookahead:
         lookahead.close()
         phases = list(results["lookahead"][0][3])
-        split = {
-            p: statistics.median(r[3][p] for r in results["lookahead"]) / args.iterations for p in phases
-        }
+        split = {p: statistics.median(r[3][p] for r in results["lookahead"]) / args.iterations for p in phases}
         total = sum(split.values())
         print(
             "lookahead-HAPPO seconds per iteration: "

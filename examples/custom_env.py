@@ -60,8 +60,13 @@ class Rendezvous(ParallelEnv):
         reward = float(-abs(self._x[0] - self._x[1]) - 0.2 * np.abs(self._x).sum())
         done = self._t >= self.episode_steps
         agents, self.agents = self.agents, ([] if done else self.agents)
-        return (self._observe(), {a: reward for a in agents}, {a: False for a in agents},
-                {a: done for a in agents}, {a: {} for a in agents})
+        return (
+            self._observe(),
+            {a: reward for a in agents},
+            {a: False for a in agents},
+            {a: done for a in agents},
+            {a: {} for a in agents},
+        )
 
 
 ml.register("examples/Rendezvous-v0", Rendezvous)
@@ -70,12 +75,25 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=6_000)
     args = parser.parse_args()
-    models = ml.agent_models("examples/Rendezvous-v0", seed=0, n_steps=100, batch_size=200, n_epochs=5,
-                             learning_rate=1e-3, policy_kwargs=dict(net_arch=[32, 32], log_std_init=-0.5))
-    lookahead = ml.LookaheadConfig(warmup_steps=400, model_rollouts=64, model_horizon=10, first_fit_epochs=20,
-                                   model_kwargs=dict(members=3, elites=2, hidden=(64, 64)))
-    trainer = ml.Trainer("examples/Rendezvous-v0", models, algo="happo", n_envs=2, seed=0, verbose=0,
-                         lookahead=lookahead)
+    models = ml.agent_models(
+        "examples/Rendezvous-v0",
+        seed=0,
+        n_steps=100,
+        batch_size=200,
+        n_epochs=5,
+        learning_rate=1e-3,
+        policy_kwargs=dict(net_arch=[32, 32], log_std_init=-0.5),
+    )
+    lookahead = ml.LookaheadConfig(
+        warmup_steps=400,
+        model_rollouts=64,
+        model_horizon=10,
+        first_fit_epochs=20,
+        model_kwargs=dict(members=3, elites=2, hidden=(64, 64)),
+    )
+    trainer = ml.Trainer(
+        "examples/Rendezvous-v0", models, algo="happo", n_envs=2, seed=0, verbose=0, lookahead=lookahead
+    )
     before = trainer.evaluate(n_episodes=5)["mean_return"]
     trainer.learn(args.steps, progress_bar=True)
     after = trainer.evaluate(n_episodes=5)["mean_return"]

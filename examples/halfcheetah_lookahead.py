@@ -21,8 +21,14 @@ if __name__ == "__main__":
     parser.add_argument("--n-envs", type=int, default=10)
     parser.add_argument("--out", default="runs/hc_lookahead")
     args = parser.parse_args()
-    base = {**runs.preset_config(ENV, "happo"), "env": ENV, "steps": args.steps, "seed": 0,
-            "n_envs": args.n_envs, "checkpoint_every": 0}
+    base = {
+        **runs.preset_config(ENV, "happo"),
+        "env": ENV,
+        "steps": args.steps,
+        "seed": 0,
+        "n_envs": args.n_envs,
+        "checkpoint_every": 0,
+    }
     base["ppo"].update(n_steps=2000 // args.n_envs, batch_size=2000)
     base["critic_kwargs"]["batch_size"] = 2000
     arms = {"happo": base, "lookahead-happo": {**base, "lookahead": {"warmup_steps": 4_000}}}

@@ -31,15 +31,24 @@ def main(steps: int, out: str) -> None:
     env = ml.make(env_id)
     # Your own PPO objects: any per-agent settings (learning rate, epochs, clip range, net size, ...).
     models = {
-        agent: PPO("MlpPolicy", AgentView(env.observation_space(agent), env.action_space(agent)),
-                   learning_rate=3e-4 if agent == "agent_0" else 5e-4, n_steps=500, batch_size=1000,
-                   n_epochs=5, policy_kwargs=dict(net_arch=[64, 64], log_std_init=-1.0), seed=i)
+        agent: PPO(
+            "MlpPolicy",
+            AgentView(env.observation_space(agent), env.action_space(agent)),
+            learning_rate=3e-4 if agent == "agent_0" else 5e-4,
+            n_steps=500,
+            batch_size=1000,
+            n_epochs=5,
+            policy_kwargs=dict(net_arch=[64, 64], log_std_init=-1.0),
+            seed=i,
+        )
         for i, agent in enumerate(env.possible_agents)
     }
     trainer = ml.Trainer(env_id, models, algo="happo", n_envs=2, seed=0, verbose=0)
     trainer.learn(total_timesteps=steps, progress_bar=True)
-    print("evaluation:", {k: round(v, 1) for k, v in trainer.evaluate(n_episodes=3).items()
-                          if k in ("mean_return", "std_return")})
+    print(
+        "evaluation:",
+        {k: round(v, 1) for k, v in trainer.evaluate(n_episodes=3).items() if k in ("mean_return", "std_return")},
+    )
     path = trainer.save(out)
     trainer.close()
 

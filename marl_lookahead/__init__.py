@@ -33,7 +33,14 @@ _LAZY = {
 }
 
 __all__ = [
-    "EnvSpec", "VecParallelEnv", "__version__", "list_envs", "make", "make_vec", "register", "spec",
+    "EnvSpec",
+    "VecParallelEnv",
+    "__version__",
+    "list_envs",
+    "make",
+    "make_vec",
+    "register",
+    "spec",
     *_LAZY,
 ]
 

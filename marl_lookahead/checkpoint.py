@@ -14,8 +14,9 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 MANIFEST = "manifest.json"
 FORMAT = 1
@@ -34,9 +35,7 @@ class CheckpointError(ValueError):
         self.path, self.problems = str(path), list(problems or [])
 
 
-def write_checkpoint(
-    path: str | os.PathLike, write_files: Callable[[Path], Any], *, keep: int | None = None
-) -> Path:
+def write_checkpoint(path: str | os.PathLike, write_files: Callable[[Path], Any], *, keep: int | None = None) -> Path:
     """Write the checkpoint directory ``path`` atomically; returns ``path``.
 
     :param write_files: called with an empty temp dir (a sibling of ``path``) to fill.
@@ -78,13 +77,12 @@ def verify_checkpoint(path: str | os.PathLike) -> None:
         raise CheckpointError(message, path, problems)
 
 
-def prune_checkpoints(
-    parent: str | os.PathLike, keep: int, protect: str | os.PathLike | None = None
-) -> list[Path]:
+def prune_checkpoints(parent: str | os.PathLike, keep: int, protect: str | os.PathLike | None = None) -> list[Path]:
     """Delete all but the ``keep`` last-by-name checkpoint dirs (those with a manifest) in ``parent``
     (never ``protect``); returns the deleted ones."""
-    found = sorted(p for p in Path(parent).iterdir()
-                   if p.is_dir() and not p.name.startswith(".") and (p / MANIFEST).is_file())
+    found = sorted(
+        p for p in Path(parent).iterdir() if p.is_dir() and not p.name.startswith(".") and (p / MANIFEST).is_file()
+    )
     protect = None if protect is None else Path(protect)
     doomed = [p for p in found[: max(len(found) - keep, 0)] if p != protect]
     for p in doomed:
@@ -161,13 +159,18 @@ def _problems(root: Path) -> list[str]:
 
 def _manifest_files(manifest: Any) -> dict[str, dict[str, Any]] | None:
     """The manifest's ``files`` mapping when it has the written layout, else None."""
-    if not (isinstance(manifest, dict) and manifest.get("format") == FORMAT
-            and isinstance(manifest.get("files"), dict)):
+    if not (
+        isinstance(manifest, dict) and manifest.get("format") == FORMAT and isinstance(manifest.get("files"), dict)
+    ):
         return None
     for name, entry in manifest["files"].items():
         safe = name and not name.startswith("/") and ".." not in name.split("/")
-        if not (safe and isinstance(entry, dict) and type(entry.get("bytes")) is int
-                and isinstance(entry.get("sha256"), str)):
+        if not (
+            safe
+            and isinstance(entry, dict)
+            and type(entry.get("bytes")) is int
+            and isinstance(entry.get("sha256"), str)
+        ):
             return None
     return manifest["files"]
 

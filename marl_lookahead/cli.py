@@ -20,9 +20,8 @@ from __future__ import annotations
 import argparse
 import signal
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
-
 
 
 class UserError(Exception):
@@ -41,8 +40,10 @@ def cmd_envs(args: argparse.Namespace) -> int:
 
     ids = ml.list_envs(args.namespace) if args.namespace else ml.list_envs()
     if not ids:
-        raise UserError(f"no env ids under namespace {args.namespace!r}; namespaces: "
-                        f"{sorted({i.split('/')[0] for i in ml.list_envs()})}")
+        raise UserError(
+            f"no env ids under namespace {args.namespace!r}; namespaces: "
+            f"{sorted({i.split('/')[0] for i in ml.list_envs()})}"
+        )
     header = f"{'env id':<44} {'agents':>6}  {'obs':<28} {'actions':<22} {'state':>5}  term  obs_idx"
     print(header)
     print("-" * len(header))
@@ -60,8 +61,10 @@ def cmd_envs(args: argparse.Namespace) -> int:
         act = ",".join(_space_shape(env.action_space(a)) for a in agents)
         term = "yes" if hasattr(env, "is_terminal") else "no"
         exact = "yes" if _has_obs_indices(env) else "no"
-        print(f"{env_id:<44} {len(agents):>6}  {obs[:28]:<28} {act[:22]:<22} "
-              f"{env.state_space.shape[0]:>5}  {term:<4}  {exact}")
+        print(
+            f"{env_id:<44} {len(agents):>6}  {obs[:28]:<28} {act[:22]:<22} "
+            f"{env.state_space.shape[0]:>5}  {term:<4}  {exact}"
+        )
         env.close()
     return 0
 
@@ -136,8 +139,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         try:
             _print_result(runs.train_run(cfg, out, progress_bar=not args.no_progress))
         except runs.TrainingInterrupted:
-            if jobs[k + 1:]:
-                print(f"not started: {', '.join(out for _, out in jobs[k + 1:])}", file=sys.stderr)
+            if jobs[k + 1 :]:
+                print(f"not started: {', '.join(out for _, out in jobs[k + 1 :])}", file=sys.stderr)
             raise
     return 0
 
@@ -161,9 +164,11 @@ def _train_in_workers(jobs: list[tuple[dict, str]], workers: int) -> int:
 
 def _print_result(result: dict) -> None:
     evaluation = result["evaluation"]
-    print(f"{result['run_dir']}: {result['steps']} steps, evaluation return "
-          f"{evaluation['mean_return']:.2f} +- {evaluation['std_return']:.2f} "
-          f"over {len(evaluation['returns'])} episodes")
+    print(
+        f"{result['run_dir']}: {result['steps']} steps, evaluation return "
+        f"{evaluation['mean_return']:.2f} +- {evaluation['std_return']:.2f} "
+        f"over {len(evaluation['returns'])} episodes"
+    )
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -205,8 +210,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if args.video:
             from marl_lookahead.video import record_episode
 
-            video = record_episode(trainer.models, trainer.env_id, args.video, deterministic=args.deterministic,
-                                   seed=args.seed, **trainer.env_kwargs)
+            video = record_episode(
+                trainer.models,
+                trainer.env_id,
+                args.video,
+                deterministic=args.deterministic,
+                seed=args.seed,
+                **trainer.env_kwargs,
+            )
             print(f"video: {video['path']} ({video['frames']} frames, return {video['return']:.2f})")
     return 0
 
@@ -242,8 +253,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--config", help="YAML run config (see marl_lookahead/runs.py for the keys)")
     train.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
     train.add_argument("--out", help="run group directory; seeds go to OUT/seed-S")
-    train.add_argument("--resume", metavar="RUN_DIR",
-                       help="continue runs/NAME/seed-S from its newest checkpoint that verifies")
+    train.add_argument(
+        "--resume", metavar="RUN_DIR", help="continue runs/NAME/seed-S from its newest checkpoint that verifies"
+    )
     train.add_argument("--workers", type=int, default=1, help="seeds trained in parallel processes")
     train.add_argument("--no-progress", action="store_true", help="SB3 stdout tables instead of a progress bar")
     train.set_defaults(func=cmd_train)
@@ -295,8 +307,10 @@ def _missing_package(error: ImportError) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "train" and not args.resume and not args.env:
-        print("marl-lookahead train: error: give an ENV_ID (see `marl-lookahead envs`) or --resume RUN_DIR",
-              file=sys.stderr)
+        print(
+            "marl-lookahead train: error: give an ENV_ID (see `marl-lookahead envs`) or --resume RUN_DIR",
+            file=sys.stderr,
+        )
         return 2
     from marl_lookahead.envs.vector import EnvTimeoutError, EnvWorkerError
     from marl_lookahead.runs import TrainingInterrupted

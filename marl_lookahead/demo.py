@@ -47,10 +47,20 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
 
     # iterations of 2000 steps; episodes last 1000 steps, so every env finishes a few of them
     steps, n_envs, eval_every, episodes = (8_000, 2, 4_000, 2) if quick else (60_000, 10, 10_000, 5)
-    print(f"[2/3] {HALFCHEETAH}: HAPPO vs lookahead-HAPPO, {steps} env steps each, evaluated every "
-          f"{eval_every} steps ({episodes} deterministic episodes)")
-    base = {**runs.preset_config(HALFCHEETAH, "happo"), "env": HALFCHEETAH, "steps": steps, "seed": 0,
-            "n_envs": n_envs, "checkpoint_every": 0, "eval_every": eval_every, "eval_episodes": episodes}
+    print(
+        f"[2/3] {HALFCHEETAH}: HAPPO vs lookahead-HAPPO, {steps} env steps each, evaluated every "
+        f"{eval_every} steps ({episodes} deterministic episodes)"
+    )
+    base = {
+        **runs.preset_config(HALFCHEETAH, "happo"),
+        "env": HALFCHEETAH,
+        "steps": steps,
+        "seed": 0,
+        "n_envs": n_envs,
+        "checkpoint_every": 0,
+        "eval_every": eval_every,
+        "eval_episodes": episodes,
+    }
     base["ppo"]["n_steps"] = 2000 // n_envs
     base["ppo"]["batch_size"] = 2000
     base["critic_kwargs"]["batch_size"] = 2000
@@ -62,22 +72,37 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
         rows.append(_row(f"{name} ({steps // 1000}k steps)", result["evaluation"], time.perf_counter() - tic))
 
     models, info = pretrained.load(SHIPPED)
-    print(f"[3/3] the shipped {info['algo'].upper()} policy ({info['steps']:,} steps, this project's own run: "
-          f"{info['trained_with']}): evaluation and a GIF beside the fresh {steps // 1000}k-step HAPPO")
+    print(
+        f"[3/3] the shipped {info['algo'].upper()} policy ({info['steps']:,} steps, this project's own run: "
+        f"{info['trained_with']}): evaluation and a GIF beside the fresh {steps // 1000}k-step HAPPO"
+    )
     tic = time.perf_counter()
     shipped = evaluate_policies(models, info["env"], episodes, True, 0, **info["env_kwargs"])
-    rows.append(_row(f"shipped {info['algo'].upper()} ({info['steps'] // 1_000_000}M steps)", shipped,
-                     time.perf_counter() - tic))
-    curves = _plot(out / "halfcheetah.png", {name: runs.read_evaluations(out / name / "seed-0") for name in arms},
-                   info, rows[-1]["mean_return"])
+    rows.append(
+        _row(
+            f"shipped {info['algo'].upper()} ({info['steps'] // 1_000_000}M steps)", shipped, time.perf_counter() - tic
+        )
+    )
+    curves = _plot(
+        out / "halfcheetah.png",
+        {name: runs.read_evaluations(out / name / "seed-0") for name in arms},
+        info,
+        rows[-1]["mean_return"],
+    )
 
     problem = headless_gl_problem()
     gif = None
     if problem is None:
         tic = time.perf_counter()
         titles = (f"fresh HAPPO, {steps // 1000}k steps", f"shipped HAPPO, {info['steps'] // 1_000_000}M steps")
-        gif = _gif(out / "halfcheetah.gif", out / "hc-happo" / "seed-0" / runs.FINAL, models, info,
-                   titles=titles, max_steps=40 if quick else 300)
+        gif = _gif(
+            out / "halfcheetah.gif",
+            out / "hc-happo" / "seed-0" / runs.FINAL,
+            models,
+            info,
+            titles=titles,
+            max_steps=40 if quick else 300,
+        )
         gif_seconds = time.perf_counter() - tic
     else:
         print(f"GIF skipped: {problem}")
@@ -92,22 +117,29 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
         print(f"{row['part'] + ' evaluation return':<52} {score:<44} {row['wall_s']:>7.0f}")
     if gif is not None:
         print(f"{'GIF (fresh | shipped)':<52} {str(gif):<44} {gif_seconds:>7.0f}")
-    print(f"(HalfCheetah at {steps} steps is the very start of training; {curves} (b) shows where the "
-          "shipped run's 1M steps get)")
+    print(
+        f"(HalfCheetah at {steps} steps is the very start of training; {curves} (b) shows where the "
+        "shipped run's 1M steps get)"
+    )
     print()
     summary = _write_summary(out / "summary.csv", fig3, fig3_seconds, rows)
     print(f"Figure 3 plot: {fig3.png}")
-    print(f"HalfCheetah evaluations: {curves}; runs: {out / 'hc-happo'}, {out / 'hc-lookahead-happo'}; "
-          f"table: {summary}")
+    print(
+        f"HalfCheetah evaluations: {curves}; runs: {out / 'hc-happo'}, {out / 'hc-lookahead-happo'}; table: {summary}"
+    )
     print(f"video: {gif}" if gif is not None else "video: none (no headless GL; see the line above)")
     print(f"next: marl-lookahead eval {out / 'hc-lookahead-happo' / 'seed-0'} --episodes 5 --video hc.gif")
     return {"figure3": fig3.ratios, "halfcheetah": rows, "gif": None if gif is None else str(gif)}
 
 
 def _row(part: str, evaluation: dict[str, Any], seconds: float) -> dict[str, Any]:
-    return {"part": part, "mean_return": float(evaluation["mean_return"]),
-            "std_return": float(evaluation["std_return"]), "episodes": len(evaluation["returns"]),
-            "wall_s": round(seconds, 1)}
+    return {
+        "part": part,
+        "mean_return": float(evaluation["mean_return"]),
+        "std_return": float(evaluation["std_return"]),
+        "episodes": len(evaluation["returns"]),
+        "wall_s": round(seconds, 1),
+    }
 
 
 def _plot(path: Path, fresh: dict[str, list[dict[str, Any]]], info: dict[str, Any], shipped_return: float) -> Path:
@@ -129,8 +161,15 @@ def _plot(path: Path, fresh: dict[str, list[dict[str, Any]]], info: dict[str, An
     left.set_title("(a) this demo's runs: deterministic evaluations")
     steps, returns = zip(*info["curve"]["points"])
     right.plot(steps, returns, marker=".", color="black", label=f"shipped run: {info['curve']['label']}")
-    right.plot([info["steps"]], [shipped_return], marker="*", markersize=12, linestyle="none", color="tab:red",
-               label="shipped policy, evaluated here")
+    right.plot(
+        [info["steps"]],
+        [shipped_return],
+        marker="*",
+        markersize=12,
+        linestyle="none",
+        color="tab:red",
+        label="shipped policy, evaluated here",
+    )
     right.set_title(f"(b) the shipped run, {info['steps']:,} steps (seed {info['seed']})")
     for axes in (left, right):
         axes.set_xlabel("env steps")
@@ -147,19 +186,23 @@ def _plot(path: Path, fresh: dict[str, list[dict[str, Any]]], info: dict[str, An
     return path
 
 
-def _gif(path: Path, fresh_dir: Path, shipped: dict[str, Any], info: dict[str, Any], titles: tuple[str, str],
-         max_steps: int) -> Path:
+def _gif(
+    path: Path, fresh_dir: Path, shipped: dict[str, Any], info: dict[str, Any], titles: tuple[str, str], max_steps: int
+) -> Path:
     """The fresh run's final policy and the shipped one, the same seeded episode side by side."""
     from marl_lookahead.algos.state import AGENT_CLASSES
     from marl_lookahead.video import play, side_by_side, write_video
 
     classes = json.loads((fresh_dir / "trainer.json").read_text()).get("agent_classes", {})
-    fresh = {agent: AGENT_CLASSES[classes.get(agent, "PPO")].load(fresh_dir / f"{agent}.zip", device="cpu")
-             for agent in shipped}
+    fresh = {
+        agent: AGENT_CLASSES[classes.get(agent, "PPO")].load(fresh_dir / f"{agent}.zip", device="cpu")
+        for agent in shipped
+    }
     panels = []
     for title, models in zip(titles, (fresh, shipped)):
-        frames, total, played, fps = play(models, info["env"], seed=0, max_steps=max_steps,
-                                          frame_every=FRAME_EVERY, **FRAME, **info["env_kwargs"])
+        frames, total, played, fps = play(
+            models, info["env"], seed=0, max_steps=max_steps, frame_every=FRAME_EVERY, **FRAME, **info["env_kwargs"]
+        )
         panels.append((f"{title}: return {total:.0f} in {played} steps", frames))
     return write_video(path, side_by_side(panels), fps / FRAME_EVERY)
 
@@ -169,10 +212,25 @@ def _write_summary(path: Path, fig3: Any, fig3_seconds: float, rows: list[dict[s
     with path.open("w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["part", "result", "mean_return", "std_return", "episodes", "wall_s"])
-        writer.writerow(["Figure 3: samples to R>=3.8, lookahead/MAPPO",
-                         f"ratio {ratio:.3f} (95% CI {lo:.3f}-{hi:.3f}), gap -{reduction:.1%}", "", "", "",
-                         round(fig3_seconds, 1)])
+        writer.writerow(
+            [
+                "Figure 3: samples to R>=3.8, lookahead/MAPPO",
+                f"ratio {ratio:.3f} (95% CI {lo:.3f}-{hi:.3f}), gap -{reduction:.1%}",
+                "",
+                "",
+                "",
+                round(fig3_seconds, 1),
+            ]
+        )
         for row in rows:
-            writer.writerow([row["part"], "evaluation return", f"{row['mean_return']:.2f}",
-                             f"{row['std_return']:.2f}", row["episodes"], row["wall_s"]])
+            writer.writerow(
+                [
+                    row["part"],
+                    "evaluation return",
+                    f"{row['mean_return']:.2f}",
+                    f"{row['std_return']:.2f}",
+                    row["episodes"],
+                    row["wall_s"],
+                ]
+            )
     return path

@@ -119,15 +119,23 @@ class Figure3:
                 f"iterations: {self.gaps[arm].mean():.4f}"
             )
         for arm, (ratio, lo, hi, reduction) in self.ratios.items():
-            out.append(f"{arm:>9} / mappo: sample ratio {ratio:.3f} (95% CI {lo:.3f}-{hi:.3f}), "
-                       f"gap reduction {reduction:.1%}")
+            out.append(
+                f"{arm:>9} / mappo: sample ratio {ratio:.3f} (95% CI {lo:.3f}-{hi:.3f}), gap reduction {reduction:.1%}"
+            )
         ratio, lo, hi, reduction = self.ratios["lookahead"]
         out.append(f"ratio={ratio:.3f} ci={lo:.3f},{hi:.3f} gap_reduction={reduction:.3f} seeds={self.seeds}")
         return out
 
 
-def compare(seeds: int = 20, budget: int = 3200, oracle: bool = False, gap_iterations: int = 10,
-            out: str | Path | None = None, ppo: dict | None = None, trainer_kwargs: dict | None = None) -> Figure3:
+def compare(
+    seeds: int = 20,
+    budget: int = 3200,
+    oracle: bool = False,
+    gap_iterations: int = 10,
+    out: str | Path | None = None,
+    ppo: dict | None = None,
+    trainer_kwargs: dict | None = None,
+) -> Figure3:
     """Run MAPPO, lookahead-MAPPO (and the oracle arm) for ``seeds`` seeds of ``budget`` real samples.
 
     With ``out`` it writes ``<out>/runs.csv`` and ``<out>/toy_lookahead.png``.
@@ -185,8 +193,9 @@ def plot(runs: dict[str, list[list[dict]]], path: Path, xmax: float) -> None:
     paths.plot(grid, grid, color="tab:green", lw=0.8, ls=":", label="best response a1* = a0")
     for arm, arm_runs in runs.items():
         path_0 = arm_runs[0]
-        paths.plot([r["a0"] for r in path_0], [r["a1"] for r in path_0], marker=".", ls=styles[arm],
-                   label=f"{arm}, seed 0")
+        paths.plot(
+            [r["a0"] for r in path_0], [r["a1"] for r in path_0], marker=".", ls=styles[arm], label=f"{arm}, seed 0"
+        )
     paths.set(xlabel="a0", ylabel="a1", xlim=(0, 1.02), ylim=(0, 1.02), title="optimisation paths")
     paths.legend(loc="lower right")
     fig.tight_layout()

@@ -13,7 +13,7 @@ The command line turns either into one line on stderr and exit status 2.
 from __future__ import annotations
 
 import importlib
-from functools import lru_cache
+from functools import cache
 from importlib import metadata
 from types import ModuleType
 
@@ -28,8 +28,7 @@ class MissingPackageError(ImportError):
     """An optional package that is not installed."""
 
     def __init__(self, package: str, feature: str, install: str) -> None:
-        super().__init__(f"{feature}: needs {package}, which is not installed; install it with {install}",
-                         name=package)
+        super().__init__(f"{feature}: needs {package}, which is not installed; install it with {install}", name=package)
         self.package, self.feature, self.install = package, feature, install
 
 
@@ -46,7 +45,7 @@ class IncompatiblePackageError(ImportError):
         self.package, self.feature, self.installed, self.supported = package, feature, installed, supported
 
 
-@lru_cache(maxsize=None)
+@cache
 def requirements(extra: str | None = None) -> tuple[Requirement, ...]:
     """marl-lookahead's requirements: the core ones (``extra=None``) or those of one extra."""
     found = []
@@ -104,8 +103,9 @@ def check(package: str, feature: str, install: str, supported_range: str | None 
     return version
 
 
-def import_module(module: str, package: str, feature: str, install: str,
-                  supported_range: str | None = None) -> ModuleType:
+def import_module(
+    module: str, package: str, feature: str, install: str, supported_range: str | None = None
+) -> ModuleType:
     """``import module`` from the distribution ``package`` after :func:`check`; an import that fails
     although the package is installed in a supported version raises :class:`IncompatiblePackageError`."""
     version = check(package, feature, install, supported_range)
@@ -113,5 +113,6 @@ def import_module(module: str, package: str, feature: str, install: str,
         return importlib.import_module(module)
     except ImportError as error:
         specifier = supported(package) if supported_range is None else supported_range
-        raise IncompatiblePackageError(package, feature, version, specifier,
-                                       f"{type(error).__name__}: {error}") from error
+        raise IncompatiblePackageError(
+            package, feature, version, specifier, f"{type(error).__name__}: {error}"
+        ) from error

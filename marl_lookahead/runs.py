@@ -23,8 +23,9 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import yaml
 
@@ -46,8 +47,7 @@ _RUN_VALUES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "steps": (lambda v: _is_int(v) and v >= 1, "a positive integer"),
     "seed": (lambda v: v is None or _is_int(v), "an integer or null"),
     "checkpoint_every": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
-    "keep_checkpoints": (lambda v: v is None or _is_int(v) and v >= 1,
-                         "a positive integer or null (keep all)"),
+    "keep_checkpoints": (lambda v: v is None or _is_int(v) and v >= 1, "a positive integer or null (keep all)"),
     "eval_every": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
     "eval_episodes": (lambda v: _is_int(v) and v >= 1, "a positive integer"),
 }
@@ -68,9 +68,7 @@ class TrainingInterrupted(Exception):
     :ivar signum: the signal; ``run_dir``, ``checkpoint``: where to resume from.
     """
 
-    def __init__(
-        self, message: str, signum: int = signal.SIGINT, run_dir: str = "", checkpoint: str = ""
-    ) -> None:
+    def __init__(self, message: str, signum: int = signal.SIGINT, run_dir: str = "", checkpoint: str = "") -> None:
         super().__init__(message)
         self.signum, self.run_dir, self.checkpoint = signum, run_dir, checkpoint
 
@@ -219,8 +217,10 @@ def latest_checkpoint(run_dir: str | Path, echo: Callable[[str], None] | None = 
             echo(f"skipping checkpoint {path}: {reason}")
     if found is None:
         reasons = "".join(f"; {path.name}: {reason}" for path, reason in skipped)
-        raise ConfigError(f"{run_dir} holds no checkpoint that verifies (expected {FINAL}/ or "
-                          f"{CHECKPOINTS}/step-N/ with a manifest){reasons}")
+        raise ConfigError(
+            f"{run_dir} holds no checkpoint that verifies (expected {FINAL}/ or "
+            f"{CHECKPOINTS}/step-N/ with a manifest){reasons}"
+        )
     return found
 
 
@@ -303,7 +303,7 @@ class StopSignals:
         self._on_first = on_first
         self._previous: dict[int, Any] = {}
 
-    def __enter__(self) -> "StopSignals":
+    def __enter__(self) -> StopSignals:
         if threading.current_thread() is threading.main_thread():  # handlers can only be set there
             self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
         return self
@@ -325,9 +325,15 @@ class StopSignals:
 OnCheckpoint = Callable[[Path, dict[str, Any]], None]
 
 
-def train_run(config: Mapping[str, Any], run_dir: str | Path, *, resume: bool = False,
-              progress_bar: bool | None = True, echo: Callable[[str], None] = print,
-              on_checkpoint: OnCheckpoint | None = None) -> dict[str, Any]:
+def train_run(
+    config: Mapping[str, Any],
+    run_dir: str | Path,
+    *,
+    resume: bool = False,
+    progress_bar: bool | None = True,
+    echo: Callable[[str], None] = print,
+    on_checkpoint: OnCheckpoint | None = None,
+) -> dict[str, Any]:
     """Train (or resume) one seed in ``run_dir``; returns ``{"run_dir", "steps", "evaluation"}``.
 
     Every ``eval_every`` steps (at the first iteration end past each multiple) and at the end the
@@ -364,7 +370,9 @@ def train_run(config: Mapping[str, Any], run_dir: str | Path, *, resume: bool = 
             raise TrainingInterrupted(
                 f"training stopped by {signal.Signals(stop.signum).name} at step {trainer.num_timesteps} of "
                 f"{steps}; checkpoint {path}; resume with: marl-lookahead train --resume {run_dir}",
-                stop.signum, str(run_dir), str(path),
+                stop.signum,
+                str(run_dir),
+                str(path),
             )
         evaluation = checkpointer.evaluate()
         checkpointer.save(run_dir / FINAL)
@@ -394,8 +402,10 @@ def read_evaluations(run_dir: str | Path) -> list[dict[str, Any]]:
     if not path.is_file():
         return []
     with path.open(newline="") as handle:
-        return [dict(row, steps=int(row["steps"]), **{k: float(row[k]) for k in EVALUATION_COLUMNS[1:]})
-                for row in csv.DictReader(handle)]
+        return [
+            dict(row, steps=int(row["steps"]), **{k: float(row[k]) for k in EVALUATION_COLUMNS[1:]})
+            for row in csv.DictReader(handle)
+        ]
 
 
 def write_evaluations(run_dir: Path, rows: list[dict[str, Any]]) -> None:
@@ -413,13 +423,12 @@ def _new_trainer(config: Mapping[str, Any], run_dir: Path, formats: tuple[str, .
 
     trainer_kwargs = {k: v for k, v in config.items() if k not in RUN_KEYS}
     models = ml.agent_models(config["env"], seed=config.get("seed"), **resolve_ppo(config.get("ppo", {})))
-    return ml.Trainer(config["env"], models, seed=config.get("seed"), log_dir=str(run_dir),
-                      log_formats=formats, **trainer_kwargs)
+    return ml.Trainer(
+        config["env"], models, seed=config.get("seed"), log_dir=str(run_dir), log_formats=formats, **trainer_kwargs
+    )
 
 
-def _resume(
-    run_dir: Path, formats: tuple[str, ...], echo: Callable[[str], None]
-) -> tuple[dict[str, Any], Any]:
+def _resume(run_dir: Path, formats: tuple[str, ...], echo: Callable[[str], None]) -> tuple[dict[str, Any], Any]:
     """Config and trainer of a run dir at its newest good checkpoint (or at step 0 when it has none)."""
     import marl_lookahead as ml
 
@@ -430,8 +439,10 @@ def _resume(
     for path, reason in skipped:
         echo(f"skipping checkpoint {path}: {reason}; moved to {_reject(run_dir, path)}")
     if checkpoint is None and not (run_dir / CONFIG).is_file():
-        raise ConfigError(f"{run_dir} holds no checkpoint that verifies (expected {FINAL}/ or "
-                          f"{CHECKPOINTS}/step-N/ with a manifest) and no {CONFIG} to start again from")
+        raise ConfigError(
+            f"{run_dir} holds no checkpoint that verifies (expected {FINAL}/ or "
+            f"{CHECKPOINTS}/step-N/ with a manifest) and no {CONFIG} to start again from"
+        )
     config = validate(yaml.safe_load((run_dir / CONFIG).read_text()))
     done = 0 if checkpoint is None else checkpoint_steps(checkpoint)
     kept = truncate_csv_log(run_dir, done)
@@ -453,8 +464,15 @@ class _Checkpointer:
     checkpoint every ``checkpoint_every`` steps, keeping ``keep_checkpoints``; returns False (stop)
     once a stop signal came."""
 
-    def __init__(self, trainer: Any, run_dir: Path, config: Mapping[str, Any], stop: StopSignals,
-                 echo: Callable[[str], None], on_checkpoint: OnCheckpoint | None = None) -> None:
+    def __init__(
+        self,
+        trainer: Any,
+        run_dir: Path,
+        config: Mapping[str, Any],
+        stop: StopSignals,
+        echo: Callable[[str], None],
+        on_checkpoint: OnCheckpoint | None = None,
+    ) -> None:
         self.trainer, self.run_dir, self.stop, self.echo = trainer, run_dir, stop, echo
         self.every = int(config.get("checkpoint_every") or 0)
         self.eval_every = int(config.get("eval_every") or 0)
@@ -488,9 +506,15 @@ class _Checkpointer:
         now = time.perf_counter()
         self.wall_s += now - self.tic
         result = self.trainer.evaluate(n_episodes=self.eval_episodes, deterministic=True)
-        self.evaluations.append(dict(steps=steps, eval_return=result["mean_return"],
-                                     eval_success=result.get("success_rate", math.nan),
-                                     wall_s=round(self.wall_s, 3), returns=json.dumps(result)))
+        self.evaluations.append(
+            dict(
+                steps=steps,
+                eval_return=result["mean_return"],
+                eval_success=result.get("success_rate", math.nan),
+                wall_s=round(self.wall_s, 3),
+                returns=json.dumps(result),
+            )
+        )
         write_evaluations(self.run_dir, self.evaluations)
         self.tic = time.perf_counter()  # evaluations are not training time
         return result
@@ -506,8 +530,14 @@ class _Checkpointer:
             self.saved_at = None if final else steps
             if self.on_checkpoint is not None:
                 last = self.evaluations[-1] if self.evaluations else {}
-                self.on_checkpoint(path, {"steps": steps, "eval_return": last.get("eval_return", math.nan),
-                                          "eval_success": last.get("eval_success", math.nan)})
+                self.on_checkpoint(
+                    path,
+                    {
+                        "steps": steps,
+                        "eval_return": last.get("eval_return", math.nan),
+                        "eval_success": last.get("eval_success", math.nan),
+                    },
+                )
         return path
 
 

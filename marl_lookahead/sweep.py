@@ -33,11 +33,12 @@ import shutil
 import signal
 import sys
 import types
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import yaml
@@ -147,8 +148,9 @@ def check_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
     if _is_int(seeds) and seeds >= 1:
         out["seeds"] = list(range(seeds))
     elif not (isinstance(seeds, list) and seeds and all(_is_int(s) for s in seeds) and len(set(seeds)) == len(seeds)):
-        raise SweepSpecError(f"sweep spec 'seeds' must be a positive integer or a list of distinct integers, "
-                             f"got {seeds!r}")
+        raise SweepSpecError(
+            f"sweep spec 'seeds' must be a positive integer or a list of distinct integers, got {seeds!r}"
+        )
     _check(out, "steps", _is_int(out["steps"]) and out["steps"] >= 1, "a positive integer")
     out.setdefault("preset", None)
     _check(out, "preset", out["preset"] in (None, "paper"), "null or 'paper'")
@@ -159,16 +161,27 @@ def check_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
     _check(out, "grid", grid_ok, "a mapping {dotted run config key: non-empty list of values}")
     evaluation = {"every": 0, "episodes": runs.DEFAULT_EVAL_EPISODES, **(out.get("eval") or {})}
     bad_eval = sorted(set(evaluation) - {"every", "episodes"})
-    _check(out, "eval", not bad_eval and _is_int(evaluation["every"]) and evaluation["every"] >= 0
-           and _is_int(evaluation["episodes"]) and evaluation["episodes"] >= 1,
-           "{every: integer >= 0, episodes: positive integer}")
+    _check(
+        out,
+        "eval",
+        not bad_eval
+        and _is_int(evaluation["every"])
+        and evaluation["every"] >= 0
+        and _is_int(evaluation["episodes"])
+        and evaluation["episodes"] >= 1,
+        "{every: integer >= 0, episodes: positive integer}",
+    )
     out["eval"] = evaluation
     out.setdefault("checkpoint_every", evaluation["every"] or max(1, out["steps"] // 10))
     out.setdefault("keep_checkpoints", runs.DEFAULT_KEEP)
     resources = {"cpu": 1, "gpu": 0, **(out.get("resources") or {})}
-    _check(out, "resources", set(resources) <= {"cpu", "gpu"} and all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in resources.values()),
-        "{cpu: number >= 0, gpu: number >= 0}")
+    _check(
+        out,
+        "resources",
+        set(resources) <= {"cpu", "gpu"}
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) and v >= 0 for v in resources.values()),
+        "{cpu: number >= 0, gpu: number >= 0}",
+    )
     out["resources"] = resources
     out.setdefault("max_failures", 2)
     _check(out, "max_failures", _is_int(out["max_failures"]) and out["max_failures"] >= 0, "an integer >= 0")
@@ -177,13 +190,25 @@ def check_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
     out.setdefault("address", None)
     _check(out, "address", out["address"] is None or isinstance(out["address"], str), "null or a string")
     out.setdefault("num_cpus", None)
-    _check(out, "num_cpus", out["num_cpus"] is None or _is_int(out["num_cpus"]) and out["num_cpus"] >= 1,
-           "null or a positive integer")
+    _check(
+        out,
+        "num_cpus",
+        out["num_cpus"] is None or _is_int(out["num_cpus"]) and out["num_cpus"] >= 1,
+        "null or a positive integer",
+    )
     out.setdefault("workers", None)
-    _check(out, "workers", out["workers"] is None or _is_int(out["workers"]) and out["workers"] >= 1,
-           "null or a positive integer")
-    _check(out, "name", isinstance(out["name"], str) and out["name"] and "/" not in out["name"],
-           "a non-empty string without '/'")
+    _check(
+        out,
+        "workers",
+        out["workers"] is None or _is_int(out["workers"]) and out["workers"] >= 1,
+        "null or a positive integer",
+    )
+    _check(
+        out,
+        "name",
+        isinstance(out["name"], str) and out["name"] and "/" not in out["name"],
+        "a non-empty string without '/'",
+    )
     trials(out)  # every trial's run config must validate
     return out
 
@@ -217,9 +242,16 @@ def trials(spec: Mapping[str, Any]) -> list[Trial]:
         algo, lookahead, variant = parse_kind(kind)
         config = runs.preset_config(env, algo) if spec["preset"] else {}
         config = {**config, **copy.deepcopy(dict(spec["config"]))}
-        config.update(env=env, algo=algo, seed=seed, steps=spec["steps"], eval_every=spec["eval"]["every"],
-                      eval_episodes=spec["eval"]["episodes"], checkpoint_every=spec["checkpoint_every"],
-                      keep_checkpoints=spec["keep_checkpoints"])
+        config.update(
+            env=env,
+            algo=algo,
+            seed=seed,
+            steps=spec["steps"],
+            eval_every=spec["eval"]["every"],
+            eval_episodes=spec["eval"]["episodes"],
+            checkpoint_every=spec["checkpoint_every"],
+            keep_checkpoints=spec["keep_checkpoints"],
+        )
         if lookahead:
             config["lookahead"] = dict(spec["variants"][variant]) if variant else True
         label = ",".join([kind, *(f"{k}={v}" for k, v in zip(keys, combo))])
@@ -235,8 +267,9 @@ def trials(spec: Mapping[str, Any]) -> list[Trial]:
 
 
 # ---------------------------------------------------------------------- running
-def sweep(spec: Mapping[str, Any] | str | Path, *, resume: bool = False,
-          echo: Callable[[str], None] = print) -> list[dict[str, Any]]:
+def sweep(
+    spec: Mapping[str, Any] | str | Path, *, resume: bool = False, echo: Callable[[str], None] = print
+) -> list[dict[str, Any]]:
     """Run a sweep (a spec mapping, or the path of a YAML spec); returns the summary rows.
 
     ``resume=True`` takes the spec saved in the sweep directory (pass that directory, or the spec) and
@@ -257,11 +290,14 @@ def sweep(spec: Mapping[str, Any] | str | Path, *, resume: bool = False,
             raise SweepSpecError(f"cannot resume: {saved} does not exist (was the sweep ever started?)")
         before = {k: v for k, v in check_spec(load_spec(saved)).items() if k not in EXECUTION_KEYS}
         if before != {k: v for k, v in spec.items() if k not in EXECUTION_KEYS}:
-            raise SweepSpecError(f"cannot resume: the spec differs from the one saved in {saved} (only "
-                                 f"{', '.join(EXECUTION_KEYS)} may change)")
+            raise SweepSpecError(
+                f"cannot resume: the spec differs from the one saved in {saved} (only "
+                f"{', '.join(EXECUTION_KEYS)} may change)"
+            )
     elif (folder / SPEC_FILE).is_file():
-        raise SweepSpecError(f"{folder} holds a sweep already; resume it with --resume {folder} or pick "
-                             "another name/storage")
+        raise SweepSpecError(
+            f"{folder} holds a sweep already; resume it with --resume {folder} or pick another name/storage"
+        )
     check_resources(spec)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / SPEC_FILE).write_text(yaml.safe_dump(dict(spec), sort_keys=False))
@@ -273,8 +309,9 @@ def sweep(spec: Mapping[str, Any] | str | Path, *, resume: bool = False,
     echo(f"wrote {folder / SUMMARY} and {folder / CURVES}")
     if failed:
         lines = "; ".join(f"{d}: {e}" for d, e in failed.items())
-        raise SweepError(f"{len(failed)} of {len(todo)} trials failed after {spec['max_failures']} "
-                         f"restart(s): {lines}", failed)
+        raise SweepError(
+            f"{len(failed)} of {len(todo)} trials failed after {spec['max_failures']} restart(s): {lines}", failed
+        )
     return summary
 
 
@@ -287,12 +324,13 @@ def check_resources(spec: Mapping[str, Any]) -> None:
         cluster, where = {"CPU": os.cpu_count() or 1, "GPU": 0}, "this machine's (the local backend places no GPUs)"
     for name, key in (("cpu", "CPU"), ("gpu", "GPU")):
         if spec["resources"][name] > cluster.get(key, 0):
-            raise SweepSpecError(f"sweep spec 'resources' {name}={spec['resources'][name]} per trial exceeds "
-                                 f"{where} {cluster.get(key, 0):g} {key}(s)")
+            raise SweepSpecError(
+                f"sweep spec 'resources' {name}={spec['resources'][name]} per trial exceeds "
+                f"{where} {cluster.get(key, 0):g} {key}(s)"
+            )
 
 
-def run_trial(config: dict[str, Any], run_dir: str, on_checkpoint: runs.OnCheckpoint | None = None
-              ) -> dict[str, Any]:
+def run_trial(config: dict[str, Any], run_dir: str, on_checkpoint: runs.OnCheckpoint | None = None) -> dict[str, Any]:
     """One trial: a new run in ``run_dir``, or a resumed one when it holds a config already (what the
     resume did is appended to ``<run_dir>/trial.log``)."""
     resume = (Path(run_dir) / runs.CONFIG).is_file()
@@ -304,8 +342,7 @@ def run_trial(config: dict[str, Any], run_dir: str, on_checkpoint: runs.OnCheckp
     return runs.train_run(config, run_dir, resume=resume, progress_bar=None, echo=log, on_checkpoint=on_checkpoint)
 
 
-def _run_local(spec: dict[str, Any], todo: list[Trial], resume: bool,
-               echo: Callable[[str], None]) -> dict[str, str]:
+def _run_local(spec: dict[str, Any], todo: list[Trial], resume: bool, echo: Callable[[str], None]) -> dict[str, str]:
     """Trials in a process pool, each retried from its checkpoint up to ``max_failures`` times."""
     cpus = os.cpu_count() or 1
     workers = spec["workers"] or max(1, int(cpus // max(spec["resources"]["cpu"], 1)))
@@ -333,8 +370,10 @@ def _run_local(spec: dict[str, Any], todo: list[Trial], resume: bool,
                     if attempts[trial.run_dir] > spec["max_failures"]:
                         failed[trial.run_dir] = f"{type(error).__name__}: {error}"
                     else:
-                        echo(f"{trial.run_dir} failed ({type(error).__name__}: {error}); restarting it from "
-                             f"its newest checkpoint ({attempts[trial.run_dir]} of {spec['max_failures']})")
+                        echo(
+                            f"{trial.run_dir} failed ({type(error).__name__}: {error}); restarting it from "
+                            f"its newest checkpoint ({attempts[trial.run_dir]} of {spec['max_failures']})"
+                        )
                         submit(trial)
     return failed
 
@@ -345,13 +384,18 @@ def process_pool(workers: int, threads: int | None = None) -> Iterator[ProcessPo
     machine's CPUs shared out, at least 1); SIGINT/SIGTERM here is passed on to them as SIGTERM (a
     training run there then checkpoints and stops). Used by the local backend, ``train --workers`` and
     ``benchmarks/learning.py``."""
+
     def forward(_signum: int) -> None:
         for child in multiprocessing.active_children():
             os.kill(child.pid, signal.SIGTERM)
 
     threads = threads or max(1, (os.cpu_count() or 1) // workers)
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_set_threads,
-                             initargs=(threads,)) as pool, runs.StopSignals(on_first=forward):
+    with (
+        ProcessPoolExecutor(
+            workers, mp_context=multiprocessing.get_context("spawn"), initializer=_set_threads, initargs=(threads,)
+        ) as pool,
+        runs.StopSignals(on_first=forward),
+    ):
         yield pool
 
 
@@ -362,8 +406,7 @@ def _set_threads(threads: int) -> None:
 
 
 # ---------------------------------------------------------------------- the Ray backend
-def _run_ray(spec: dict[str, Any], todo: list[Trial], resume: bool,
-             echo: Callable[[str], None]) -> dict[str, str]:
+def _run_ray(spec: dict[str, Any], todo: list[Trial], resume: bool, echo: Callable[[str], None]) -> dict[str, str]:
     from ray import tune
 
     folder = sweep_dir(spec)
@@ -377,13 +420,17 @@ def _run_ray(spec: dict[str, Any], todo: list[Trial], resume: bool,
         tuner = tune.Tuner.restore(path, trainable, resume_errored=True)
     else:  # a fresh run (or a driver that died before Tune saved its state): trials resume from run dirs
         run_config = tune.RunConfig(
-            name=TUNE_DIR, storage_path=str(folder), verbose=0, callbacks=callbacks,
+            name=TUNE_DIR,
+            storage_path=str(folder),
+            verbose=0,
+            callbacks=callbacks,
             failure_config=tune.FailureConfig(max_failures=spec["max_failures"]),
             checkpoint_config=tune.CheckpointConfig(num_to_keep=spec["keep_checkpoints"]),
         )
         space = {"trial": tune.grid_search([{"config": t.config, "run_dir": t.run_dir} for t in todo])}
-        tune_config = tune.TuneConfig(trial_name_creator=_trial_name, trial_dirname_creator=_trial_name,
-                                      reuse_actors=True)  # a trial process is reused: no import per trial
+        tune_config = tune.TuneConfig(
+            trial_name_creator=_trial_name, trial_dirname_creator=_trial_name, reuse_actors=True
+        )  # a trial process is reused: no import per trial
         tuner = tune.Tuner(trainable, param_space=space, tune_config=tune_config, run_config=run_config)
     results = tuner.fit()
     failed = {}
@@ -478,8 +525,17 @@ def evaluation_rows(todo: Sequence[Trial]) -> list[dict[str, Any]]:
         if runs.finished_result(trial.run_dir) is None:
             continue
         for row in runs.read_evaluations(trial.run_dir):
-            rows.append(dict(env=trial.env, algo=trial.label, seed=trial.seed, steps=row["steps"],
-                             eval_return=row["eval_return"], eval_success=row["eval_success"], wall_s=row["wall_s"]))
+            rows.append(
+                dict(
+                    env=trial.env,
+                    algo=trial.label,
+                    seed=trial.seed,
+                    steps=row["steps"],
+                    eval_return=row["eval_return"],
+                    eval_success=row["eval_success"],
+                    wall_s=row["wall_s"],
+                )
+            )
     return rows
 
 
@@ -566,9 +622,10 @@ def read_summary(path: str | Path) -> list[dict]:
     """Rows of a ``summary.csv`` with their numeric fields parsed."""
     numbers = ("mean", "stderr", "success", "success_stderr", "wall_s")
     with open(path, newline="") as f:
-        return [dict(r, steps=int(r["steps"]), n_seeds=int(r["n_seeds"]),
-                     **{k: float(r[k]) for k in numbers if k in r})
-                for r in csv.DictReader(f)]
+        return [
+            dict(r, steps=int(r["steps"]), n_seeds=int(r["n_seeds"]), **{k: float(r[k]) for k in numbers if k in r})
+            for r in csv.DictReader(f)
+        ]
 
 
 class _CallableModule(types.ModuleType):

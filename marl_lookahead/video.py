@@ -10,8 +10,9 @@ import importlib.util
 import os
 import subprocess
 import sys
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -27,21 +28,31 @@ def headless_gl_problem(timeout: float = 60.0) -> str | None:
     backend = os.environ.get("MUJOCO_GL", "egl" if sys.platform.startswith("linux") else "")
     env = {**os.environ, "MUJOCO_GL": backend} if backend else dict(os.environ)
     try:
-        probe = subprocess.run([sys.executable, "-c", _GL_PROBE], env=env, capture_output=True, text=True,
-                               timeout=timeout)
+        probe = subprocess.run(
+            [sys.executable, "-c", _GL_PROBE], env=env, capture_output=True, text=True, timeout=timeout
+        )
     except subprocess.TimeoutExpired:
         return f"MuJoCo's headless GL (MUJOCO_GL={backend}) did not start within {timeout:.0f} s"
     if probe.returncode == 0:
         return None
     last = (probe.stderr.strip().splitlines() or [f"exit status {probe.returncode}"])[-1]
-    return (f"no headless GL for MuJoCo (MUJOCO_GL={backend or 'unset'}: {last}); on Debian/Ubuntu "
-            f"`sudo apt-get install {GL_PACKAGES}` (`make demo` does this when run as root), or "
-            "MUJOCO_GL=osmesa with libosmesa6")
+    return (
+        f"no headless GL for MuJoCo (MUJOCO_GL={backend or 'unset'}: {last}); on Debian/Ubuntu "
+        f"`sudo apt-get install {GL_PACKAGES}` (`make demo` does this when run as root), or "
+        "MUJOCO_GL=osmesa with libosmesa6"
+    )
 
 
-def play(models: Mapping[str, Any], env_id: str, *, deterministic: bool = True, seed: int | None = 0,
-         max_steps: int | None = None, frame_every: int = 1,
-         **env_kwargs: Any) -> tuple[list[np.ndarray], float, int, int]:
+def play(
+    models: Mapping[str, Any],
+    env_id: str,
+    *,
+    deterministic: bool = True,
+    seed: int | None = 0,
+    max_steps: int | None = None,
+    frame_every: int = 1,
+    **env_kwargs: Any,
+) -> tuple[list[np.ndarray], float, int, int]:
     """Play one episode with ``{agent: SB3 model}``, rendering every ``frame_every``-th step.
 
     :return: ``(frames (H, W, 3) uint8, return over the steps played, steps played, render_fps)``.
@@ -55,8 +66,7 @@ def play(models: Mapping[str, Any], env_id: str, *, deterministic: bool = True, 
         obs, _ = env.reset(seed=seed)
         frames, total, steps = [np.asarray(env.render())], 0.0, 0
         while env.agents and (max_steps is None or steps < max_steps):
-            actions = {agent: models[agent].predict(obs[agent], deterministic=deterministic)[0]
-                       for agent in env.agents}
+            actions = {agent: models[agent].predict(obs[agent], deterministic=deterministic)[0] for agent in env.agents}
             obs, rewards, *_ = env.step(actions)
             total += float(next(iter(rewards.values())))
             steps += 1
@@ -81,16 +91,25 @@ def write_video(path: str | Path, frames: Sequence[np.ndarray], fps: float) -> P
     return path
 
 
-def record_episode(models: Mapping[str, Any], env_id: str, path: str | Path, *, deterministic: bool = True,
-                   seed: int | None = 0, fps: int | None = None, max_steps: int | None = None,
-                   **env_kwargs: Any) -> dict[str, Any]:
+def record_episode(
+    models: Mapping[str, Any],
+    env_id: str,
+    path: str | Path,
+    *,
+    deterministic: bool = True,
+    seed: int | None = 0,
+    fps: int | None = None,
+    max_steps: int | None = None,
+    **env_kwargs: Any,
+) -> dict[str, Any]:
     """Play one episode with ``{agent: PPO}`` and write its frames to ``path`` (``.mp4`` or ``.gif``).
 
     :return: ``{"path", "frames", "return"}``.
     """
     _video_path(path)  # a bad suffix fails before the episode is played
-    frames, total, _, render_fps = play(models, env_id, deterministic=deterministic, seed=seed,
-                                        max_steps=max_steps, **env_kwargs)
+    frames, total, _, render_fps = play(
+        models, env_id, deterministic=deterministic, seed=seed, max_steps=max_steps, **env_kwargs
+    )
     write_video(path, frames, fps or render_fps)
     return {"path": str(path), "frames": len(frames), "return": total}
 
@@ -100,8 +119,7 @@ def _video_path(path: str | Path) -> Path:
     if path.suffix.lower() not in (".mp4", ".gif"):
         raise ValueError(f"video path must end in .mp4 or .gif, got {str(path)!r}")
     if path.suffix.lower() == ".mp4" and importlib.util.find_spec("imageio_ffmpeg") is None:
-        raise ValueError("writing .mp4 needs imageio-ffmpeg (pip install 'marl-lookahead[video]'); "
-                         "or write a .gif")
+        raise ValueError("writing .mp4 needs imageio-ffmpeg (pip install 'marl-lookahead[video]'); or write a .gif")
     return path
 
 
@@ -124,7 +142,9 @@ def side_by_side(panels: Sequence[tuple[str, Sequence[np.ndarray]]]) -> list[np.
     length = max(len(frames) for _, frames in panels)
     out = []
     for k in range(length):
-        columns = [np.concatenate([caption, np.asarray(frames[min(k, len(frames) - 1)])[..., :3]])
-                   for caption, (_, frames) in zip(captions, panels)]
+        columns = [
+            np.concatenate([caption, np.asarray(frames[min(k, len(frames) - 1)])[..., :3]])
+            for caption, (_, frames) in zip(captions, panels)
+        ]
         out.append(np.concatenate(columns, axis=1))
     return out

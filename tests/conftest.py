@@ -22,8 +22,12 @@ def ray_address():
 
     tests = os.path.dirname(os.path.abspath(__file__))
     path = os.pathsep.join(p for p in (tests, os.environ.get("PYTHONPATH")) if p)
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"PYTHONPATH": path}, "worker_process_setup_hook": "ray_envs.register"})
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        runtime_env={"env_vars": {"PYTHONPATH": path}, "worker_process_setup_hook": "ray_envs.register"},
+    )
     import ray_envs
 
     ray_envs.register()
@@ -42,8 +46,9 @@ def _skip_policy(report) -> None:
     reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
     if not any(target in reason for target in ALLOWED_SKIPS):
         report.outcome = "failed"
-        report.longrepr = (f"skipped ({reason}), but only the GRF and SMAX tests may skip, naming "
-                           f"{' or '.join(ALLOWED_SKIPS)}")
+        report.longrepr = (
+            f"skipped ({reason}), but only the GRF and SMAX tests may skip, naming {' or '.join(ALLOWED_SKIPS)}"
+        )
 
 
 @pytest.hookimpl(hookwrapper=True)

@@ -23,6 +23,7 @@ from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, presets
 from marl_lookahead.envs import register
 from marl_lookahead.model import DynamicsEnsemble, ReplayBuffer
 
+
 class Spaces:
     """Per-agent spaces without an env."""
 
@@ -138,9 +139,7 @@ register("test/HeteroSnapshots-v0", HeteroWithSnapshots, override=True)
 
 
 def hetero_trainer(algo="mappo", env="test/Hetero-v0", **kwargs):
-    models = agent_models(
-        env, seed=0, n_steps=8, batch_size=16, n_epochs=2, policy_kwargs=dict(net_arch=[16])
-    )
+    models = agent_models(env, seed=0, n_steps=8, batch_size=16, n_epochs=2, policy_kwargs=dict(net_arch=[16]))
     return Trainer(
         env,
         models,
@@ -155,9 +154,7 @@ def hetero_trainer(algo="mappo", env="test/Hetero-v0", **kwargs):
 
 def toy_trainer(env, algo, **kwargs):
     cfg = presets(env, algo)
-    return Trainer(
-        env, agent_models(env, seed=0, **cfg["ppo"]), seed=0, verbose=0, **{**cfg["trainer"], **kwargs}
-    )
+    return Trainer(env, agent_models(env, seed=0, **cfg["ppo"]), seed=0, verbose=0, **{**cfg["trainer"], **kwargs})
 
 
 def state_of(trainer):
@@ -262,9 +259,7 @@ def chain_trainer(algo="mappo", **lookahead):
     )  # fmt: skip
 
 
-A = np.array(
-    [[0.95, 0.10, 0.0, 0.0], [-0.10, 0.95, 0.0, 0.0], [0.0, 0.0, 0.90, 0.20], [0.0, 0.0, -0.20, 0.90]]
-)
+A = np.array([[0.95, 0.10, 0.0, 0.0], [-0.10, 0.95, 0.0, 0.0], [0.0, 0.0, 0.90, 0.20], [0.0, 0.0, -0.20, 0.90]])
 B = np.array([[0.3, 0.0, 0.0], [0.0, 0.3, 0.0], [0.0, 0.0, 0.3], [0.1, 0.1, 0.1]])
 LIMIT = 1.2  # |s[0]| beyond this terminates
 
@@ -347,14 +342,12 @@ class GatherEnv(LinearEnv):
         return np.abs(np.asarray(states)[:, 0]) > LIMIT
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def fitted(env_name: str, steps: int = 4000, members: int = 4, elites: int = 3, hidden: tuple = (64, 64)):
     """(env, buffer, dynamics) for a stub env, fitted on random transitions (cached across tests)."""
     env = {"linear": LinearEnv, "gather": GatherEnv}[env_name]()
     buffer = ReplayBuffer.for_env(env, capacity=10_000)
     buffer.collect(env, steps=steps, seed=0)
-    dyn = DynamicsEnsemble.for_env(
-        env, members=members, elites=elites, hidden=hidden, projection_hidden=(32,), seed=0
-    )
+    dyn = DynamicsEnsemble.for_env(env, members=members, elites=elites, hidden=hidden, projection_hidden=(32,), seed=0)
     report = dyn.fit(buffer, max_epochs=150)
     return env, buffer, dyn, report

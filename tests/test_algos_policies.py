@@ -12,8 +12,6 @@ from marl_lookahead.algos.policies import shared_hyperparameters
 from marl_lookahead.algos.presets import preset_envs
 from stubs import Spaces
 
-
-
 HETERO = Spaces(
     {
         "agent_0": spaces.Box(-np.inf, np.inf, (9,), np.float64),

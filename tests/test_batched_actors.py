@@ -75,8 +75,9 @@ def test_refresh_takes_the_agents_current_weights():
 def test_trainer_with_batched_actors_trains_and_records_the_option(tmp_path):
     env_id = "mamujoco/HalfCheetah-2x3-v0"
     models = agent_models(env_id, seed=0, n_steps=8, batch_size=16, policy_kwargs=dict(net_arch=[8]))
-    with Trainer(env_id, models, "happo", n_envs=2, seed=0, verbose=0, batched_actors=True,
-                 critic_kwargs={"net_arch": [8]}) as trainer:
+    with Trainer(
+        env_id, models, "happo", n_envs=2, seed=0, verbose=0, batched_actors=True, critic_kwargs={"net_arch": [8]}
+    ) as trainer:
         trainer.learn(16)
         assert trainer.collector.batched_actors
         assert np.isfinite(trainer.evaluate(n_episodes=1)["mean_return"])

@@ -12,8 +12,9 @@ TINY = ["--set", "ppo.n_steps=16", "--set", "ppo.batch_size=16", "--no-progress"
 
 
 def cli(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "marl_lookahead", *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "marl_lookahead", *args], cwd=cwd, capture_output=True, text=True, timeout=300
+    )
 
 
 def test_envs_table(tmp_path):
@@ -22,13 +23,21 @@ def test_envs_table(tmp_path):
     assert "toy/TwoVariable-v0" in result.stdout and "Discrete(3)" in result.stdout
 
 
-@pytest.mark.parametrize("error, shown", [
-    (optional.MissingPackageError("somepackage", "fakeoptional", "`make somepackage`"),
-     "not installed: fakeoptional: needs somepackage, which is not installed; install it with `make somepackage`"),
-    (optional.IncompatiblePackageError("somepackage", "fakeoptional", "2.0", ">=1,<2"),
-     "unusable: fakeoptional: needs somepackage>=1,<2, but somepackage 2.0 is installed; install a supported "
-     "version with `pip install 'somepackage>=1,<2'`"),
-])
+@pytest.mark.parametrize(
+    "error, shown",
+    [
+        (
+            optional.MissingPackageError("somepackage", "fakeoptional", "`make somepackage`"),
+            "not installed: fakeoptional: needs somepackage, which is not installed; "
+            "install it with `make somepackage`",
+        ),
+        (
+            optional.IncompatiblePackageError("somepackage", "fakeoptional", "2.0", ">=1,<2"),
+            "unusable: fakeoptional: needs somepackage>=1,<2, but somepackage 2.0 is installed; install a supported "
+            "version with `pip install 'somepackage>=1,<2'`",
+        ),
+    ],
+)
 def test_envs_table_names_a_missing_or_unusable_optional_dependency(capsys, error, shown):
     import argparse
 
@@ -46,13 +55,29 @@ def test_envs_table_names_a_missing_or_unusable_optional_dependency(capsys, erro
 
 
 def test_train_resume_eval_plot(tmp_path):
-    result = cli("train", "toy/TwoVariable-v0", "--algo", "happo", "--steps", "96", "--seeds", "0,1",
-                 "--set", "checkpoint_every=32", "--out", "runs/tv", *TINY, cwd=tmp_path)
+    result = cli(
+        "train",
+        "toy/TwoVariable-v0",
+        "--algo",
+        "happo",
+        "--steps",
+        "96",
+        "--seeds",
+        "0,1",
+        "--set",
+        "checkpoint_every=32",
+        "--out",
+        "runs/tv",
+        *TINY,
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr
     seed_dir = tmp_path / "runs/tv/seed-0"
     assert (seed_dir / "config.yaml").is_file() and (seed_dir / "final/agent_0.zip").is_file()
     assert sorted(p.name for p in (seed_dir / "checkpoints").iterdir()) == [
-        "step-0000000032", "step-0000000064", "step-0000000096"
+        "step-0000000032",
+        "step-0000000064",
+        "step-0000000096",
     ]
     assert list(seed_dir.glob("events.out.tfevents.*"))
 
@@ -80,8 +105,20 @@ def test_train_resume_eval_plot(tmp_path):
 
 
 def test_eval_video(tmp_path):
-    result = cli("train", "mamujoco/Swimmer-2x1-v0", "--algo", "mappo", "--steps", "16", "--out", "runs/sw",
-                 "--set", "env_kwargs={max_episode_steps: 5}", *TINY, cwd=tmp_path)
+    result = cli(
+        "train",
+        "mamujoco/Swimmer-2x1-v0",
+        "--algo",
+        "mappo",
+        "--steps",
+        "16",
+        "--out",
+        "runs/sw",
+        "--set",
+        "env_kwargs={max_episode_steps: 5}",
+        *TINY,
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stderr
     result = cli("eval", "runs/sw/seed-0", "--episodes", "1", "--video", "sw.gif", cwd=tmp_path)
     assert result.returncode == 0, f"(`make gl` installs headless GL) {result.stderr}"

@@ -12,8 +12,9 @@ ENV = "toy/TwoVariable-v0"
 
 def _trainer(critic_kwargs=None, **ppo):
     models = agent_models(ENV, seed=0, n_steps=4, policy_kwargs=dict(net_arch=[8]), **ppo)
-    return Trainer(ENV, models, "happo", n_envs=2, seed=0, verbose=0,
-                   critic_kwargs={"net_arch": [8], **(critic_kwargs or {})})
+    return Trainer(
+        ENV, models, "happo", n_envs=2, seed=0, verbose=0, critic_kwargs={"net_arch": [8], **(critic_kwargs or {})}
+    )
 
 
 def test_critic_follows_the_agents_and_checkpoints_say_so(tmp_path):

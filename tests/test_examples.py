@@ -21,15 +21,21 @@ CASES = {
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_example_runs(name, tmp_path):
     args, expected = CASES[name]
-    result = subprocess.run([sys.executable, str(EXAMPLES / name), *args], cwd=tmp_path, capture_output=True,
-                            text=True, timeout=300)
+    result = subprocess.run(
+        [sys.executable, str(EXAMPLES / name), *args], cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     assert expected in result.stdout
 
 
 def test_demo_quick(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "marl_lookahead", "demo", "--quick"], cwd=tmp_path,
-                            capture_output=True, text=True, timeout=600)
+    result = subprocess.run(
+        [sys.executable, "-m", "marl_lookahead", "demo", "--quick"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     assert "Figure 3: samples to R>=3.8" in result.stdout
     assert "hc-lookahead-happo (8k steps) evaluation" in result.stdout

@@ -16,7 +16,9 @@ ENV_ID = "grf/academy_3_vs_1_with_keeper-v0"
 
 def _direct(engine_seed, rewards="scoring", scenario="academy_3_vs_1_with_keeper", n_agents=3):
     return football.create_environment(
-        env_name=scenario, representation="simple115v2", rewards=rewards,
+        env_name=scenario,
+        representation="simple115v2",
+        rewards=rewards,
         number_of_left_players_agent_controls=n_agents,
         other_config_options={"game_engine_random_seed": engine_seed},
     )
@@ -118,8 +120,10 @@ def test_seeding():
     assert steps_a != steps_c or not np.array_equal(obs_a["agent_1"], obs_c["agent_1"])
 
 
-@pytest.mark.parametrize("bad, message", [(19, r"\[0, 19\).*got 19"), (-1, r"\[0, 19\)"), (2.5, r"\[0, 19\)"),
-                                          (np.array([1, 2]), r"\[0, 19\)")])
+@pytest.mark.parametrize(
+    "bad, message",
+    [(19, r"\[0, 19\).*got 19"), (-1, r"\[0, 19\)"), (2.5, r"\[0, 19\)"), (np.array([1, 2]), r"\[0, 19\)")],
+)
 def test_bad_actions(bad, message):
     env = ml.make(ENV_ID)
     env.reset(seed=0)

@@ -23,9 +23,11 @@ def test_registered_without_importing_gfootball():
 
 def test_missing_gfootball_says_how_to_install(monkeypatch):
     monkeypatch.setattr(optional, "installed_version", lambda package: None)
-    with pytest.raises(optional.MissingPackageError,
-                       match=r"GRF envs: needs gfootball, which is not installed; install it with `make grf`"
-                             r".*pip install marl-lookahead\[grf\]"):
+    with pytest.raises(
+        optional.MissingPackageError,
+        match=r"GRF envs: needs gfootball, which is not installed; install it with `make grf`"
+        r".*pip install marl-lookahead\[grf\]",
+    ):
         ml.make("grf/academy_3_vs_1_with_keeper-v0")
 
 
@@ -33,9 +35,11 @@ def test_broken_gfootball_is_not_called_missing(monkeypatch):
     monkeypatch.setattr(optional, "installed_version", lambda package: "2.10.2")
     monkeypatch.setitem(sys.modules, "gfootball", None)  # makes `import gfootball...` raise ImportError
     monkeypatch.setitem(sys.modules, "gfootball.env", None)
-    with pytest.raises(optional.IncompatiblePackageError,
-                       match=r"GRF envs: needs gfootball==2.10.2, but gfootball 2.10.2 is installed: "
-                             r"ModuleNotFoundError") as raised:
+    with pytest.raises(
+        optional.IncompatiblePackageError,
+        match=r"GRF envs: needs gfootball==2.10.2, but gfootball 2.10.2 is installed: "
+        r"ModuleNotFoundError",
+    ) as raised:
         ml.make("grf/academy_3_vs_1_with_keeper-v0")
     assert "not installed" not in str(raised.value)
 

@@ -10,9 +10,9 @@ import os
 import numpy as np
 import pytest
 import torch as th
-from stubs import assert_same_state, chain_trainer, hetero_trainer, resume_state, state_of, toy_trainer
 
 from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, gae, presets
+from stubs import assert_same_state, chain_trainer, hetero_trainer, resume_state, state_of, toy_trainer
 
 trainer_module = importlib.import_module("marl_lookahead.algos.trainer")
 lookahead_module = importlib.import_module("marl_lookahead.algos.lookahead")
@@ -56,9 +56,7 @@ def record_advantages(monkeypatch):
 def probability_table(policy, obs):
     """pi(a | o) for both actions of every row, from the policy's logits by a plain softmax."""
     with th.no_grad():
-        logits = policy.action_net(
-            policy.mlp_extractor.forward_actor(policy.extract_features(th.as_tensor(obs)))
-        )
+        logits = policy.action_net(policy.mlp_extractor.forward_actor(policy.extract_features(th.as_tensor(obs))))
     e = np.exp(logits.double().numpy() - logits.double().numpy().max(1, keepdims=True))
     return e / e.sum(1, keepdims=True)
 
@@ -133,9 +131,7 @@ def test_oracle_real_phase_vtrace_matches_brute_force_and_gae_on_policy(monkeypa
         obs, actions = part.obs.reshape(8, 3), part.actions.reshape(8)
         start = probability_table(real["start"][agent], obs)[np.arange(8), actions]
         mu = probability_table(model_phase["new"][agent], obs)[np.arange(8), actions]
-        np.testing.assert_allclose(
-            np.exp(part.log_prob.reshape(8)), mu, rtol=1e-5
-        )  # stored log-probs are mu's
+        np.testing.assert_allclose(np.exp(part.log_prob.reshape(8)), mu, rtol=1e-5)  # stored log-probs are mu's
         rho *= (start / mu).reshape(rho.shape)
     assert np.abs(rho - 1).max() > 1e-3  # the lookahead really moved the behaviour away from pi^k
     v, nv = real["values"]

@@ -9,7 +9,6 @@ import math
 import numpy as np
 import pytest
 import torch as th
-from stubs import assert_same_state, chain_trainer, state_of, toy_trainer
 
 from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, presets
 from marl_lookahead.algos.diagnostics import (
@@ -25,7 +24,8 @@ from marl_lookahead.algos.diagnostics import (
 from marl_lookahead.algos.lookahead import Lookahead, average_policies, interpolate_policies
 from marl_lookahead.algos.policies import clone_models
 from marl_lookahead.algos.rollout import RolloutBatch
-from marl_lookahead.algos.update import _log_prob, _agent_tensors
+from marl_lookahead.algos.update import _agent_tensors, _log_prob
+from stubs import assert_same_state, chain_trainer, state_of, toy_trainer
 
 trainer_module = importlib.import_module("marl_lookahead.algos.trainer")
 lookahead_module = importlib.import_module("marl_lookahead.algos.lookahead")
@@ -40,9 +40,7 @@ def record(monkeypatch):
     def wrapped(start, critic, batch, config, rng, train_critic=True, order=None):
         call = dict(lookahead=not train_critic, batch=copy.deepcopy(batch), critic=critic)
         call["start"] = {a: copy.deepcopy(m.policy) for a, m in start.items()}
-        call["hyper"] = {
-            a: (m.n_epochs, m.batch_size, m.lr_schedule(1.0), m.clip_range(1.0)) for a, m in start.items()
-        }
+        call["hyper"] = {a: (m.n_epochs, m.batch_size, m.lr_schedule(1.0), m.clip_range(1.0)) for a, m in start.items()}
         new, stats = original(start, critic, batch, config, rng, train_critic, order)
         call["new"], call["order"] = {a: copy.deepcopy(m.policy) for a, m in new.items()}, stats.order
         calls.append(call)
@@ -160,9 +158,7 @@ def test_behaviour_is_the_ensemble_mean_scaled_toward_pi_k(monkeypatch, override
         for agent in real["start"]:
             start = real["start"][agent].state_dict()
             mu = copy.deepcopy(real["start"][agent])
-            mean = {
-                key: th.stack([m["new"][agent].state_dict()[key] for m in members]).mean(0) for key in start
-            }
+            mean = {key: th.stack([m["new"][agent].state_dict()[key] for m in members]).mean(0) for key in start}
             mu.load_state_dict({key: start[key] + alpha * (mean[key] - start[key]) for key in start})
             expected = behaviour_log_prob(mu, real["batch"], agent)
             np.testing.assert_allclose(real_batch_log_prob(real["batch"], agent), expected, atol=1e-5)
@@ -243,8 +239,7 @@ def test_lookahead_hyperparameters_apply_to_the_lookahead_pass_only(monkeypatch)
     with chain_trainer("happo", lookahead_rollouts=3.0, **overrides) as trainer:
         trainer.learn(16)
         real_hyper = {
-            a: (m.n_epochs, m.batch_size, m.lr_schedule(1.0), m.clip_range(1.0))
-            for a, m in trainer.models.items()
+            a: (m.n_epochs, m.batch_size, m.lr_schedule(1.0), m.clip_range(1.0)) for a, m in trainer.models.items()
         }
     lookahead = [c for c in calls if c["lookahead"]]
     real = [c for c in calls if not c["lookahead"]]

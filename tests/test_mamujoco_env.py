@@ -30,15 +30,27 @@ def rollout(env: MaMuJoCoEnv, steps: int, seed: int = 0):
 
 
 VARIANTS = [
-    ("Ant", "2x4", {"agent_obsk": 2,
-                    "local_categories": [["qpos", "qvel", "cvel", "cinert", "qfrc_actuator"], ["qvel"]]}),
+    (
+        "Ant",
+        "2x4",
+        {"agent_obsk": 2, "local_categories": [["qpos", "qvel", "cvel", "cinert", "qfrc_actuator"], ["qvel"]]},
+    ),
     ("Ant", "4x2", {"include_cfrc_ext_in_observation": False, "contact_force_range": (-2.0, 2.0)}),
     ("Hopper", "3x1", {"global_categories": ("qpos", "qvel", "qfrc_actuator")}),
     ("HalfCheetah", "6x1", {"agent_obsk": 0, "exclude_current_positions_from_observation": False}),
     ("Humanoid", "9|8", {"include_cinert_in_observation": False, "include_cvel_in_observation": False}),
-    ("Walker2d", "2x3", {"agent_factorization": {"partition": [["thigh_joint", "thigh_left_joint"],
-                                                                ["leg_joint", "foot_joint", "leg_left_joint",
-                                                                 "foot_left_joint"]]}}),
+    (
+        "Walker2d",
+        "2x3",
+        {
+            "agent_factorization": {
+                "partition": [
+                    ["thigh_joint", "thigh_left_joint"],
+                    ["leg_joint", "foot_joint", "leg_left_joint", "foot_left_joint"],
+                ]
+            }
+        },
+    ),
 ]
 
 
@@ -49,8 +61,7 @@ def test_pettingzoo_api_and_seeding(scenario, agent_conf):
     parallel_seed_test(lambda: parallel_env(scenario, agent_conf), num_cycles=10)
 
 
-@pytest.mark.parametrize(("scenario", "agent_conf", "kwargs"),
-                         [(s, c, {}) for s, c in REGISTERED_CONFS] + VARIANTS)
+@pytest.mark.parametrize(("scenario", "agent_conf", "kwargs"), [(s, c, {}) for s, c in REGISTERED_CONFS] + VARIANTS)
 def test_observations_are_exact_gathers_of_the_state(scenario, agent_conf, kwargs):
     env = parallel_env(scenario, agent_conf, **kwargs)
     reader = QuantityReader(env.state_quantities)
@@ -66,8 +77,13 @@ def test_observations_are_exact_gathers_of_the_state(scenario, agent_conf, kwarg
 
 
 def test_state_is_the_single_agent_observation_for_the_paper_tasks():
-    for scenario, agent_conf, extra in [("HalfCheetah", "2x3", 0), ("Ant", "2x4", 0), ("Ant", "4x2", 0),
-                                        ("Walker2d", "2x3", 9), ("Hopper", "3x1", 6)]:
+    for scenario, agent_conf, extra in [
+        ("HalfCheetah", "2x3", 0),
+        ("Ant", "2x4", 0),
+        ("Ant", "4x2", 0),
+        ("Walker2d", "2x3", 9),
+        ("Hopper", "3x1", 6),
+    ]:
         env = parallel_env(scenario, agent_conf)
         env.reset(seed=1)
         single = env.single_agent_env
@@ -85,20 +101,23 @@ def test_walker_and_hopper_extras_are_the_raw_velocities():
         qvel[:] = 25.0  # beyond the observation's clip at 10
         env.set_physics_state(env.get_physics_state()[0], qvel)
         state = env.state()
-        np.testing.assert_array_equal(state[env.base_state_size:], qvel)
-        assert np.all(state[env.base_state_size - qvel.size: env.base_state_size] == 10.0)
+        np.testing.assert_array_equal(state[env.base_state_size :], qvel)
+        assert np.all(state[env.base_state_size - qvel.size : env.base_state_size] == 10.0)
     # the Walker2d agents observe the raw velocities (as mamujoco_v1 does), Hopper's the clipped ones
     assert 25.0 in walker.observe("agent_0") and 25.0 not in hopper.observe("agent_0")
 
 
-@pytest.mark.parametrize(("scenario", "agent_conf", "kwargs"), [
-    ("Hopper", "3x1", {}),
-    ("Walker2d", "2x3", {}),
-    ("Humanoid", "9|8", {}),
-    ("Ant", "2x4", {"healthy_z_range": (0.5, 1.0)}),
-    ("ManySegmentAnt", "2x1", {"healthy_z_range": (0.3, 0.9)}),
-    ("Walker2d", "2x3", {"healthy_z_range": (1.0, 2.0), "healthy_angle_range": (-0.5, 0.5)}),
-])
+@pytest.mark.parametrize(
+    ("scenario", "agent_conf", "kwargs"),
+    [
+        ("Hopper", "3x1", {}),
+        ("Walker2d", "2x3", {}),
+        ("Humanoid", "9|8", {}),
+        ("Ant", "2x4", {"healthy_z_range": (0.5, 1.0)}),
+        ("ManySegmentAnt", "2x1", {"healthy_z_range": (0.3, 0.9)}),
+        ("Walker2d", "2x3", {"healthy_z_range": (1.0, 2.0), "healthy_angle_range": (-0.5, 0.5)}),
+    ],
+)
 def test_is_terminal_agrees_with_the_env(scenario, agent_conf, kwargs):
     env = parallel_env(scenario, agent_conf, **kwargs)
     terminations = 0
@@ -141,12 +160,18 @@ def test_act_indices_route_each_agent_to_its_joints():
     env = parallel_env("Ant", "2x4")
     env.reset(seed=0)
     model = env.single_agent_env.model
-    joints = {agent: [model.joint(model.actuator_trnid[a, 0]).name for a in env.act_indices(agent)]
-              for agent in env.possible_agents}
-    assert joints == {"agent_0": ["hip_1", "ankle_1", "hip_2", "ankle_2"],
-                      "agent_1": ["hip_3", "ankle_3", "hip_4", "ankle_4"]}
-    actions = {"agent_0": np.array([0.1, 0.2, 0.3, 0.4], np.float32),
-               "agent_1": np.array([-0.1, -0.2, -0.3, -0.4], np.float32)}
+    joints = {
+        agent: [model.joint(model.actuator_trnid[a, 0]).name for a in env.act_indices(agent)]
+        for agent in env.possible_agents
+    }
+    assert joints == {
+        "agent_0": ["hip_1", "ankle_1", "hip_2", "ankle_2"],
+        "agent_1": ["hip_3", "ankle_3", "hip_4", "ankle_4"],
+    }
+    actions = {
+        "agent_0": np.array([0.1, 0.2, 0.3, 0.4], np.float32),
+        "agent_1": np.array([-0.1, -0.2, -0.3, -0.4], np.float32),
+    }
     env.step(actions)
     for agent, action in actions.items():
         np.testing.assert_array_equal(env.single_agent_env.data.ctrl[env.act_indices(agent)], action.astype(np.float64))
@@ -191,10 +216,28 @@ def test_physics_state_round_trip():
 
 
 def test_scenarios_list_every_conf():
-    assert set(SCENARIOS) == {"HalfCheetah", "Ant", "Hopper", "Walker2d", "Humanoid", "HumanoidStandup", "Swimmer",
-                              "Reacher", "Pusher", "CoupledHalfCheetah", "ManySegmentSwimmer", "ManySegmentAnt"}
-    assert {("HalfCheetah", "3x2"), ("Ant", "8x1"), ("Walker2d", "6x1"), ("Humanoid", "17x1"),
-            ("ManySegmentSwimmer", "10x2"), ("ManySegmentAnt", "4x2")} <= set(REGISTERED_CONFS)
+    assert set(SCENARIOS) == {
+        "HalfCheetah",
+        "Ant",
+        "Hopper",
+        "Walker2d",
+        "Humanoid",
+        "HumanoidStandup",
+        "Swimmer",
+        "Reacher",
+        "Pusher",
+        "CoupledHalfCheetah",
+        "ManySegmentSwimmer",
+        "ManySegmentAnt",
+    }
+    assert {
+        ("HalfCheetah", "3x2"),
+        ("Ant", "8x1"),
+        ("Walker2d", "6x1"),
+        ("Humanoid", "17x1"),
+        ("ManySegmentSwimmer", "10x2"),
+        ("ManySegmentAnt", "4x2"),
+    } <= set(REGISTERED_CONFS)
 
 
 def test_rgb_array_render_headless():
@@ -203,16 +246,27 @@ def test_rgb_array_render_headless():
     try:
         frame = env.render()
     except Exception as error:  # `make test` installs EGL (the Makefile's gl target)
-        pytest.fail(f"no headless OpenGL backend works here (MUJOCO_GL=egl or osmesa; `make gl` installs "
-                    f"EGL): {error!r}")
+        pytest.fail(
+            f"no headless OpenGL backend works here (MUJOCO_GL=egl or osmesa; `make gl` installs EGL): {error!r}"
+        )
     finally:
         env.close()
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8 and frame.std() > 0
 
 
-@pytest.mark.parametrize("env_id", ["mamujoco/HalfCheetah-2x3-v0", "mamujoco/Ant-2x4-v0", "mamujoco/Hopper-3x1-v0",
-                                    "mamujoco/Humanoid-9|8-v0", "mamujoco/Reacher-2x1-v0", "mamujoco/Pusher-3p-v0",
-                                    "mamujoco/CoupledHalfCheetah-1p1-v0", "mamujoco/ManySegmentAnt-2x3-v0"])
+@pytest.mark.parametrize(
+    "env_id",
+    [
+        "mamujoco/HalfCheetah-2x3-v0",
+        "mamujoco/Ant-2x4-v0",
+        "mamujoco/Hopper-3x1-v0",
+        "mamujoco/Humanoid-9|8-v0",
+        "mamujoco/Reacher-2x1-v0",
+        "mamujoco/Pusher-3p-v0",
+        "mamujoco/CoupledHalfCheetah-1p1-v0",
+        "mamujoco/ManySegmentAnt-2x3-v0",
+    ],
+)
 def test_env_state_snapshot_continues_bit_for_bit(env_id):
     import json
 

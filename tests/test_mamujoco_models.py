@@ -15,10 +15,32 @@ from marl_lookahead.envs.mamujoco import parallel_env
 from marl_lookahead.envs.mamujoco.coupled import coupled_xml
 from marl_lookahead.envs.mamujoco.many_segment import ant_xml, ant_xml_path, swimmer_xml
 
-MODEL_FIELDS = ("body_parentid", "body_pos", "body_quat", "body_mass", "body_inertia", "jnt_type", "jnt_bodyid",
-                "jnt_axis", "jnt_range", "jnt_stiffness", "dof_damping", "dof_armature", "geom_type", "geom_size",
-                "geom_pos", "geom_quat", "geom_friction", "geom_contype", "geom_conaffinity", "actuator_trnid",
-                "actuator_gear", "actuator_ctrlrange", "tendon_range", "tendon_stiffness")
+MODEL_FIELDS = (
+    "body_parentid",
+    "body_pos",
+    "body_quat",
+    "body_mass",
+    "body_inertia",
+    "jnt_type",
+    "jnt_bodyid",
+    "jnt_axis",
+    "jnt_range",
+    "jnt_stiffness",
+    "dof_damping",
+    "dof_armature",
+    "geom_type",
+    "geom_size",
+    "geom_pos",
+    "geom_quat",
+    "geom_friction",
+    "geom_contype",
+    "geom_conaffinity",
+    "actuator_trnid",
+    "actuator_gear",
+    "actuator_ctrlrange",
+    "tendon_range",
+    "tendon_stiffness",
+)
 
 
 def _joint_value(env, field, joint):
@@ -60,8 +82,8 @@ def _many_segment_ant_truth(env, agent_index: int, segments_per_agent: int, n_se
     neighbours = [s for s in (segments[0] - 1, segments[-1] + 1) if 0 <= s < n_segments]
     values += [_joint_value(env, "qpos", hip) for hip in sorted(f"hip{leg}_{s}" for s in neighbours for leg in (1, 2))]
     root = model.joint("root").id
-    values += list(data.qpos[model.jnt_qposadr[root] + 2: model.jnt_qposadr[root] + 7])
-    values += list(data.qvel[model.jnt_dofadr[root]: model.jnt_dofadr[root] + 6])
+    values += list(data.qpos[model.jnt_qposadr[root] + 2 : model.jnt_qposadr[root] + 7])
+    values += list(data.qvel[model.jnt_dofadr[root] : model.jnt_dofadr[root] + 6])
     return np.array(values)
 
 
@@ -127,8 +149,9 @@ def test_coupled_cheetahs_observe_their_own_joints():
 def test_coupled_model_matches_gymnasium_robotics_asset():
     spec = importlib.util.find_spec("gymnasium_robotics")
     assert spec is not None, "gymnasium-robotics (test extra) is not installed"
-    path = os.path.join(spec.submodule_search_locations[0], "envs", "multiagent_mujoco", "assets",
-                        "coupled_half_cheetah.xml")
+    path = os.path.join(
+        spec.submodule_search_locations[0], "envs", "multiagent_mujoco", "assets", "coupled_half_cheetah.xml"
+    )
     _assert_same_model(mujoco.MjModel.from_xml_string(coupled_xml()), mujoco.MjModel.from_xml_path(path))
 
 
@@ -136,16 +159,19 @@ def test_coupled_model_matches_gymnasium_robotics_asset():
 def test_many_segment_ant_model_matches_gymnasium_robotics_template(tmp_path, n_segments):
     template = _upstream("many_segment_ant")
     template.gen_asset(n_segs=n_segments, asset_path=str(tmp_path / "ant.xml"))
-    _assert_same_model(mujoco.MjModel.from_xml_string(ant_xml(n_segments)),
-                       mujoco.MjModel.from_xml_path(str(tmp_path / "ant.xml")))
+    _assert_same_model(
+        mujoco.MjModel.from_xml_string(ant_xml(n_segments)), mujoco.MjModel.from_xml_path(str(tmp_path / "ant.xml"))
+    )
 
 
 @pytest.mark.parametrize("n_segments", [2, 3, 12])
 def test_many_segment_swimmer_model_matches_gymnasium_robotics_template(tmp_path, n_segments):
     template = _upstream("many_segment_swimmer")
     template.gen_asset(n_segs=n_segments, asset_path=str(tmp_path / "swimmer.xml"))
-    _assert_same_model(mujoco.MjModel.from_xml_string(swimmer_xml(n_segments)),
-                       mujoco.MjModel.from_xml_path(str(tmp_path / "swimmer.xml")))
+    _assert_same_model(
+        mujoco.MjModel.from_xml_string(swimmer_xml(n_segments)),
+        mujoco.MjModel.from_xml_path(str(tmp_path / "swimmer.xml")),
+    )
 
 
 def _write_model(n_segments: int) -> str:

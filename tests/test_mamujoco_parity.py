@@ -15,12 +15,20 @@ with warnings.catch_warnings():
 STEPS = 300
 
 SHARED = [
-    ("HalfCheetah", "2x3"), ("HalfCheetah", "6x1"),
-    ("Ant", "2x4"), ("Ant", "2x4d"), ("Ant", "4x2"),
-    ("Hopper", "3x1"), ("Walker2d", "2x3"),
-    ("Humanoid", "9|8"), ("HumanoidStandup", "9|8"),
-    ("Swimmer", "2x1"), ("Reacher", "2x1"), ("Pusher", "3p"),
-    ("ManySegmentSwimmer", "4x2"), ("ManySegmentSwimmer", "10x2"),
+    ("HalfCheetah", "2x3"),
+    ("HalfCheetah", "6x1"),
+    ("Ant", "2x4"),
+    ("Ant", "2x4d"),
+    ("Ant", "4x2"),
+    ("Hopper", "3x1"),
+    ("Walker2d", "2x3"),
+    ("Humanoid", "9|8"),
+    ("HumanoidStandup", "9|8"),
+    ("Swimmer", "2x1"),
+    ("Reacher", "2x1"),
+    ("Pusher", "3p"),
+    ("ManySegmentSwimmer", "4x2"),
+    ("ManySegmentSwimmer", "10x2"),
     ("HalfCheetah", "2x3", {"max_episode_steps": 120}),  # truncation
     ("Ant", "4x2", {"healthy_z_range": (0.5, 1.0)}),  # terminations, and gym_kwargs reach the env
 ]

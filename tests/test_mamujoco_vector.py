@@ -1,8 +1,8 @@
 """The native MA-MuJoCo vector env equals the sync backend bit for bit, for every registered id."""
 
 import numpy as np
-import torch as th
 import pytest
+import torch as th
 
 import marl_lookahead as ml
 from marl_lookahead.envs.mamujoco.vector import MaMuJoCoVecEnv
@@ -31,9 +31,13 @@ def assert_same(ours, theirs, where="step"):
 
 def _actions(vec, rng, scale=1.3):
     """Random actions, some outside the bounds (the envs clip them)."""
-    return {a: (scale * rng.uniform(vec.action_space(a).low, vec.action_space(a).high,
-                                    (vec.num_envs, *vec.action_space(a).shape))).astype(np.float32)
-            for a in vec.possible_agents}
+    return {
+        a: (
+            scale
+            * rng.uniform(vec.action_space(a).low, vec.action_space(a).high, (vec.num_envs, *vec.action_space(a).shape))
+        ).astype(np.float32)
+        for a in vec.possible_agents
+    }
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -42,8 +46,10 @@ def test_native_equals_sync_over_steps_and_auto_resets(env_id):
     steps = 14 if env_id.split("/")[1].startswith(SLOW) else 40
     kwargs = dict(seed=seed, max_episode_steps=horizon)
     rng = np.random.default_rng(0)
-    with ml.make_vec(env_id, n, backend="native", **kwargs) as native, \
-            ml.make_vec(env_id, n, backend="sync", **kwargs) as sync:
+    with (
+        ml.make_vec(env_id, n, backend="native", **kwargs) as native,
+        ml.make_vec(env_id, n, backend="sync", **kwargs) as sync,
+    ):
         assert isinstance(native, MaMuJoCoVecEnv)
         assert_same(native.reset(), sync.reset(), "reset")
         ends = 0
@@ -61,8 +67,17 @@ def _trained_weights(backend):
 
     env = "mamujoco/Hopper-3x1-v0"  # terminations and time limits both end episodes here
     models = agent_models(env, seed=3, n_steps=16, batch_size=32, n_epochs=2, policy_kwargs=dict(net_arch=[8]))
-    with Trainer(env, models, "happo", n_envs=3, seed=3, verbose=0, vec_backend=backend,
-                 env_kwargs={"max_episode_steps": 10}, critic_kwargs={"net_arch": [8]}) as trainer:
+    with Trainer(
+        env,
+        models,
+        "happo",
+        n_envs=3,
+        seed=3,
+        verbose=0,
+        vec_backend=backend,
+        env_kwargs={"max_episode_steps": 10},
+        critic_kwargs={"net_arch": [8]},
+    ) as trainer:
         assert trainer.vec_env.backend == (backend or "native")
         trainer.learn(3 * 48)
         weights = {f"{a}.{k}": v.clone() for a, m in trainer.models.items() for k, v in m.policy.state_dict().items()}
@@ -86,9 +101,11 @@ def test_training_on_the_default_native_backend_is_bit_identical_to_sync():
 def test_snapshots_move_between_native_sync_and_back():
     rng = np.random.default_rng(2)
     kwargs = dict(seed=0, max_episode_steps=9)
-    with ml.make_vec("mamujoco/Hopper-3x1-v0", 2, backend="native", **kwargs) as native, \
-            ml.make_vec("mamujoco/Hopper-3x1-v0", 2, backend="sync", seed=50, max_episode_steps=9) as sync, \
-            ml.make_vec("mamujoco/Hopper-3x1-v0", 2, backend="native", seed=90, max_episode_steps=9) as again:
+    with (
+        ml.make_vec("mamujoco/Hopper-3x1-v0", 2, backend="native", **kwargs) as native,
+        ml.make_vec("mamujoco/Hopper-3x1-v0", 2, backend="sync", seed=50, max_episode_steps=9) as sync,
+        ml.make_vec("mamujoco/Hopper-3x1-v0", 2, backend="native", seed=90, max_episode_steps=9) as again,
+    ):
         native.reset(), sync.reset(), again.reset()
         for _ in range(5):
             native.step(_actions(native, rng))
@@ -106,9 +123,12 @@ def test_snapshots_move_between_native_sync_and_back():
 
 def test_worker_threads_give_the_same_numbers():
     rng = np.random.default_rng(4)
-    with ml.make_vec("mamujoco/Walker2d-2x3-v0", 5, backend="native", seed=1, n_threads=2,
-                     max_episode_steps=8) as threaded, \
-            ml.make_vec("mamujoco/Walker2d-2x3-v0", 5, backend="native", seed=1, max_episode_steps=8) as plain:
+    with (
+        ml.make_vec(
+            "mamujoco/Walker2d-2x3-v0", 5, backend="native", seed=1, n_threads=2, max_episode_steps=8
+        ) as threaded,
+        ml.make_vec("mamujoco/Walker2d-2x3-v0", 5, backend="native", seed=1, max_episode_steps=8) as plain,
+    ):
         assert_same(threaded.reset(), plain.reset())
         for _ in range(20):
             actions = _actions(plain, rng)

@@ -19,8 +19,8 @@ from marl_lookahead.algos import (
     agent_models,
     update_in_place,
 )
-from marl_lookahead.algos.twin import _NumpyTwin
 from marl_lookahead.algos.rollout import RolloutCollector, sample_actions
+from marl_lookahead.algos.twin import _NumpyTwin
 from marl_lookahead.algos.update import _log_prob
 from marl_lookahead.envs import register
 from marl_lookahead.envs.toy import MaskedLanes
@@ -183,8 +183,10 @@ def test_update_uses_the_stored_masks(algo):
 def test_plain_ppo_on_a_masked_env_and_maskable_on_an_unmasked_env_are_rejected():
     plain = agent_models(ENV, masked=False, seed=0, n_steps=2, batch_size=4)
     assert all(type(model) is PPO for model in plain.values())
-    with pytest.raises(ValueError, match="agent_0: the env gives action masks, so every agent must be an "
-                                         "sb3_contrib.MaskablePPO model.*got PPO"):
+    with pytest.raises(
+        ValueError,
+        match="agent_0: the env gives action masks, so every agent must be an sb3_contrib.MaskablePPO model.*got PPO",
+    ):
         Trainer(ENV, plain, verbose=0)
     maskable = agent_models("toy/CookPurchaser-v0", masked=True, seed=0, n_steps=2, batch_size=4)
     with pytest.raises(ValueError, match="agent_0: maskable policies .* need an env that gives action masks"):
@@ -256,8 +258,16 @@ def test_twin_learns_masks_when_the_env_has_no_rule(tmp_path):
         np.testing.assert_array_equal(loaded.all().masks[agent], buffer.all().masks[agent])
     with pytest.raises(ValueError, match="this buffer stores action masks; pass masks="):
         data = buffer.recent(2)
-        buffer.add_batch(data.state, data.obs, data.actions, data.reward, data.next_state, data.next_obs,
-                         data.terminated, data.truncated)
+        buffer.add_batch(
+            data.state,
+            data.obs,
+            data.actions,
+            data.reward,
+            data.next_state,
+            data.next_obs,
+            data.terminated,
+            data.truncated,
+        )
 
 
 # ------------------------------------------------------------------ the trainer

@@ -2,10 +2,10 @@
 
 import numpy as np
 import pytest
-from stubs import LIMIT, GatherEnv, LinearEnv
 
 from marl_lookahead.envs.toy import CookPurchaser, TwoVariable
 from marl_lookahead.model import EnvSignature, ReplayBuffer
+from stubs import LIMIT, GatherEnv, LinearEnv
 
 
 def _row(i: float):
@@ -136,9 +136,7 @@ def test_collect_on_a_discrete_toy_game():
     data = buffer.all()
     assert data.actions["agent_0"].dtype == np.int64 and data.actions["agent_0"].shape == (30,)
     assert data.terminated.all() and len(returns) == 30
-    np.testing.assert_allclose(
-        data.reward, env.unwrapped.PAYOFF[data.actions["agent_0"], data.actions["agent_1"]]
-    )
+    np.testing.assert_allclose(data.reward, env.unwrapped.PAYOFF[data.actions["agent_0"], data.actions["agent_1"]])
 
 
 def test_bad_input_is_reported_clearly():
@@ -169,7 +167,5 @@ def test_signature_round_trip_and_mismatch_message():
     signature = EnvSignature.from_env(LinearEnv())
     assert EnvSignature.from_dict(signature.to_dict()) == signature
     other = EnvSignature.from_env(TwoVariable())
-    with pytest.raises(
-        ValueError, match=r"the buffer does not match the model: state_dim is 1 there but 4 here"
-    ):
+    with pytest.raises(ValueError, match=r"the buffer does not match the model: state_dim is 1 there but 4 here"):
         signature.require_same(other, "the buffer", "the model")

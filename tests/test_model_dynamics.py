@@ -3,12 +3,11 @@
 import numpy as np
 import pytest
 import torch
-from stubs import GatherEnv, fitted
 
 from marl_lookahead.envs.toy import CookPurchaser, TwoVariable
 from marl_lookahead.model import ActionSpec, DynamicsEnsemble, EnvSignature, ReplayBuffer
 from marl_lookahead.model.layers import EnsembleMLP, GaussianEnsemble, gaussian_nll
-
+from stubs import GatherEnv, fitted
 
 
 def _held_out(env, steps=1000, seed=7):
@@ -41,9 +40,7 @@ def test_log_variance_stays_inside_the_learned_bounds():
     with torch.no_grad():
         gaussian.mlp.layers[-1].bias.mul_(-1)
     _, low = gaussian(torch.randn(2, 6, 3))
-    assert bool((high <= gaussian.max_logvar + 1e-3).all()) and bool(
-        (low >= gaussian.min_logvar - 1e-3).all()
-    )
+    assert bool((high <= gaussian.max_logvar + 1e-3).all()) and bool((low >= gaussian.min_logvar - 1e-3).all())
 
 
 def test_gaussian_nll_is_eq_16_and_beta_only_reweights_it():
@@ -117,9 +114,7 @@ def test_fit_is_deterministic_for_a_seed_and_refits_are_bounded():
     buffer.collect(env, steps=200, seed=2)
     refit = a.fit(buffer, max_steps=7)
     assert refit.steps == 7 and refit.epochs == 3  # 720 training rows: 3 minibatches per epoch
-    assert any(
-        not torch.equal(p, q) for p, q in zip(before, a.net.gaussian.parameters())
-    )  # continued, not restarted
+    assert any(not torch.equal(p, q) for p, q in zip(before, a.net.gaussian.parameters()))  # continued, not restarted
     assert refit.holdout_loss[0] < ra.holdout_loss[0]
 
 

@@ -4,17 +4,15 @@ import numpy as np
 import pytest
 import torch
 from pettingzoo.test import parallel_api_test
-from stubs import GatherEnv, LinearEnv, fitted
 
 from marl_lookahead.envs.toy import CookPurchaser, TwoVariable
 from marl_lookahead.model import BatchedModelEnv, DynamicsEnsemble, ModelParallelEnv, ReplayBuffer
-
+from stubs import GatherEnv, LinearEnv, fitted
 
 
 def _random_actions(env, batch, generator):
     return {
-        a: torch.rand(batch, env.action_space(a).shape[0], generator=generator) * 2 - 1
-        for a in env.possible_agents
+        a: torch.rand(batch, env.action_space(a).shape[0], generator=generator) * 2 - 1 for a in env.possible_agents
     }
 
 
@@ -81,9 +79,7 @@ def test_single_and_batched_twins_agree_for_the_same_seed():
 def test_batched_rows_equal_single_twins_started_from_the_same_states():
     env, buffer, dyn, _ = fitted("gather")
     starts = buffer.sample(5, rng=2).state.astype(np.float64)
-    batched = BatchedModelEnv(
-        env, dyn, buffer, horizon=10, batch_size=5, sample=False, dtype=torch.float64, seed=0
-    )
+    batched = BatchedModelEnv(env, dyn, buffer, horizon=10, batch_size=5, sample=False, dtype=torch.float64, seed=0)
     batched.reset(start_states=starts)
     singles = [ModelParallelEnv(env, dyn, buffer, horizon=10, sample=False) for _ in range(5)]
     for single, start in zip(singles, starts):
@@ -102,9 +98,7 @@ def test_gathered_observations_equal_the_real_envs_given_the_true_state():
     env, buffer, dyn, _ = fitted("gather")
     real = GatherEnv()
     obs, _ = real.reset(seed=11)
-    real_obs, *_ = real.step(
-        {"agent_0": np.array([0.3, -0.2], np.float32), "agent_1": np.array([0.9], np.float32)}
-    )
+    real_obs, *_ = real.step({"agent_0": np.array([0.3, -0.2], np.float32), "agent_1": np.array([0.9], np.float32)})
     twin = ModelParallelEnv(env, dyn, buffer)
     twin_obs, _ = twin.reset(options={"state": real.state()})
     for agent in env.possible_agents:
@@ -202,9 +196,7 @@ def test_non_finite_predictions_never_leave_the_model(value):
     twin = ModelParallelEnv(env, dyn, buffer, horizon=50, seed=1)
     twin.reset()
     for _ in range(50):
-        obs, rewards, terms, truncs, infos = twin.step(
-            {a: twin.action_space(a).sample() for a in twin.agents}
-        )
+        obs, rewards, terms, truncs, infos = twin.step({a: twin.action_space(a).sample() for a in twin.agents})
         assert all(np.isfinite(o).all() for o in obs.values()) and np.isfinite(rewards["agent_0"])
         if infos["agent_0"]["non_finite"]:
             assert truncs["agent_0"] and not twin.agents
@@ -219,9 +211,7 @@ def test_disagreement_threshold_cuts_and_counts_trajectories():
     env, buffer, dyn, _ = fitted("gather")
     batched = BatchedModelEnv(env, dyn, buffer, horizon=10, batch_size=100, max_disagreement=1e-12, seed=0)
     batched.reset()
-    _, _, terminated, truncated, info = batched.step(
-        _random_actions(env, 100, torch.Generator().manual_seed(0))
-    )
+    _, _, terminated, truncated, info = batched.step(_random_actions(env, 100, torch.Generator().manual_seed(0)))
     assert bool((info["cut_by_disagreement"] == ~terminated).all()) and bool(truncated[~terminated].all())
     assert batched.counts["cut_by_disagreement"] == int((~terminated).sum()) > 0
     relaxed = BatchedModelEnv(env, dyn, buffer, horizon=10, batch_size=100, max_disagreement=1e6, seed=0)
@@ -255,9 +245,7 @@ def test_bad_input_is_reported_clearly():
     with pytest.raises(ValueError, match="replay buffer is empty"):
         BatchedModelEnv(env, dyn, ReplayBuffer.for_env(env, 10)).reset()
     toy = TwoVariable()
-    with pytest.raises(
-        ValueError, match="the buffer does not match the env: state_dim is 1 there but 4 here"
-    ):
+    with pytest.raises(ValueError, match="the buffer does not match the env: state_dim is 1 there but 4 here"):
         BatchedModelEnv(env, dyn, ReplayBuffer.for_env(toy, 10))
     with pytest.raises(ValueError, match="the dynamics ensemble does not match the env"):
         BatchedModelEnv(toy, dyn, ReplayBuffer.for_env(toy, 10))

@@ -13,7 +13,7 @@ from marl_lookahead.model import BatchedModelEnv, DynamicsEnsemble, ModelParalle
 CHEETAH, HOPPER = "mamujoco/HalfCheetah-2x3-v0", "mamujoco/Hopper-3x1-v0"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _cheetah_buffer(steps: int = 20_000) -> tuple:
     env = ml.make(CHEETAH)
     buffer = ReplayBuffer.for_env(env, capacity=steps)

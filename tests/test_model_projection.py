@@ -3,11 +3,10 @@
 import numpy as np
 import pytest
 import torch
-from stubs import LinearEnv
 
 from marl_lookahead.envs.toy import TwoVariable
 from marl_lookahead.model import EnvSignature, ProjectionNet, ReplayBuffer
-
+from stubs import LinearEnv
 
 
 def test_projection_net_learns_nonlinear_observations():
@@ -23,13 +22,9 @@ def test_projection_net_learns_nonlinear_observations():
     predicted = net.predict(torch.as_tensor(data.next_state, dtype=torch.float64))
     for agent, dim in zip(env.possible_agents, (2, 3)):
         assert predicted[agent].shape == (1000, dim) and predicted[agent].dtype == torch.float64
-        relative = ((predicted[agent].numpy() - data.next_obs[agent]) ** 2).mean(0) / data.next_obs[
-            agent
-        ].var(0)
+        relative = ((predicted[agent].numpy() - data.next_obs[agent]) ** 2).mean(0) / data.next_obs[agent].var(0)
         assert np.all(relative < 0.05), (agent, relative)
-    sampled = net.predict(
-        torch.as_tensor(data.next_state), sample=True, generator=torch.Generator().manual_seed(0)
-    )
+    sampled = net.predict(torch.as_tensor(data.next_state), sample=True, generator=torch.Generator().manual_seed(0))
     assert not torch.equal(sampled["agent_0"], predicted["agent_0"].float())
 
 

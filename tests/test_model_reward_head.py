@@ -12,7 +12,6 @@ from marl_lookahead.algos.lookahead import Lookahead
 from marl_lookahead.model import ActionSpec, DynamicsEnsemble, EnvSignature, ReplayBuffer
 from marl_lookahead.model.layers import TwoHotEnsemble, symexp, symlog
 
-
 THRESHOLD, STEP = 0.5, 0.2
 MOVES = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]], np.float64) * STEP
 SIGNATURE = EnvSignature(("a0", "a1"), 2, (2, 2), (ActionSpec("discrete", 5), ActionSpec("discrete", 5)))
@@ -80,20 +79,44 @@ def test_two_hot_encoding_and_prediction_invert_each_other():
 
 # predict() of the code before reward_head existed, for this fit (see test below)
 BEFORE_MEAN_REWARDS = [
-    0.00741687, 0.02699095, -0.02315918, -0.00038035,
-    0.00946188, 0.00933525, 0.00359726, -0.03677342,
+    0.00741687,
+    0.02699095,
+    -0.02315918,
+    -0.00038035,
+    0.00946188,
+    0.00933525,
+    0.00359726,
+    -0.03677342,
 ]
 BEFORE_SAMPLED_REWARDS = [
-    0.23525828, 0.07810241, 0.29364112, -0.15501434,
-    0.04305523, 0.05613469, 0.40866035, -0.15781175,
+    0.23525828,
+    0.07810241,
+    0.29364112,
+    -0.15501434,
+    0.04305523,
+    0.05613469,
+    0.40866035,
+    -0.15781175,
 ]
 BEFORE_MEAN_X = [
-    0.42071095, 0.05575999, -0.1541497, -0.19665033,
-    0.61245948, 0.69697732, 0.39127603, 0.5296703,
+    0.42071095,
+    0.05575999,
+    -0.1541497,
+    -0.19665033,
+    0.61245948,
+    0.69697732,
+    0.39127603,
+    0.5296703,
 ]
 BEFORE_DISAGREEMENT = [
-    0.15292947, 0.10268302, 0.05074013, 0.17174383,
-    0.03586119, 0.1566842, 0.11245365, 0.08252745,
+    0.15292947,
+    0.10268302,
+    0.05074013,
+    0.17174383,
+    0.03586119,
+    0.1566842,
+    0.11245365,
+    0.08252745,
 ]
 
 

@@ -8,6 +8,7 @@ state (``obs_indices``) and an ``is_terminal``.
 
 import numpy as np
 from pettingzoo.test import parallel_api_test
+
 from stubs import GatherEnv, LinearEnv
 
 

@@ -9,35 +9,134 @@ import marl_lookahead as ml
 from marl_lookahead import optional
 from marl_lookahead.envs.mpe import mpe2_module
 
-IDS = ["mpe/simple_spread-v3", "mpe/simple_spread-continuous-v3",
-       "mpe/simple_spread-v4", "mpe/simple_spread-continuous-v4"]
+IDS = [
+    "mpe/simple_spread-v3",
+    "mpe/simple_spread-continuous-v3",
+    "mpe/simple_spread-v4",
+    "mpe/simple_spread-continuous-v4",
+]
 
 # Recorded from mpe2 1.1.1's simple_spread_v3.parallel_env(N=3, local_ratio=0.5, max_cycles=25), reset
 # with seed 7 and stepped with default_rng(0) actions (integers(5) per agent, or uniform(0, 1, 5) float32):
 # the team reward (sum over agents) of each of the 25 steps, rounded to 1e-9. The v3 task must stay
 # exactly this in every mpe2 we support, whatever module mpe2 ships it in.
 V3_TEAM_REWARDS = {
-    False: [-3.056444559, -3.215442211, -3.272739812, -3.321397273, -3.469997992, -3.716086766,
-            -4.102840889, -4.221167193, -4.435000567, -4.544572763, -4.719151185, -4.853946588,
-            -5.027383697, -5.075920051, -5.155283643, -5.219569235, -5.231000668, -5.216755603,
-            -5.342175707, -5.332370486, -5.200780714, -4.913025564, -4.709445894, -4.684979383,
-            -4.594193242],
-    True: [-3.056444559, -3.10567866, -3.183952485, -3.344801753, -3.525094689, -3.719346825,
-           -3.93394243, -4.125665799, -4.082371799, -4.021406016, -4.085774705, -4.122806364,
-           -4.095452451, -4.167919824, -4.163608527, -4.205652091, -4.377665356, -4.412769632,
-           -4.392789325, -5.356455212, -4.402786894, -4.31791104, -4.253719932, -4.223273741,
-           -4.323187479],
+    False: [
+        -3.056444559,
+        -3.215442211,
+        -3.272739812,
+        -3.321397273,
+        -3.469997992,
+        -3.716086766,
+        -4.102840889,
+        -4.221167193,
+        -4.435000567,
+        -4.544572763,
+        -4.719151185,
+        -4.853946588,
+        -5.027383697,
+        -5.075920051,
+        -5.155283643,
+        -5.219569235,
+        -5.231000668,
+        -5.216755603,
+        -5.342175707,
+        -5.332370486,
+        -5.200780714,
+        -4.913025564,
+        -4.709445894,
+        -4.684979383,
+        -4.594193242,
+    ],
+    True: [
+        -3.056444559,
+        -3.10567866,
+        -3.183952485,
+        -3.344801753,
+        -3.525094689,
+        -3.719346825,
+        -3.93394243,
+        -4.125665799,
+        -4.082371799,
+        -4.021406016,
+        -4.085774705,
+        -4.122806364,
+        -4.095452451,
+        -4.167919824,
+        -4.163608527,
+        -4.205652091,
+        -4.377665356,
+        -4.412769632,
+        -4.392789325,
+        -5.356455212,
+        -4.402786894,
+        -4.31791104,
+        -4.253719932,
+        -4.223273741,
+        -4.323187479,
+    ],
 }
-V3_FIRST_OBS_AGENT_0 = [0.0, 0.0, 0.250190943, 0.794427574, -1.239660382, -0.151970759, 0.343947917,
-                        -0.858557701, -0.644126058, -1.237576365, 0.301180452, -1.344013214, -0.649858356,
-                        -0.047320712, 0.0, 0.0, 0.0, 0.0]
+V3_FIRST_OBS_AGENT_0 = [
+    0.0,
+    0.0,
+    0.250190943,
+    0.794427574,
+    -1.239660382,
+    -0.151970759,
+    0.343947917,
+    -0.858557701,
+    -0.644126058,
+    -1.237576365,
+    0.301180452,
+    -1.344013214,
+    -0.649858356,
+    -0.047320712,
+    0.0,
+    0.0,
+    0.0,
+    0.0,
+]
 V3_LAST_OBS_AGENT_2 = {
-    False: [-0.431464165, -0.520369232, 0.172918245, 0.555254579, -1.162387609, 0.087202251, 0.42122063,
-            -0.619384706, -0.566853404, -0.99840337, -0.062069666, 0.993124783, 0.484895229, -1.87326777,
-            0.0, 0.0, 0.0, 0.0],
-    True: [0.265922815, 0.008032443, 0.28597039, 1.01298213, -1.275439739, -0.370525301, 0.308168471,
-           -1.077112198, -0.679905534, -1.456130862, -0.307339609, -0.397075891, 1.022773981, -1.416221261,
-           0.0, 0.0, 0.0, 0.0],
+    False: [
+        -0.431464165,
+        -0.520369232,
+        0.172918245,
+        0.555254579,
+        -1.162387609,
+        0.087202251,
+        0.42122063,
+        -0.619384706,
+        -0.566853404,
+        -0.99840337,
+        -0.062069666,
+        0.993124783,
+        0.484895229,
+        -1.87326777,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+    ],
+    True: [
+        0.265922815,
+        0.008032443,
+        0.28597039,
+        1.01298213,
+        -1.275439739,
+        -0.370525301,
+        0.308168471,
+        -1.077112198,
+        -0.679905534,
+        -1.456130862,
+        -0.307339609,
+        -0.397075891,
+        1.022773981,
+        -1.416221261,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+    ],
 }
 
 
@@ -59,8 +158,7 @@ def test_v3_task_numbers_in_the_installed_mpe2(version, continuous):
     """v4 (mpe2 1.2) did not change the task at its defaults: observations, rewards and the 25-step
     truncation of our ids and of mpe2's own module equal mpe2 1.1.1's simple_spread_v3."""
     ours = ml.make(f"mpe/simple_spread{'-continuous' if continuous else ''}-v{version}")
-    direct = mpe2_module(version).parallel_env(N=3, local_ratio=0.5, max_cycles=25,
-                                               continuous_actions=continuous)
+    direct = mpe2_module(version).parallel_env(N=3, local_ratio=0.5, max_cycles=25, continuous_actions=continuous)
     for env in (ours, direct):
         obs, _ = env.reset(seed=7)
         np.testing.assert_allclose(obs["agent_0"], V3_FIRST_OBS_AGENT_0, atol=1e-8)
@@ -110,10 +208,13 @@ def _cover_the_landmark(env):
     agent.state.p_vel = np.zeros_like(agent.state.p_vel)
 
 
-@pytest.mark.parametrize("max_cycles, v3_end, v4_end", [
-    (1, (False, True), (True, False)),  # success on the last allowed cycle: v3 truncates, v4 terminates
-    (3, (True, False), (True, False)),  # success before it: both terminate
-])
+@pytest.mark.parametrize(
+    "max_cycles, v3_end, v4_end",
+    [
+        (1, (False, True), (True, False)),  # success on the last allowed cycle: v3 truncates, v4 terminates
+        (3, (True, False), (True, False)),  # success before it: both terminate
+    ],
+)
 def test_success_on_the_last_cycle_is_where_v3_and_v4_differ(max_cycles, v3_end, v4_end):
     kwargs = dict(N=1, max_cycles=max_cycles, terminate_on_success=True)
     direct = mpe2_module(4).parallel_env(**kwargs)
@@ -132,19 +233,27 @@ def test_success_on_the_last_cycle_is_where_v3_and_v4_differ(max_cycles, v3_end,
 
 def test_mpe2_not_installed_says_so(monkeypatch):
     monkeypatch.setattr(optional, "installed_version", lambda package: None)
-    with pytest.raises(optional.MissingPackageError,
-                       match=r"mpe/simple_spread-v3: needs mpe2, which is not installed; install it with "
-                             r"`pip install 'marl-lookahead\[mpe\]'`"):
+    with pytest.raises(
+        optional.MissingPackageError,
+        match=r"mpe/simple_spread-v3: needs mpe2, which is not installed; install it with "
+        r"`pip install 'marl-lookahead\[mpe\]'`",
+    ):
         ml.make("mpe/simple_spread-v3")
 
 
-@pytest.mark.parametrize("installed, env_id, message", [
-    ("1.3.0", "mpe/simple_spread-v3", r"needs mpe2>=1.0,<1.3, but mpe2 1.3.0 is installed: outside the supported"),
-    ("0.0.1", "mpe/simple_spread-v4", r"needs mpe2>=1.0,<1.3, but mpe2 0.0.1 is installed"),
-    ("1.1.1", "mpe/simple_spread-continuous-v4",
-     r"needs mpe2>=1.2,<1.3, but mpe2 1.1.1 is installed: simple_spread_v4 came with mpe2 1.2 \(with this "
-     r"mpe2, use mpe/simple_spread-v3\); install a supported version with `pip install 'mpe2>=1.2,<1.3'`"),
-])
+@pytest.mark.parametrize(
+    "installed, env_id, message",
+    [
+        ("1.3.0", "mpe/simple_spread-v3", r"needs mpe2>=1.0,<1.3, but mpe2 1.3.0 is installed: outside the supported"),
+        ("0.0.1", "mpe/simple_spread-v4", r"needs mpe2>=1.0,<1.3, but mpe2 0.0.1 is installed"),
+        (
+            "1.1.1",
+            "mpe/simple_spread-continuous-v4",
+            r"needs mpe2>=1.2,<1.3, but mpe2 1.1.1 is installed: simple_spread_v4 came with mpe2 1.2 \(with this "
+            r"mpe2, use mpe/simple_spread-v3\); install a supported version with `pip install 'mpe2>=1.2,<1.3'`",
+        ),
+    ],
+)
 def test_unsupported_mpe2_is_not_called_missing(monkeypatch, installed, env_id, message):
     monkeypatch.setattr(optional, "installed_version", lambda package: installed)
     with pytest.raises(optional.IncompatiblePackageError, match=message) as raised:
@@ -156,8 +265,10 @@ def test_mpe2_with_a_changed_api_names_version_and_range(monkeypatch):
     monkeypatch.setitem(sys.modules, "mpe2.simple_spread_v4", None)  # as if mpe2 had renamed it again
     monkeypatch.setitem(sys.modules, "mpe2.simple_spread_v3", None)
     version = optional.installed_version("mpe2")
-    expected = (rf"needs mpe2>=1.0,<1.3, but mpe2 {version} is installed: "
-                r"ModuleNotFoundError: import of mpe2.simple_spread_v4")
+    expected = (
+        rf"needs mpe2>=1.0,<1.3, but mpe2 {version} is installed: "
+        r"ModuleNotFoundError: import of mpe2.simple_spread_v4"
+    )
     with pytest.raises(optional.IncompatiblePackageError, match=expected) as raised:
         ml.make("mpe/simple_spread-v3")
     assert "not installed" not in str(raised.value)

@@ -1,11 +1,11 @@
 """The shipped policy (package data) loads with SB3 alone, walks, and stays small; export round-trips."""
 
 import os
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
+import tomllib
 from stable_baselines3 import PPO
 
 import marl_lookahead as ml
@@ -34,8 +34,9 @@ def test_shipped_policy_walks_and_loads_with_sb3_alone():
     assert result["mean_return"] > 2500 and result["lengths"] == [1000]
     plain = PPO.load(ROOT / "halfcheetah-2x3-happo" / "agent_0.zip", device="cpu")
     obs = np.zeros(ml.make(info["env"]).observation_space("agent_0").shape)
-    np.testing.assert_array_equal(plain.predict(obs, deterministic=True)[0],
-                                  models["agent_0"].predict(obs, deterministic=True)[0])
+    np.testing.assert_array_equal(
+        plain.predict(obs, deterministic=True)[0], models["agent_0"].predict(obs, deterministic=True)[0]
+    )
 
 
 def test_export_leaves_out_the_optimizer_state_only(tmp_path):

@@ -6,13 +6,15 @@ import numpy as np
 import pytest
 
 import marl_lookahead as ml
-from marl_lookahead.envs.vector import EnvTimeoutError, EnvWorkerError
+from marl_lookahead.envs.vector import EnvWorkerError
 
 
 def masked_actions(vec, info, rng):
     """A random allowed action per agent and copy."""
-    return {agent: np.array([rng.choice(np.flatnonzero(m)) for m in info["action_masks"][agent]])
-            for agent in vec.possible_agents}
+    return {
+        agent: np.array([rng.choice(np.flatnonzero(m)) for m in info["action_masks"][agent]])
+        for agent in vec.possible_agents
+    }
 
 
 def test_ray_backend_equals_sync_across_auto_resets(ray_address):
@@ -29,9 +31,14 @@ def test_ray_backend_equals_sync_across_auto_resets(ray_address):
         actions = masked_actions(sync, info_a, rng)
         obs_a, rew_a, term_a, trunc_a, info_a = sync.step(actions)
         obs_b, rew_b, term_b, trunc_b, info_b = ray_vec.step(actions)
-        for a, b in ((rew_a, rew_b), (term_a, term_b), (trunc_a, trunc_b), (info_a["state"], info_b["state"]),
-                     (info_a["final_state"], info_b["final_state"]),
-                     (info_a["episode_success"], info_b["episode_success"])):
+        for a, b in (
+            (rew_a, rew_b),
+            (term_a, term_b),
+            (trunc_a, trunc_b),
+            (info_a["state"], info_b["state"]),
+            (info_a["final_state"], info_b["final_state"]),
+            (info_a["episode_success"], info_b["episode_success"]),
+        ):
             np.testing.assert_array_equal(a, b)
         assert not info_b["worker_restarted"].any()
         ends += int(info_a["done"].sum())
@@ -44,16 +51,33 @@ def test_ray_backend_equals_sync_across_auto_resets(ray_address):
 
 
 def test_env_exception_in_an_actor_names_the_copy(ray_address, tmp_path):
-    vec = ml.make_vec("test/FaultyTwoVariable-v0", 4, backend="ray", envs_per_actor=2, seed=0,
-                      marker=str(tmp_path / "m"), fault="raise", at_step=1)
+    vec = ml.make_vec(
+        "test/FaultyTwoVariable-v0",
+        4,
+        backend="ray",
+        envs_per_actor=2,
+        seed=0,
+        marker=str(tmp_path / "m"),
+        fault="raise",
+        at_step=1,
+    )
     vec.reset()
     with pytest.raises(EnvWorkerError, match=r"env \d raised RuntimeError in step: injected fault"):
         vec.step({a: np.full((4, 1), 0.5, np.float32) for a in vec.possible_agents})
 
 
 def test_dead_actor_with_raise_names_its_copies(ray_address, tmp_path):
-    vec = ml.make_vec("test/FaultyTwoVariable-v0", 4, backend="ray", envs_per_actor=2, seed=0,
-                      marker=str(tmp_path / "m"), fault="exit", at_step=2, on_worker_failure="raise")
+    vec = ml.make_vec(
+        "test/FaultyTwoVariable-v0",
+        4,
+        backend="ray",
+        envs_per_actor=2,
+        seed=0,
+        marker=str(tmp_path / "m"),
+        fault="exit",
+        at_step=2,
+        on_worker_failure="raise",
+    )
     vec.reset()
     actions = {a: np.full((4, 1), 0.5, np.float32) for a in vec.possible_agents}
     vec.step(actions)
@@ -63,8 +87,17 @@ def test_dead_actor_with_raise_names_its_copies(ray_address, tmp_path):
 
 
 def test_hung_actor_is_killed_restarted_and_its_step_marked(ray_address, tmp_path):
-    vec = ml.make_vec("test/FaultyTwoVariable-v0", 4, backend="ray", envs_per_actor=2, seed=0, step_timeout=3.0,
-                      marker=str(tmp_path / "m"), fault="hang", at_step=2)
+    vec = ml.make_vec(
+        "test/FaultyTwoVariable-v0",
+        4,
+        backend="ray",
+        envs_per_actor=2,
+        seed=0,
+        step_timeout=3.0,
+        marker=str(tmp_path / "m"),
+        fault="hang",
+        at_step=2,
+    )
     vec.reset()
     actions = {a: np.full((4, 1), 1.0, np.float32) for a in vec.possible_agents}
     vec.step(actions)
@@ -87,9 +120,17 @@ def test_actor_killed_mid_rollout_is_restarted_and_its_steps_masked(ray_address,
         invalid.append(int((~local_vars["batch"].valid).sum()))
         return True
 
-    with ml.Trainer(env, models, n_envs=4, vec_backend="ray", envs_per_actor=2, seed=0, log_dir=str(tmp_path),
-                    log_formats=("csv",), env_kwargs={"marker": str(tmp_path / "m"), "fault": "exit", "at_step": 6}
-                    ) as trainer:
+    with ml.Trainer(
+        env,
+        models,
+        n_envs=4,
+        vec_backend="ray",
+        envs_per_actor=2,
+        seed=0,
+        log_dir=str(tmp_path),
+        log_formats=("csv",),
+        env_kwargs={"marker": str(tmp_path / "m"), "fault": "exit", "at_step": 6},
+    ) as trainer:
         trainer.learn(48, callback=record)
         assert trainer.vec_env.worker_restarts == 1
     assert invalid == [0, 2, 0]  # step 6 of iteration 2 is lost for the two copies of the dead actor

@@ -12,8 +12,7 @@ from marl_lookahead.envs.toy import TwoVariable
 
 def test_builtin_ids_are_listed():
     ids = ml.list_envs()
-    for env_id in ["toy/TwoVariable-v0", "toy/CookPurchaser-v0", "mamujoco/HalfCheetah-2x3-v0",
-                   "mamujoco/Ant-2x4-v0"]:
+    for env_id in ["toy/TwoVariable-v0", "toy/CookPurchaser-v0", "mamujoco/HalfCheetah-2x3-v0", "mamujoco/Ant-2x4-v0"]:
         assert env_id in ids
     toy = ml.list_envs("toy")
     assert toy == sorted(env_id for env_id in ids if env_id.startswith("toy/"))
@@ -80,8 +79,10 @@ def test_vector_entry_point_is_make_vecs_default_backend():
     try:
         assert ml.make_vec("test/Native-v0", 4, seed=3, level=2) == "native vector env"
         assert ml.make_vec("test/Native-v0", 2, backend="native") == "native vector env"
-        assert calls == [(4, {"seed": 3, "on_non_finite": "ignore", "level": 2}),
-                         (2, {"seed": None, "on_non_finite": "ignore", "level": 1})]
+        assert calls == [
+            (4, {"seed": 3, "on_non_finite": "ignore", "level": 2}),
+            (2, {"seed": None, "on_non_finite": "ignore", "level": 1}),
+        ]
         with ml.make_vec("test/Native-v0", 2, backend="sync") as vec:  # Python-level copies still work
             assert isinstance(vec, ml.VecParallelEnv) and vec.backend == "sync"
         with pytest.raises(ValueError, match="step_timeout=1.0 needs backend='async', got backend='native'"):

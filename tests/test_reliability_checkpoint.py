@@ -46,8 +46,10 @@ def test_written_checkpoint_verifies_and_lists_every_file(tmp_path):
         (lambda p: (p / "extra.bin").write_bytes(b"x"), r"extra.bin is not in the manifest"),
         (lambda p: (p / MANIFEST).unlink(), r"manifest.json is missing"),
         (lambda p: _truncate(p / MANIFEST, 30), r"manifest.json is unreadable"),
-        (lambda p: (p / MANIFEST).write_text('{"format": 1, "files": {"../x": {"bytes": 1, "sha256": ""}}}'),
-         r"manifest.json is not of the form"),
+        (
+            lambda p: (p / MANIFEST).write_text('{"format": 1, "files": {"../x": {"bytes": 1, "sha256": ""}}}'),
+            r"manifest.json is not of the form",
+        ),
     ],
 )
 def test_partial_or_corrupt_checkpoint_is_refused_naming_the_file(tmp_path, damage, problem):
@@ -104,8 +106,12 @@ def test_leftovers_of_a_killed_write_are_cleaned(tmp_path):
 
 
 def test_config_checks_run_values():
-    for key, value, allowed in [("keep_checkpoints", 0, "a positive integer or null"), ("steps", "many", "a positive"),
-                                ("checkpoint_every", -1, "an integer >= 0"), ("seed", 1.5, "an integer or null")]:
+    for key, value, allowed in [
+        ("keep_checkpoints", 0, "a positive integer or null"),
+        ("steps", "many", "a positive"),
+        ("checkpoint_every", -1, "an integer >= 0"),
+        ("seed", 1.5, "an integer or null"),
+    ]:
         with pytest.raises(runs.ConfigError, match=rf"config key '{key}' must be {allowed}.*got {value!r}"):
             runs.validate({key: value})
     assert runs.validate({"keep_checkpoints": None})["keep_checkpoints"] is None
@@ -130,8 +136,9 @@ def steps_of(run_dir):
 
 def test_resume_skips_bad_checkpoints_and_continues_from_the_newest_good_one(tmp_path):
     run_dir = tmp_path / "run"
-    runs.train_run({**TINY, "steps": 64, "checkpoint_every": 16, "keep_checkpoints": None}, run_dir,
-                   echo=lambda _: None)
+    runs.train_run(
+        {**TINY, "steps": 64, "checkpoint_every": 16, "keep_checkpoints": None}, run_dir, echo=lambda _: None
+    )
     shutil.copytree(run_dir / "final", tmp_path / "reference")
     ckpts = run_dir / "checkpoints"
     _flip_byte(run_dir / "final" / "agent_0.zip", 500)

@@ -10,16 +10,20 @@ from hypothesis.extra import numpy as hnp
 import marl_lookahead as ml
 from marl_lookahead import runs
 
-FUZZ = settings(max_examples=150, deadline=None, derandomize=True,
-                suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+FUZZ = settings(
+    max_examples=150,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 ODD_KEYS = ["ppo.n_epochs", "ppo.policy_kwargs.net_arch", "ppo.bogus", "bogus", "", ".", "steps.x", "ppo..n"]
 KEYS = st.sampled_from(runs.known_keys() + ODD_KEYS)
 TOKENS = list("ab1.-_:,{}[]'\"!&*#|>%@`? \t\n") + ["null", "~", "1e3", "ppo", "steps"]
 YAMLISH = st.lists(st.sampled_from(TOKENS), max_size=30).map("".join)
-PLAIN = st.one_of(st.none(), st.booleans(), st.integers(-10, 10**6), st.floats(allow_nan=True),
-                  st.text(max_size=5))
+PLAIN = st.one_of(st.none(), st.booleans(), st.integers(-10, 10**6), st.floats(allow_nan=True), st.text(max_size=5))
 VALUES = st.recursive(
-    PLAIN, lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=5), inner, max_size=3),
+    PLAIN,
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=5), inner, max_size=3),
     max_leaves=6,
 )
 ASSIGNMENTS = st.tuples(KEYS, YAMLISH | st.text(max_size=10)).map("=".join) | st.text(max_size=12)
@@ -60,10 +64,18 @@ def test_apply_set_on_random_assignments(assignments):
     runs.validate(config)
 
 
-SCALARS = st.one_of(st.none(), st.booleans(), st.integers(-1, 3), st.integers(-2**70, 2**70),
-                    st.floats(allow_nan=True, allow_infinity=True), st.complex_numbers(), st.text(max_size=2))
-DTYPES = st.sampled_from([np.float32, np.float64, np.float16, np.int64, np.int8, np.uint64, np.bool_,
-                          np.complex64, "U2"])
+SCALARS = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-1, 3),
+    st.integers(-(2**70), 2**70),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.complex_numbers(),
+    st.text(max_size=2),
+)
+DTYPES = st.sampled_from(
+    [np.float32, np.float64, np.float16, np.int64, np.int8, np.uint64, np.bool_, np.complex64, "U2"]
+)
 
 
 def actions_for(agents, shapes, odd):
@@ -75,8 +87,12 @@ def actions_for(agents, shapes, odd):
         hnp.arrays(np.float32, shape, elements=st.floats(-2, 2, width=32)),
         hnp.arrays(DTYPES, shape),
     )
-    other = st.one_of(hnp.arrays(DTYPES, hnp.array_shapes(min_dims=0, max_dims=3, max_side=3)), SCALARS,
-                      st.lists(SCALARS, max_size=3), st.lists(st.lists(SCALARS, max_size=2), max_size=3))
+    other = st.one_of(
+        hnp.arrays(DTYPES, hnp.array_shapes(min_dims=0, max_dims=3, max_side=3)),
+        SCALARS,
+        st.lists(SCALARS, max_size=3),
+        st.lists(st.lists(SCALARS, max_size=2), max_size=3),
+    )
     value = st.one_of(plausible.map(np.asarray), other.map(lambda v: v))  # .map: no flattening, 1:1
     full = st.fixed_dictionaries({a: value for a in agents})
     extra = st.builds(lambda d, v: {**d, "agent_9": v}, full, value)

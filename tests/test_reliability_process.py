@@ -16,19 +16,46 @@ from marl_lookahead import runs
 from marl_lookahead.checkpoint import verify_checkpoint
 
 STEPS, EVERY = 192, 32
-CONFIG = dict(env="toy/TwoVariable-v0", algo="happo", steps=STEPS, seed=0, checkpoint_every=EVERY,
-              keep_checkpoints=3, ppo=dict(n_steps=16, batch_size=16))
+CONFIG = dict(
+    env="toy/TwoVariable-v0",
+    algo="happo",
+    steps=STEPS,
+    seed=0,
+    checkpoint_every=EVERY,
+    keep_checkpoints=3,
+    ppo=dict(n_steps=16, batch_size=16),
+)
 SEED_DIR = Path("runs/tv/seed-0")
 
 
 def start_train(cwd, *extra, **popen):
-    command = [sys.executable, "-m", "marl_lookahead", "train", "toy/TwoVariable-v0", "--algo", "happo",
-               "--steps", str(STEPS), "--out", "runs/tv", "--no-progress", "--set", "ppo.n_steps=16",
-               "--set", "ppo.batch_size=16", "--set", f"checkpoint_every={EVERY}", "--set", "keep_checkpoints=3",
-               *extra]
+    command = [
+        sys.executable,
+        "-m",
+        "marl_lookahead",
+        "train",
+        "toy/TwoVariable-v0",
+        "--algo",
+        "happo",
+        "--steps",
+        str(STEPS),
+        "--out",
+        "runs/tv",
+        "--no-progress",
+        "--set",
+        "ppo.n_steps=16",
+        "--set",
+        "ppo.batch_size=16",
+        "--set",
+        f"checkpoint_every={EVERY}",
+        "--set",
+        "keep_checkpoints=3",
+        *extra,
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    return subprocess.Popen(command, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, **popen)
+    return subprocess.Popen(
+        command, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **popen
+    )
 
 
 def wait_for_a_checkpoint(process, run_dir, timeout=120):
@@ -49,8 +76,10 @@ def reference(tmp_path_factory):
 
 def rows(run_dir):
     with (run_dir / "progress.csv").open() as handle:
-        return [{k: v for k, v in row.items() if not k.startswith("time/") or k == "time/total_timesteps"}
-                for row in csv.DictReader(handle)]
+        return [
+            {k: v for k, v in row.items() if not k.startswith("time/") or k == "time/total_timesteps"}
+            for row in csv.DictReader(handle)
+        ]
 
 
 def assert_same_run(run_dir, reference):

@@ -62,8 +62,13 @@ class Flaky(ParallelEnv):
         reward = -((a0 - 0.5) ** 2) - (a1 - 0.5) ** 2
         done = self.t >= 6
         agents, self.agents = self.agents, [] if done else self.agents
-        return (obs, {a: reward for a in agents}, {a: False for a in agents}, {a: done for a in agents},
-                {a: {} for a in agents})
+        return (
+            obs,
+            {a: reward for a in agents},
+            {a: False for a in agents},
+            {a: done for a in agents},
+            {a: {} for a in agents},
+        )
 
 
 register("test/Flaky-v0", Flaky, override=True)
@@ -72,8 +77,17 @@ ENV = "test/Flaky-v0"
 
 def flaky_trainer(every, algo="mappo", **kwargs):
     models = agent_models(ENV, seed=0, n_steps=8, batch_size=8, n_epochs=2, policy_kwargs=dict(net_arch=[8]))
-    return Trainer(ENV, models, algo, n_envs=2, seed=0, verbose=0, env_kwargs={"every": every},
-                   critic_kwargs=dict(net_arch=[8], batch_size=8, n_epochs=2), **kwargs)
+    return Trainer(
+        ENV,
+        models,
+        algo,
+        n_envs=2,
+        seed=0,
+        verbose=0,
+        env_kwargs={"every": every},
+        critic_kwargs=dict(net_arch=[8], batch_size=8, n_epochs=2),
+        **kwargs,
+    )
 
 
 def parameters(trainer):
@@ -89,8 +103,11 @@ def test_nan_obs_with_raise_stops_with_a_checkpoint_naming_the_env_and_iteration
         assert trainer.on_non_finite == "raise"
         trainer.learn(16)  # iteration 1: steps 1-8 of each copy
         good = parameters(trainer)
-        with pytest.raises(NonFiniteError, match=r"in iteration 2 .*env 1 returned NaN/inf in its obs of "
-                                                 r"agent_0 after step") as error:
+        with pytest.raises(
+            NonFiniteError,
+            match=r"in iteration 2 .*env 1 returned NaN/inf in its obs of "
+            r"agent_0 after step",
+        ) as error:
             trainer.learn(16)
     assert error.value.agent == "env 1" and error.value.iteration == 2
     assert error.value.checkpoint == str(target)

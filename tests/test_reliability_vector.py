@@ -12,8 +12,8 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 import marl_lookahead as ml
-from marl_lookahead.envs.registry import register
 from marl_lookahead.envs.errors import NonFiniteEnvError
+from marl_lookahead.envs.registry import register
 from marl_lookahead.envs.vector import EnvTimeoutError, EnvWorkerError
 
 
@@ -70,8 +70,13 @@ class Stub(ParallelEnv):
                 obs = {a: self.state() for a in self.agents}
         done = self.t >= 4
         agents, self.agents = self.agents, [] if done else self.agents
-        return (obs, {a: reward for a in agents}, {a: False for a in agents}, {a: done for a in agents},
-                {a: {} for a in agents})
+        return (
+            obs,
+            {a: reward for a in agents},
+            {a: False for a in agents},
+            {a: done for a in agents},
+            {a: {} for a in agents},
+        )
 
 
 register("test/Stub-v0", Stub, override=True)
@@ -125,8 +130,11 @@ def test_hung_worker_times_out_and_is_killed():
     vec.reset()
     vec.step(ACTIONS)
     start = time.monotonic()
-    with pytest.raises(EnvTimeoutError, match=r"env worker\(s\) \[1\] did not answer step within "
-                                              r"step_timeout=0.5 s") as error:
+    with pytest.raises(
+        EnvTimeoutError,
+        match=r"env worker\(s\) \[1\] did not answer step within "
+        r"step_timeout=0.5 s",
+    ) as error:
         vec.step(ACTIONS)
     assert time.monotonic() - start < 5 and error.value.indices == [1]
     assert_gone(pids)
@@ -161,8 +169,10 @@ def test_non_finite_obs_resets_the_copy_and_flags_the_step(backend):
         assert not info["non_finite"].any() and info["state"][1, 1] == 1
 
 
-@pytest.mark.parametrize("fault, what", [("nan_obs", "obs of agent_0"), ("nan_reward", "reward"),
-                                         ("inf_state", "state, obs of agent_0, obs of agent_1")])
+@pytest.mark.parametrize(
+    "fault, what",
+    [("nan_obs", "obs of agent_0"), ("nan_reward", "reward"), ("inf_state", "state, obs of agent_0, obs of agent_1")],
+)
 def test_non_finite_numbers_raise_naming_the_copy(fault, what):
     with ml.make_vec("test/Stub-v0", 3, seed=0, on_non_finite="raise", fault=fault) as vec:
         vec.reset()

@@ -55,9 +55,7 @@ def scalable_agent_oracle(*args):
 def test_vtrace_equals_gae_when_on_policy(gamma, lam, seed, advantage):
     data = random_rollout(np.random.default_rng(seed))
     ret_gae, adv_gae = gae(**data, gamma=gamma, gae_lambda=lam)
-    ret_vt, adv_vt = vtrace(
-        **data, log_rho=np.zeros((12, 5)), gamma=gamma, gae_lambda=lam, advantage=advantage
-    )
+    ret_vt, adv_vt = vtrace(**data, log_rho=np.zeros((12, 5)), gamma=gamma, gae_lambda=lam, advantage=advantage)
     np.testing.assert_allclose(adv_vt, adv_gae, rtol=0, atol=1e-10)
     np.testing.assert_allclose(ret_vt, ret_gae, rtol=0, atol=1e-10)
 

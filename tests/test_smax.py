@@ -12,8 +12,8 @@ pytest.importorskip("jaxmarl", reason="SMAX tests need jaxmarl + jax: run `make 
 from pettingzoo.test import parallel_api_test  # noqa: E402
 
 import marl_lookahead as ml  # noqa: E402
-from marl_lookahead.envs.smax import MAPS, SMAXEnv, SMAXVecEnv  # noqa: E402
 from marl_lookahead.envs.errors import NonFiniteEnvError  # noqa: E402
+from marl_lookahead.envs.smax import MAPS, SMAXEnv, SMAXVecEnv  # noqa: E402
 from marl_lookahead.envs.vector import VecParallelEnv  # noqa: E402
 from stubs import assert_copy_matches  # noqa: E402
 
@@ -34,17 +34,20 @@ def vec():
 
 def _masked_sampler(space, env, agent):
     """``space.sample`` that draws among the actions ``env`` allows ``agent`` now."""
+
     def sample(mask=None):
         return space.np_random.choice(np.flatnonzero(env._view.masks[env.possible_agents.index(agent)]))
+
     return sample
 
 
 def _random_actions(masks, rng):
     """One allowed action per agent (single env: masks {agent: (A,)}; vector: {agent: (n, A)})."""
+
     def pick(mask):
         return rng.choice(np.flatnonzero(mask))
-    return {agent: pick(m) if m.ndim == 1 else np.array([pick(row) for row in m])
-            for agent, m in masks.items()}
+
+    return {agent: pick(m) if m.ndim == 1 else np.array([pick(row) for row in m]) for agent, m in masks.items()}
 
 
 def _focus_fire(infos):
@@ -90,8 +93,9 @@ def test_masks_never_all_zero_and_follow_the_state_rule(env):
     obs, infos = env.reset(seed=3)
     states, masks, dead_seen = [env.state()], [infos], 0
     for _ in range(80):
-        obs, _, terminated, truncated, infos = env.step(_random_actions(
-            {a: i["action_mask"] for a, i in infos.items()}, rng))
+        obs, _, terminated, truncated, infos = env.step(
+            _random_actions({a: i["action_mask"] for a, i in infos.items()}, rng)
+        )
         states.append(env.state())
         masks.append(infos)
         for agent, info in infos.items():
@@ -126,8 +130,9 @@ def test_seeding_is_deterministic(env):
         obs, infos = env.reset(seed=seed)
         trace = [obs["agent_0"]]
         for _ in range(2 * MAX_STEPS):  # crosses an episode end: the next reset() goes on from the seed
-            obs, reward, terminated, truncated, infos = env.step(_random_actions(
-                {a: i["action_mask"] for a, i in infos.items()}, rng))
+            obs, reward, terminated, truncated, infos = env.step(
+                _random_actions({a: i["action_mask"] for a, i in infos.items()}, rng)
+            )
             trace += [obs["agent_0"], np.array([reward["agent_0"]])]
             if terminated["agent_0"] or truncated["agent_0"]:
                 obs, infos = env.reset()
@@ -164,8 +169,9 @@ def test_episode_end_mapping(env):
     for seed in range(6):
         obs, infos = env.reset(seed=seed)
         for step in range(1, MAX_STEPS + 1):  # noqa: B007 (read after the loop)
-            obs, _, terminated, truncated, infos = env.step(_random_actions(
-                {a: i["action_mask"] for a, i in infos.items()}, rng))
+            obs, _, terminated, truncated, infos = env.step(
+                _random_actions({a: i["action_mask"] for a, i in infos.items()}, rng)
+            )
             if terminated["agent_0"] or truncated["agent_0"]:
                 break
         health = env.state()[: 6 * 10].reshape(6, 10)[:, 0]
@@ -195,8 +201,19 @@ def _single_reference(seed, actions_seq):
             success = infos["agent_0"]["success"] if done else None
             if done:
                 obs, infos = single.reset()
-            step.append((obs, single.state(), reward["agent_0"], terminated["agent_0"], truncated["agent_0"],
-                         final_obs, final_state, {a: i["action_mask"] for a, i in infos.items()}, success))
+            step.append(
+                (
+                    obs,
+                    single.state(),
+                    reward["agent_0"],
+                    terminated["agent_0"],
+                    truncated["agent_0"],
+                    final_obs,
+                    final_state,
+                    {a: i["action_mask"] for a, i in infos.items()},
+                    success,
+                )
+            )
         records.append(step)
     return records
 
@@ -314,16 +331,19 @@ def test_non_finite_numbers(vec, monkeypatch, mode):
     [
         (lambda: SMAXEnv("4m"), r"map_name must be one of \('3m'"),
         (lambda: SMAXEnv("3m", speed=2), r"unknown SMAX option\(s\) \['speed'\]; allowed"),
-        (lambda: SMAXEnv("3m", max_steps=MAX_STEPS).reset(seed=-1),
-         r"seed must be an integer in \[0, 2\*\*32\)"),
+        (lambda: SMAXEnv("3m", max_steps=MAX_STEPS).reset(seed=-1), r"seed must be an integer in \[0, 2\*\*32\)"),
         (lambda: SMAXEnv("3m", max_steps=MAX_STEPS).reset(seed=2**32), r"seed must be an integer"),
         (lambda: SMAXEnv("3m", max_steps=MAX_STEPS).reset(seed=1.5), r"seed must be an integer"),
         (lambda: SMAXEnv("3m", max_steps=MAX_STEPS).step({}), "before reset"),
         (lambda: SMAXEnv("3m", max_steps=MAX_STEPS).state(), "before reset"),
-        (lambda: SMAXEnv("3m", max_steps=MAX_STEPS).action_mask_from_state("agent_9", np.zeros((1, 72))),
-         "agent must be one of"),
-        (lambda: SMAXEnv("3m", max_steps=MAX_STEPS).action_mask_from_state("agent_0", np.zeros(72)),
-         r"states must have shape \(B, 72\)"),
+        (
+            lambda: SMAXEnv("3m", max_steps=MAX_STEPS).action_mask_from_state("agent_9", np.zeros((1, 72))),
+            "agent must be one of",
+        ),
+        (
+            lambda: SMAXEnv("3m", max_steps=MAX_STEPS).action_mask_from_state("agent_0", np.zeros(72)),
+            r"states must have shape \(B, 72\)",
+        ),
         (lambda: ml.make_vec("smax/3m-v0", 2, step_timeout=1.0), "step_timeout=1.0 needs backend='async'"),
         (lambda: ml.make_vec("smax/3m-v0", 2, on_non_finite="skip"), "on_non_finite must be one of"),
         (lambda: ml.make_vec("smax/3m-v0", 2, seed=2**32 - 1), r"seed \+ n_envs must be at most 2\*\*32"),
@@ -352,8 +372,11 @@ def test_bad_vector_actions(vec):
     with pytest.raises(ValueError, match=r"actions\['agent_1'\] must have shape \(3,\)"):
         vec.step({**stop, "agent_1": np.zeros(2, int)})
     attack = {**stop, "agent_2": np.array([4, 4, 6])}
-    with pytest.raises(ValueError, match=r"actions\['agent_2'\] in env 2 is 6, which is masked out; "
-                                         r"allowed actions: \[0, 1, 2, 3, 4\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"actions\['agent_2'\] in env 2 is 6, which is masked out; "
+        r"allowed actions: \[0, 1, 2, 3, 4\]",
+    ):
         vec.step(attack)
 
 

@@ -12,7 +12,6 @@ import torch as th
 import yaml
 from stable_baselines3 import PPO
 
-import marl_lookahead as ml
 from marl_lookahead import runs, sweep
 from marl_lookahead.cli import main
 
@@ -22,8 +21,17 @@ ENV = "toy/TwoVariable-v0"
 
 def tiny_spec(storage, name, **overrides):
     """2 algos x 2 seeds of 64 steps (4 iterations), evaluated at 32 and 64 steps."""
-    return {"name": name, "storage": str(storage), "envs": [ENV], "algos": ["mappo", "happo"], "seeds": 2,
-            "steps": 64, "eval": {"every": 32, "episodes": 2}, "config": TINY, **overrides}
+    return {
+        "name": name,
+        "storage": str(storage),
+        "envs": [ENV],
+        "algos": ["mappo", "happo"],
+        "seeds": 2,
+        "steps": 64,
+        "eval": {"every": 32, "episodes": 2},
+        "config": TINY,
+        **overrides,
+    }
 
 
 def without_wall(rows):
@@ -37,18 +45,32 @@ def ray_summary(ray_address, tmp_path_factory):
 
 
 def test_sweep_summary_equals_the_same_runs_made_with_train(ray_summary, tmp_path):
-    sets = ["n_envs=16", "ppo.n_steps=1", "ppo.batch_size=16", "ppo.n_epochs=2", "ppo.policy_kwargs.net_arch=[16]",
-            "eval_every=32", "eval_episodes=2"]
+    sets = [
+        "n_envs=16",
+        "ppo.n_steps=1",
+        "ppo.batch_size=16",
+        "ppo.n_epochs=2",
+        "ppo.policy_kwargs.net_arch=[16]",
+        "eval_every=32",
+        "eval_episodes=2",
+    ]
     train = ["train", ENV, "--steps", "64", *[a for s in sets for a in ("--set", s)], "--no-progress"]
     out = tmp_path / "train"
     assert main([*train, "--algo", "mappo", "--seeds", "0,1", "--workers", "2", "--out", str(out / "mappo")]) == 0
     for seed in (0, 1):  # one by one
         assert main([*train, "--algo", "happo", "--seed", str(seed), "--out", str(out / "happo")]) == 0
-    trials = [sweep.Trial(ENV, algo, seed, {}, str(out / algo / f"seed-{seed}"))
-              for seed in (0, 1) for algo in ("mappo", "happo")]
+    trials = [
+        sweep.Trial(ENV, algo, seed, {}, str(out / algo / f"seed-{seed}"))
+        for seed in (0, 1)
+        for algo in ("mappo", "happo")
+    ]
     one_by_one = sweep.summarize(sweep.evaluation_rows(trials))
     assert [(r["algo"], r["steps"], r["n_seeds"]) for r in ray_summary] == [
-        ("mappo", 32, 2), ("mappo", 64, 2), ("happo", 32, 2), ("happo", 64, 2)]
+        ("mappo", 32, 2),
+        ("mappo", 64, 2),
+        ("happo", 32, 2),
+        ("happo", 64, 2),
+    ]
     assert without_wall(ray_summary) == without_wall(one_by_one)
 
 
@@ -62,9 +84,17 @@ def test_local_backend_gives_the_same_summary(ray_summary, tmp_path):
 def test_failed_trial_restarts_from_its_checkpoint_and_ends_like_an_uninterrupted_run(ray_address, tmp_path):
     marker = tmp_path / "fault"
     env_kwargs = {"marker": str(marker), "fault": "raise", "at_step": 3}  # copies step once per iteration
-    spec = {"name": "flaky", "storage": str(tmp_path), "envs": ["test/FaultyTwoVariable-v0"], "algos": ["mappo"],
-            "seeds": [0], "steps": 64, "checkpoint_every": 16, "max_failures": 1,
-            "config": {**TINY, "env_kwargs": env_kwargs}}
+    spec = {
+        "name": "flaky",
+        "storage": str(tmp_path),
+        "envs": ["test/FaultyTwoVariable-v0"],
+        "algos": ["mappo"],
+        "seeds": [0],
+        "steps": 64,
+        "checkpoint_every": 16,
+        "max_failures": 1,
+        "config": {**TINY, "env_kwargs": env_kwargs},
+    }
     sweep.sweep(spec)
     assert marker.exists()  # the fault happened, in iteration 3
     (trial,) = sweep.trials(sweep.check_spec(spec))
@@ -84,8 +114,9 @@ def test_sigkilled_driver_resumes_without_rerunning_finished_trials(ray_address,
     spec_file.write_text(yaml.safe_dump(tiny_spec(tmp_path, "killed", algos=["mappo"])))  # 2 of the 4 trials
     env = {**os.environ, "RAY_ADDRESS": ray_address}
     command = [sys.executable, "-m", "marl_lookahead", "sweep"]
-    driver = subprocess.Popen([*command, str(spec_file)], env=env, cwd=tmp_path,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    driver = subprocess.Popen(
+        [*command, str(spec_file)], env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     folder, finished = tmp_path / "killed", []
     deadline = time.monotonic() + 240
     while not finished and time.monotonic() < deadline and driver.poll() is None:
@@ -96,8 +127,9 @@ def test_sigkilled_driver_resumes_without_rerunning_finished_trials(ray_address,
     assert finished, "no trial finished before the deadline"
     before = {p: (p / "final" / "manifest.json").stat().st_mtime_ns for p in finished}
     before_csv = {p: (p / "progress.csv").read_bytes() for p in finished}
-    result = subprocess.run([*command, "--resume", str(folder)], env=env, cwd=tmp_path, capture_output=True,
-                            text=True, timeout=300)
+    result = subprocess.run(
+        [*command, "--resume", str(folder)], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     for path in finished:  # not run again
         assert (path / "final" / "manifest.json").stat().st_mtime_ns == before[path]
@@ -107,13 +139,16 @@ def test_sigkilled_driver_resumes_without_rerunning_finished_trials(ray_address,
     assert without_wall(sweep.read_summary(folder / sweep.SUMMARY)) == without_wall(mappo)
 
 
-@pytest.mark.parametrize("change, message", [
-    ({"envs": ["toy/TwoVariabel-v0"]}, "sweep spec 'envs': unknown env id 'toy/TwoVariabel-v0'. Did you mean"),
-    ({"algos": ["qmix"]}, "sweep spec 'algos': 'qmix' is not allowed; use ippo, mappo, happo"),
-    ({"seedz": 3}, "unknown sweep spec key(s) ['seedz']; known keys: name, storage"),
-    ({"config": {"ppo": {"lr": 1}}}, "unknown ppo key(s) ['lr']"),
-    ({"resources": {"cpu": 64}}, "sweep spec 'resources' cpu=64 per trial exceeds the Ray cluster's 2 CPU(s)"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"envs": ["toy/TwoVariabel-v0"]}, "sweep spec 'envs': unknown env id 'toy/TwoVariabel-v0'. Did you mean"),
+        ({"algos": ["qmix"]}, "sweep spec 'algos': 'qmix' is not allowed; use ippo, mappo, happo"),
+        ({"seedz": 3}, "unknown sweep spec key(s) ['seedz']; known keys: name, storage"),
+        ({"config": {"ppo": {"lr": 1}}}, "unknown ppo key(s) ['lr']"),
+        ({"resources": {"cpu": 64}}, "sweep spec 'resources' cpu=64 per trial exceeds the Ray cluster's 2 CPU(s)"),
+    ],
+)
 def test_bad_specs_are_one_line_errors(ray_address, tmp_path, capsys, change, message):
     spec_file = tmp_path / "bad.yaml"
     spec_file.write_text(yaml.safe_dump({**tiny_spec(tmp_path, "bad"), **change}))

@@ -126,8 +126,11 @@ def test_masked_lanes_rejects_a_masked_out_action_or_plays_it_as_a_miss():
     _, infos = env.reset(seed=1)
     blocked = int(np.flatnonzero(infos["agent_1"]["action_mask"] == 0)[0])
     allowed = np.flatnonzero(infos["agent_1"]["action_mask"]).tolist()
-    with pytest.raises(ValueError, match=rf"action {blocked} of 'agent_1' is masked out; allowed actions: "
-                                         rf"\[{allowed[0]}, {allowed[1]}\]"):
+    with pytest.raises(
+        ValueError,
+        match=rf"action {blocked} of 'agent_1' is masked out; allowed actions: "
+        rf"\[{allowed[0]}, {allowed[1]}\]",
+    ):
         env.step({"agent_0": int(np.flatnonzero(infos["agent_0"]["action_mask"])[0]), "agent_1": blocked})
     miss = MaskedLanes(illegal_action="miss")
     _, infos = miss.reset(seed=1)

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
-from stubs import assert_same_state, hetero_trainer, resume_state, state_of, toy_trainer
 
 from marl_lookahead.algos import NonFiniteError, Trainer, agent_models
 from marl_lookahead.checkpoint import CheckpointError, write_checkpoint
 from marl_lookahead.envs import list_envs
+from stubs import assert_same_state, hetero_trainer, resume_state, state_of, toy_trainer
 
 TOY = ("toy/TwoVariable-v0", "toy/CookPurchaser-v0")
 TARGET = {"toy/TwoVariable-v0": 3.8, "toy/CookPurchaser-v0": 1.0}
@@ -70,9 +70,7 @@ def test_resume_without_env_snapshots_warns_and_restarts_episodes(tmp_path):
         first.learn(16)
         first.save(tmp_path / "ckpt")
     assert json.loads((tmp_path / "ckpt" / "env_states.json").read_text()) is None
-    with pytest.warns(
-        UserWarning, match="has no get_env_state.*episodes in progress at the checkpoint restart"
-    ):
+    with pytest.warns(UserWarning, match="has no get_env_state.*episodes in progress at the checkpoint restart"):
         resumed = Trainer.load(tmp_path / "ckpt", verbose=0)
     with resumed:
         assert (resumed.collector.episode_length == 0).all()
@@ -92,9 +90,7 @@ def test_mamujoco_resume_mid_episode_equals_uninterrupted_training(tmp_path):
     env, kwargs = "mamujoco/HalfCheetah-2x3-v0", dict(env_kwargs={"max_episode_steps": 7}, n_envs=2)
 
     def trainer():
-        models = agent_models(
-            env, seed=0, n_steps=5, batch_size=10, n_epochs=1, policy_kwargs=dict(net_arch=[8])
-        )
+        models = agent_models(env, seed=0, n_steps=5, batch_size=10, n_epochs=1, policy_kwargs=dict(net_arch=[8]))
         return Trainer(
             env, models, "happo", seed=0, verbose=0, critic_kwargs=dict(net_arch=[8], batch_size=10), **kwargs
         )
@@ -185,9 +181,7 @@ def test_load_reports_missing_files_and_incompatible_env(tmp_path):
     with pytest.raises(CheckpointError, match="partial or corrupt: trainer.json has"):
         Trainer.load(path)
     write_checkpoint(path, lambda tmp: shutil.copytree(path, tmp, dirs_exist_ok=True))  # a new manifest
-    with pytest.raises(
-        ValueError, match=r"does not fit env 'toy/CookPurchaser-v0'.*agent_0: model observation"
-    ):
+    with pytest.raises(ValueError, match=r"does not fit env 'toy/CookPurchaser-v0'.*agent_0: model observation"):
         Trainer.load(path)
     (path / "critic.pt").unlink()
     with pytest.raises(CheckpointError, match="critic.pt is missing"):
@@ -280,9 +274,7 @@ def test_halfcheetah_6x1_heterogeneous_observations():
     env = "mamujoco/HalfCheetah-6x1-v0"
     models = agent_models(env, seed=0, n_steps=8, batch_size=8, n_epochs=1, policy_kwargs=dict(net_arch=[8]))
     assert [m.observation_space.shape[0] for m in models.values()] == [9, 9, 8, 9, 9, 8]
-    with Trainer(
-        env, models, "happo", seed=0, verbose=0, critic_kwargs=dict(net_arch=[8], batch_size=8)
-    ) as trainer:
+    with Trainer(env, models, "happo", seed=0, verbose=0, critic_kwargs=dict(net_arch=[8], batch_size=8)) as trainer:
         trainer.learn(16)
         assert trainer.num_timesteps == 16
 

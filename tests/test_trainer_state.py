@@ -4,12 +4,12 @@ per-agent sample record."""
 import numpy as np
 import pytest
 import torch as th
-from stubs import assert_same_state, chain_trainer, state_of, toy_trainer
 
 from marl_lookahead.algos.lookahead import LookaheadConfig
 from marl_lookahead.algos.state import restore, snapshot, trainer_parts
 from marl_lookahead.algos.twin import LearnedTwin, OracleTwin, Twin
 from marl_lookahead.algos.update import AgentSamples
+from stubs import assert_same_state, chain_trainer, state_of, toy_trainer
 
 
 def test_the_state_is_one_list_of_parts_and_a_snapshot_restores_all_of_them():

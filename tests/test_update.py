@@ -201,13 +201,9 @@ def test_happo_factor_is_product_of_preceding_updated_ratios(clip_around, factor
     batch = make_batch(models, behaviour_noise=0.3)  # mu differs from the start policy
     critic = make_critic()
     start = {agent: copy.deepcopy(model) for agent, model in models.items()}
-    log_rho = sum(
-        log_prob(m, *flat(batch.agents[a], m)[:2]) - flat(batch.agents[a], m)[2] for a, m in models.items()
-    )
+    log_rho = sum(log_prob(m, *flat(batch.agents[a], m)[:2]) - flat(batch.agents[a], m)[2] for a, m in models.items())
     adv = normalized_advantages(critic, batch, log_rho)
-    cfg = UpdateConfig(
-        "happo", fixed_order=True, clip_around=clip_around, is_clip=1.2, factor_clip=factor_clip
-    )
+    cfg = UpdateConfig("happo", fixed_order=True, clip_around=clip_around, is_clip=1.2, factor_clip=factor_clip)
     _, stats = update_in_place(models, critic, batch, cfg, np.random.default_rng(0))
     assert stats.order == ["agent_0", "agent_1", "agent_2"]
     log_factor = th.zeros(T * N_ENVS)
@@ -283,9 +279,7 @@ def test_throwaway_copy_leaves_real_actors_and_critic_untouched():
         critic.optimizer,
     )
     clones = clone_models(models)
-    new, _ = update_in_place(
-        clones, critic, batch, UpdateConfig("happo"), np.random.default_rng(0), train_critic=False
-    )
+    new, _ = update_in_place(clones, critic, batch, UpdateConfig("happo"), np.random.default_rng(0), train_critic=False)
     assert (
         digest(
             *(m.policy for m in models.values()),
@@ -317,9 +311,7 @@ def test_non_finite_loss_names_the_agent():
     batch = make_batch(models)
     batch.reward[0, 0] = np.nan
     with pytest.raises(NonFiniteError, match="agent_0: the actor loss is nan") as info:
-        update_in_place(
-            models, make_critic(), batch, UpdateConfig("happo", fixed_order=True), np.random.default_rng(0)
-        )
+        update_in_place(models, make_critic(), batch, UpdateConfig("happo", fixed_order=True), np.random.default_rng(0))
     assert info.value.agent == "agent_0"
 
 

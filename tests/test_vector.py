@@ -113,8 +113,10 @@ def test_bad_start_method():
 
 def test_spawned_workers_match_sync():
     rng = np.random.default_rng(3)
-    with ml.make_vec("toy/TwoVariable-v0", 2, backend="async", seed=4, start_method="spawn") as spawned, \
-            ml.make_vec("toy/TwoVariable-v0", 2, seed=4) as local:
+    with (
+        ml.make_vec("toy/TwoVariable-v0", 2, backend="async", seed=4, start_method="spawn") as spawned,
+        ml.make_vec("toy/TwoVariable-v0", 2, seed=4) as local,
+    ):
         assert spawned.start_method == "spawn" and local.start_method is None
         spawned.reset(), local.reset()
         for _ in range(6):
@@ -165,8 +167,10 @@ def test_env_infos_are_batched():
 def test_env_state_snapshots_restore_every_copy(backend):
     rng = np.random.default_rng(1)
     kwargs = dict(backend=backend, max_episode_steps=9)
-    with ml.make_vec("mamujoco/Hopper-3x1-v0", 2, seed=0, **kwargs) as vec, \
-            ml.make_vec("mamujoco/Hopper-3x1-v0", 2, seed=50, **kwargs) as other:
+    with (
+        ml.make_vec("mamujoco/Hopper-3x1-v0", 2, seed=0, **kwargs) as vec,
+        ml.make_vec("mamujoco/Hopper-3x1-v0", 2, seed=50, **kwargs) as other,
+    ):
         vec.reset()
         for _ in range(5):
             vec.step(_random_actions(vec, rng))
@@ -182,8 +186,8 @@ def test_env_state_snapshots_restore_every_copy(backend):
 
 
 def test_env_without_snapshots_says_so():
-    from marl_lookahead.envs.toy import TwoVariable
     from marl_lookahead.envs.joint import JointEnv
+    from marl_lookahead.envs.toy import TwoVariable
 
     class Plain(TwoVariable):
         get_env_state = None

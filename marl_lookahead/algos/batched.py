@@ -43,8 +43,12 @@ def _layers(policy: ActorCriticPolicy) -> list[nn.Module] | None:
 
 
 def _signature(policy: ActorCriticPolicy, layers: list[nn.Module]) -> tuple:
-    return (type(policy.action_dist), policy.observation_space.shape, policy.device,
-            tuple((type(layer), tuple(p.shape for p in layer.parameters())) for layer in layers))
+    return (
+        type(policy.action_dist),
+        policy.observation_space.shape,
+        policy.device,
+        tuple((type(layer), tuple(p.shape for p in layer.parameters())) for layer in layers),
+    )
 
 
 class BatchedActors:
@@ -82,7 +86,9 @@ class BatchedActors:
 
     @th.no_grad()
     def sample(
-        self, obs: Mapping[str, np.ndarray], deterministic: bool = False,
+        self,
+        obs: Mapping[str, np.ndarray],
+        deterministic: bool = False,
         masks: Mapping[str, np.ndarray] | None = None,
     ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
         """``(actions {agent: (n, *act_shape)}, log_probs {agent: (n,)})`` as ``sample_actions`` gives."""

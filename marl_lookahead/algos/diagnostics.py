@@ -82,9 +82,7 @@ def kl_gain(
 def split_by_env(batch: RolloutBatch) -> tuple[RolloutBatch, RolloutBatch]:
     """The batch's first ``n // 2`` env copies and the rest (two independent halves)."""
     if batch.n_envs < 2:
-        raise ValueError(
-            f"the noise floor needs a real batch of >= 2 env copies (n_envs), got {batch.n_envs}"
-        )
+        raise ValueError(f"the noise floor needs a real batch of >= 2 env copies (n_envs), got {batch.n_envs}")
     half = batch.n_envs // 2
 
     def part(columns: slice) -> RolloutBatch:
@@ -133,7 +131,6 @@ class Diagnostics:
             update_in_place(clone_models(start), critic, half, config, self.rng, train_critic=False, order=order)[0]
             for half in halves
         )  # type: ignore[return-value]
-
 
 
 def floor_logs(

@@ -129,9 +129,7 @@ class LookaheadConfig:
     first_fit_epochs: int | None = 50
     fit_batch_size: int = 256
     fit_holdout: int = 1_000
-    model_kwargs: dict[str, Any] = field(
-        default_factory=lambda: {"members": 5, "elites": 3, "hidden": [128, 128, 128]}
-    )
+    model_kwargs: dict[str, Any] = field(default_factory=lambda: {"members": 5, "elites": 3, "hidden": [128, 128, 128]})
     sample_model: bool = True
     max_disagreement: float | None = None
     clip_around: str = "start"
@@ -177,13 +175,13 @@ class LookaheadConfig:
             check_positive("lookahead_epochs", self.lookahead_epochs, integer=True)
         check_positive("lookahead_ensemble", self.lookahead_ensemble, integer=True)
         if isinstance(self.lookahead_scale, str) and self.lookahead_scale != "auto":
-            raise ValueError(
-                f"lookahead_scale={self.lookahead_scale!r} is not allowed; use a number > 0 or 'auto'"
-            )
+            raise ValueError(f"lookahead_scale={self.lookahead_scale!r} is not allowed; use a number > 0 or 'auto'")
         if self.lookahead_scale != "auto":
             check_positive("lookahead_scale", self.lookahead_scale)
-        if isinstance(self.scale_ema, bool) or not isinstance(self.scale_ema, (int, float)) or not (
-            0 <= self.scale_ema < 1
+        if (
+            isinstance(self.scale_ema, bool)
+            or not isinstance(self.scale_ema, (int, float))
+            or not (0 <= self.scale_ema < 1)
         ):
             raise ValueError(f"scale_ema={self.scale_ema!r} is not allowed; it must be a number in [0, 1)")
         if not isinstance(self.shared_order, bool):
@@ -195,13 +193,12 @@ class LookaheadConfig:
             )
         if not isinstance(self.model_kwargs, Mapping):
             raise TypeError(
-                f"model_kwargs={self.model_kwargs!r} is not allowed; use a dict of "
-                "DynamicsEnsemble.for_env arguments"
+                f"model_kwargs={self.model_kwargs!r} is not allowed; use a dict of DynamicsEnsemble.for_env arguments"
             )
         self.off_policy_config(UpdateConfig())  # checks is_clip, factor_clip, rho_bar and c_bar
 
     @classmethod
-    def paper(cls, env_id: str | None = None, **overrides: Any) -> "LookaheadConfig":
+    def paper(cls, env_id: str | None = None, **overrides: Any) -> LookaheadConfig:
         """The paper's faithful lookahead (Algorithms 1-2): ``env_id``'s preset (class defaults
         without one) with every denoising lever off: one pi~ on ``model_rollouts`` twin trajectories
         with the real update's epochs, learning rate and clip, mu = pi~ for every agent, an order
@@ -215,7 +212,7 @@ class LookaheadConfig:
         return dataclasses.replace(base, **{**faithful, **overrides})
 
     @classmethod
-    def for_env(cls, env_id: str, **overrides: Any) -> "LookaheadConfig":
+    def for_env(cls, env_id: str, **overrides: Any) -> LookaheadConfig:
         """The defaults for ``env_id``: the ``lookahead`` part of its preset, if it has one (one
         iteration of warm-up and a tiny model on the toy games), then ``overrides``."""
         from marl_lookahead.algos.presets import lookahead_preset
@@ -433,9 +430,7 @@ def average_policies(members: Sequence[Mapping[str, Agent]]) -> dict[str, Agent]
 
 
 @th.no_grad()
-def interpolate_policies(
-    start: Mapping[str, Agent], lookahead: Mapping[str, Agent], alpha: float
-) -> dict[str, Agent]:
+def interpolate_policies(start: Mapping[str, Agent], lookahead: Mapping[str, Agent], alpha: float) -> dict[str, Agent]:
     """Copies of ``lookahead`` whose policy parameters are ``start + alpha (lookahead - start)``."""
     out = clone_models(lookahead)
     for agent, model in out.items():
@@ -448,9 +443,7 @@ def interpolate_policies(
 
 
 @th.no_grad()
-def action_distributions(
-    models: Mapping[str, Agent], batch: RolloutBatch
-) -> dict[str, th.distributions.Distribution]:
+def action_distributions(models: Mapping[str, Agent], batch: RolloutBatch) -> dict[str, th.distributions.Distribution]:
     """Each agent's torch action distribution on the batch's observations, flattened to ``(T * n,)``
     (masked by the batch's action masks, where it has them)."""
     out = {}

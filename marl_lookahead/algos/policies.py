@@ -16,8 +16,8 @@ from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 import torch as th
+from gymnasium import spaces
 from sb3_contrib import MaskablePPO
 from sb3_contrib.common.maskable.policies import MaskableActorCriticPolicy
 from stable_baselines3 import PPO
@@ -93,9 +93,7 @@ def agent_models(
             warnings.filterwarnings("ignore", message=".*mini-batch size.*")
             # SB3 insists on n_steps * n_envs > 1 for its own buffer; the trainer's batch is n_steps * n_envs
             kwargs = {**ppo_kwargs, "n_steps": max(2, n_steps)}
-            model = model_class(
-                "MlpPolicy", stub, seed=None if seed is None else seed + i, device=device, **kwargs
-            )
+            model = model_class("MlpPolicy", stub, seed=None if seed is None else seed + i, device=device, **kwargs)
         model.n_steps = n_steps
         models[agent] = model
     return models
@@ -134,9 +132,7 @@ def check_env_spaces(env: SpaceSource, masked: bool = False) -> None:
                 f"high={act_space.high}); Gaussian actions are clipped to the bounds, so they must be finite"
             )
         if masked and not isinstance(act_space, spaces.Discrete):
-            raise ValueError(
-                f"{agent}: the env gives action masks, which need Discrete actions; got {act_space}"
-            )
+            raise ValueError(f"{agent}: the env gives action masks, which need Discrete actions; got {act_space}")
 
 
 def check_models(models: Mapping[str, Agent], env: SpaceSource) -> None:
@@ -151,22 +147,16 @@ def check_models(models: Mapping[str, Agent], env: SpaceSource) -> None:
     missing = [a for a in agents if a not in models]
     extra = [a for a in models if a not in agents]
     if missing or extra:
-        raise ValueError(
-            f"models must have exactly the agents {agents}; missing: {missing}, unknown: {extra}"
-        )
+        raise ValueError(f"models must have exactly the agents {agents}; missing: {missing}, unknown: {extra}")
     masked = env_has_action_masks(env)
     for agent in agents:
         _check_model(agent, models[agent], env.observation_space(agent), env.action_space(agent), masked)
 
 
-def _check_model(
-    agent: str, model: Any, obs_space: spaces.Space, act_space: spaces.Space, masked: bool
-) -> None:
+def _check_model(agent: str, model: Any, obs_space: spaces.Space, act_space: spaces.Space, masked: bool) -> None:
     names = f"{type(model).__name__} {type(getattr(model, 'policy', None)).__name__}"
     if "Recurrent" in names or hasattr(getattr(model, "policy", None), "lstm_actor"):
-        raise ValueError(
-            f"{agent}: recurrent policies ({names}) are not supported; use stable_baselines3.PPO"
-        )
+        raise ValueError(f"{agent}: recurrent policies ({names}) are not supported; use stable_baselines3.PPO")
     if masked:
         if not isinstance(model, MaskablePPO):
             raise ValueError(
@@ -175,9 +165,7 @@ def _check_model(
                 "builds them"
             )
         if not isinstance(model.policy, MaskableActorCriticPolicy):
-            raise TypeError(
-                f"{agent}: expected a MaskableActorCriticPolicy, got {type(model.policy).__name__}"
-            )
+            raise TypeError(f"{agent}: expected a MaskableActorCriticPolicy, got {type(model.policy).__name__}")
     else:
         if "Maskable" in names:
             raise ValueError(
@@ -199,8 +187,7 @@ def _check_model(
     problem = _action_mismatch(model.action_space, act_space)
     if problem:
         raise ValueError(
-            f"{agent}: model action space {model.action_space} does not match the env's {act_space}: "
-            f"{problem}"
+            f"{agent}: model action space {model.action_space} does not match the env's {act_space}: {problem}"
         )
 
 

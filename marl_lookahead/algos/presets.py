@@ -36,9 +36,7 @@ def presets(env_id: str, algo: str = "happo", regime: str | None = None) -> dict
     if regime is not None:
         allowed = _regimes().get(env_id, {})
         if regime not in allowed:
-            raise ValueError(
-                f"regime={regime!r} is not allowed for {env_id!r}; use None or one of {sorted(allowed)}"
-            )
+            raise ValueError(f"regime={regime!r} is not allowed for {env_id!r}; use None or one of {sorted(allowed)}")
         preset = _merge(preset, allowed[regime])
     preset["trainer"]["algo"] = algo
     policy_kwargs = preset["ppo"].get("policy_kwargs", {})
@@ -82,7 +80,5 @@ def _merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
     """``base`` with ``overrides`` applied recursively (neither is modified)."""
     out = copy.deepcopy(base)
     for key, value in overrides.items():
-        out[key] = (
-            _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
-        )
+        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
     return out

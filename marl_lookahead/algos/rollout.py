@@ -151,9 +151,7 @@ class RolloutCollector:
         ``mask/<agent>`` (n, A)."""
         arrays = {f"obs/{agent}": value for agent, value in self.obs.items()}
         arrays.update({f"mask/{agent}": value for agent, value in (self.masks or {}).items()})
-        arrays.update(
-            state=self.state, episode_return=self.episode_return, episode_length=self.episode_length
-        )
+        arrays.update(state=self.state, episode_return=self.episode_return, episode_length=self.episode_length)
         return {key: np.array(value, copy=True) for key, value in arrays.items()}
 
     def load_state_dict(self, arrays: Mapping[str, np.ndarray]) -> None:

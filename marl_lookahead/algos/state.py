@@ -275,9 +275,7 @@ def load_trainer(cls: type[Trainer], path: str | os.PathLike, device: str, overr
     return trainer
 
 
-def stop_on_non_finite(
-    trainer: Trainer, error: NonFiniteError | NonFiniteEnvError, last_good: dict[str, Any]
-) -> None:
+def stop_on_non_finite(trainer: Trainer, error: NonFiniteError | NonFiniteEnvError, last_good: dict[str, Any]) -> None:
     """Go back to ``last_good`` (a :func:`snapshot`), save it and raise :class:`NonFiniteError` naming
     the agent (or ``env <index>``) and the iteration."""
     restore(trainer_parts(trainer), last_good)

@@ -30,7 +30,12 @@ from marl_lookahead.algos import state
 from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.diagnostics import Diagnostics, floor_logs, step_logs
 from marl_lookahead.algos.lookahead import (
-    Lookahead, LookaheadConfig, action_distributions, kl_gain_logs, shared_distributions, update_logs,
+    Lookahead,
+    LookaheadConfig,
+    action_distributions,
+    kl_gain_logs,
+    shared_distributions,
+    update_logs,
 )
 from marl_lookahead.algos.policies import (
     Agent,
@@ -43,8 +48,8 @@ from marl_lookahead.algos.policies import (
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
 from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update_in_place, update_order
 from marl_lookahead.algos.utils import check_positive, timed
-from marl_lookahead.envs.errors import NonFiniteEnvError
 from marl_lookahead.envs.contract import VectorEnv
+from marl_lookahead.envs.errors import NonFiniteEnvError
 from marl_lookahead.envs.vector import MAKE_VEC_BACKENDS, make_vec
 
 LOG_FORMATS = ("stdout", "csv", "tensorboard", "json", "log")
@@ -175,9 +180,7 @@ class Trainer:
         if algo not in ALGOS:
             raise ValueError(f"algo={algo!r} is not allowed; use one of {ALGOS}")
         if vec_backend is not None and vec_backend not in MAKE_VEC_BACKENDS:
-            raise ValueError(
-                f"vec_backend={vec_backend!r} is not allowed; use None or one of {MAKE_VEC_BACKENDS}"
-            )
+            raise ValueError(f"vec_backend={vec_backend!r} is not allowed; use None or one of {MAKE_VEC_BACKENDS}")
         check_positive("n_envs", n_envs, integer=True)
         check_positive("stats_window_size", stats_window_size, integer=True)
         if n_steps is not None:
@@ -201,9 +204,7 @@ class Trainer:
             masked = env_has_action_masks(self.vec_env)
             check_env_spaces(self.vec_env, masked)
             self.models: dict[str, Agent] = (
-                dict(models)
-                if models is not None
-                else agent_models(env, seed=seed, device=device, masked=masked)
+                dict(models) if models is not None else agent_models(env, seed=seed, device=device, masked=masked)
             )
             check_models(self.models, self.vec_env)
             shared = shared_hyperparameters(self.models, gamma=gamma, gae_lambda=gae_lambda, n_steps=n_steps)
@@ -274,12 +275,9 @@ class Trainer:
         if self.log_dir is None and any(f != "stdout" for f in formats):
             raise ValueError(f"log_formats={list(self.log_formats)} write files; pass log_dir= as well")
         if "tensorboard" in formats and importlib.util.find_spec("tensorboard") is None:
-            raise ImportError(
-                "log_formats 'tensorboard' needs the tensorboard package: pip install tensorboard"
-            )
+            raise ImportError("log_formats 'tensorboard' needs the tensorboard package: pip install tensorboard")
         writers = [
-            HumanOutputFormat(sys.stdout) if f == "stdout" else make_output_format(f, self.log_dir)
-            for f in formats
+            HumanOutputFormat(sys.stdout) if f == "stdout" else make_output_format(f, self.log_dir) for f in formats
         ]
         return Logger(self.log_dir, writers)
 
@@ -290,7 +288,7 @@ class Trainer:
         callback: BaseCallback | Sequence[BaseCallback] | Any = None,
         progress_bar: bool = False,
         log_interval: int = 1,
-    ) -> "Trainer":
+    ) -> Trainer:
         """Train for ``total_timesteps`` more env steps (whole iterations, so it may run a little over).
 
         :param callback: an SB3 ``BaseCallback`` (or list, or ``fn(locals, globals) -> bool``); its
@@ -427,9 +425,7 @@ class Trainer:
             callback = CallbackList(callback)
         elif callback is None or not isinstance(callback, BaseCallback):
             if callback is not None and not callable(callback):
-                raise TypeError(
-                    f"callback must be a BaseCallback, a list of them or a callable, got {callback!r}"
-                )
+                raise TypeError(f"callback must be a BaseCallback, a list of them or a callable, got {callback!r}")
             callback = ConvertCallback(callback)
         callback.init_callback(self)
         return callback
@@ -477,9 +473,7 @@ class Trainer:
                 log(f"lookahead/time_{phase}", seconds)
 
     # ------------------------------------------------------------------ evaluation
-    def evaluate(
-        self, n_episodes: int = 10, deterministic: bool = True, seed: int | None = None
-    ) -> dict[str, Any]:
+    def evaluate(self, n_episodes: int = 10, deterministic: bool = True, seed: int | None = None) -> dict[str, Any]:
         """Play ``n_episodes`` fresh episodes with the current policies (training is not disturbed).
 
         :param seed: episode ``k`` is seeded ``seed + k`` (default: the trainer's seed).
@@ -488,8 +482,15 @@ class Trainer:
         """
         check_positive("n_episodes", n_episodes, integer=True)
         seed = self.seed if seed is None else seed
-        return evaluate_policies(self.models, self.env_id, n_episodes, deterministic, seed,
-                                 batched_actors=self.batched_actors, **self.env_kwargs)
+        return evaluate_policies(
+            self.models,
+            self.env_id,
+            n_episodes,
+            deterministic,
+            seed,
+            batched_actors=self.batched_actors,
+            **self.env_kwargs,
+        )
 
     # ------------------------------------------------------------------ checkpoints
     def _config(self) -> dict[str, Any]:
@@ -503,9 +504,7 @@ class Trainer:
             fixed_order=self.fixed_order,
             lookahead=None if self.lookahead_config is None else self.lookahead_config.to_dict(),
             critic_kwargs=(
-                None
-                if self.critic is None
-                else {k: v for k, v in self.critic.config.items() if k != "state_dim"}
+                None if self.critic is None else {k: v for k, v in self.critic.config.items() if k != "state_dim"}
             ),
             env_kwargs=self.env_kwargs,
             vec_backend=self.vec_backend,
@@ -559,7 +558,7 @@ class Trainer:
         if self.lookahead is not None:
             self.lookahead.close()
 
-    def __enter__(self) -> "Trainer":
+    def __enter__(self) -> Trainer:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -581,15 +580,14 @@ def critic_defaults_from_agents(models: Mapping[str, Agent], critic_kwargs: Mapp
         if len(set(values.values())) > 1:
             warnings.warn(
                 f"the agents' {name} differ ({values}); the centralized critic uses {first}'s {name}={value} "
-                f"(pass critic_kwargs={{{name!r}: ...}} to choose)", stacklevel=4,
+                f"(pass critic_kwargs={{{name!r}: ...}} to choose)",
+                stacklevel=4,
             )
         chosen[name] = value
     return chosen
 
 
-def _lookahead_config(
-    lookahead: bool | LookaheadConfig | Mapping[str, Any], env: str
-) -> LookaheadConfig | None:
+def _lookahead_config(lookahead: bool | LookaheadConfig | Mapping[str, Any], env: str) -> LookaheadConfig | None:
     if isinstance(lookahead, LookaheadConfig):
         return lookahead
     if isinstance(lookahead, bool):

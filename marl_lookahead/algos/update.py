@@ -97,9 +97,7 @@ class UpdateConfig:
         check_positive("c_bar", self.c_bar)
         if self.is_clip is not None:
             check_positive("is_clip", self.is_clip)
-        if self.factor_clip is not None and not (
-            isinstance(self.factor_clip, (int, float)) and self.factor_clip > 1
-        ):
+        if self.factor_clip is not None and not (isinstance(self.factor_clip, (int, float)) and self.factor_clip > 1):
             raise ValueError(f"factor_clip={self.factor_clip!r} is not allowed; use None or a number > 1")
 
 
@@ -219,17 +217,14 @@ def fit_critic(
     return _fit_values(critic, batch, values, estimates, UpdateStats(), config, rng)
 
 
-def _batch_log_probs(
-    start_policies: Mapping[str, Agent], batch: RolloutBatch
-) -> tuple[dict, dict, dict, np.ndarray]:
+def _batch_log_probs(start_policies: Mapping[str, Agent], batch: RolloutBatch) -> tuple[dict, dict, dict, np.ndarray]:
     """Per agent: the flat tensors of :func:`_agent_tensors`, mu's and pi^k's log-probs of the batch
     actions; and the ``(T, n)`` log joint ratio log prod_i start_i / mu_i."""
     agents = list(start_policies)
     data = {agent: _agent_tensors(start_policies[agent], batch, agent) for agent in agents}
     mu_logp = {agent: data[agent][2] for agent in agents}
     start_logp = {
-        agent: _log_prob(start_policies[agent], data[agent][0], data[agent][1], data[agent][3])
-        for agent in agents
+        agent: _log_prob(start_policies[agent], data[agent][0], data[agent][1], data[agent][3]) for agent in agents
     }
     log_rho = sum((start_logp[a] - mu_logp[a]).double().cpu().numpy() for a in agents)
     return data, mu_logp, start_logp, log_rho.reshape(batch.reward.shape)
@@ -250,9 +245,7 @@ def _check_inputs(
     if (critic is None) != (config.algo == "ippo"):
         raise ValueError(f"algo={config.algo!r} needs {'no critic' if config.algo == 'ippo' else 'a critic'}")
     if set(batch.agents) != set(start_policies):
-        raise ValueError(
-            f"batch agents {sorted(batch.agents)} differ from the policies' {sorted(start_policies)}"
-        )
+        raise ValueError(f"batch agents {sorted(batch.agents)} differ from the policies' {sorted(start_policies)}")
     for agent, part in batch.agents.items():
         maskable = isinstance(start_policies[agent], MaskablePPO)
         if maskable != (part.action_mask is not None):
@@ -295,8 +288,7 @@ def _value_estimates(
     if config.algo == "ippo":
         values = {a: _predict_values(m, batch.agents[a].obs) for a, m in start_policies.items()}
         return values, {
-            a: vtrace_of(values[a], _predict_values(m, batch.agents[a].next_obs))
-            for a, m in start_policies.items()
+            a: vtrace_of(values[a], _predict_values(m, batch.agents[a].next_obs)) for a, m in start_policies.items()
         }
     v = critic.predict(batch.state)
     shared = vtrace_of(v, critic.predict(batch.next_state))

@@ -27,8 +27,9 @@ class NonFiniteChecks:
     on_non_finite: str
     non_finite_count: int
 
-    def _non_finite(self, obs: dict[str, np.ndarray], state: np.ndarray, step: tuple | None = None
-                    ) -> dict[int, list[str]]:
+    def _non_finite(
+        self, obs: dict[str, np.ndarray], state: np.ndarray, step: tuple | None = None
+    ) -> dict[int, list[str]]:
         """``{copy: [what held NaN/inf]}``; ``step = (rewards, final_obs, final_state, done)`` adds the
         reward and, where ``done``, the final obs/state."""
         parts = [("state", state, None)] + [(f"obs of {a}", obs[a], None) for a in self.possible_agents]
@@ -58,7 +59,9 @@ class NonFiniteChecks:
         hint = "" if what == "reset" else "; on_non_finite='reset' resets such copies instead"
         raise NonFiniteEnvError(
             f"env {index} returned NaN/inf in its {', '.join(parts)} after {what}{others} "
-            f"(on_non_finite={self.on_non_finite!r}{hint})", index, parts,
+            f"(on_non_finite={self.on_non_finite!r}{hint})",
+            index,
+            parts,
         )
 
 
@@ -73,8 +76,9 @@ def infos_have_action_masks(infos: Mapping[str, Mapping[str, Any]], agents: list
     return all(flags.values())
 
 
-def batch_actions(actions: Any, agents: list[str], action_spaces: Mapping[str, spaces.Space], n: int
-                  ) -> dict[str, np.ndarray]:
+def batch_actions(
+    actions: Any, agents: list[str], action_spaces: Mapping[str, spaces.Space], n: int
+) -> dict[str, np.ndarray]:
     """The batched actions ``{agent: (n, ...)}`` as arrays; ``ValueError`` naming the agent, env and
     allowed values."""
     if not isinstance(actions, Mapping):
@@ -90,8 +94,13 @@ def batch_actions(actions: Any, agents: list[str], action_spaces: Mapping[str, s
 
 def batch_action(agent: str, action: Any, space: spaces.Space, n: int) -> np.ndarray:
     """One agent's actions for ``n`` copies, checked against its single-env space."""
-    if (type(action) is np.ndarray and isinstance(space, spaces.Box) and action.dtype == space.dtype
-            and action.shape == (n, *space.shape) and np.isfinite(action).all()):
+    if (
+        type(action) is np.ndarray
+        and isinstance(space, spaces.Box)
+        and action.dtype == space.dtype
+        and action.shape == (n, *space.shape)
+        and np.isfinite(action).all()
+    ):
         return action  # the common case, checked in one pass (what the full checks below accept as is)
     try:
         array = np.asarray(action)
@@ -120,7 +129,8 @@ def batch_action(agent: str, action: Any, space: spaces.Space, n: int) -> np.nda
             array = array.astype(space.dtype, copy=False)
         rows = [] if np.isfinite(array).all() else np.flatnonzero(~np.isfinite(array.reshape(n, -1)).all(axis=1))
         if len(rows):
-            raise ValueError(f"actions[{agent!r}] must have {allowed} (as {space.dtype}); "
-                             f"env {rows[0]} got {array[rows[0]]!r}")
+            raise ValueError(
+                f"actions[{agent!r}] must have {allowed} (as {space.dtype}); env {rows[0]} got {array[rows[0]]!r}"
+            )
         return array
     return array  # other spaces: the env checks its own actions

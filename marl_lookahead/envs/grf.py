@@ -75,8 +75,9 @@ class FootballEnv(ParallelEnv):
 
     metadata = {"render_modes": [], "name": "grf_v0", "is_parallelizable": True}
 
-    def __init__(self, scenario: str = "academy_3_vs_1_with_keeper", n_agents: int | None = None,
-                 rewards: str = "scoring") -> None:
+    def __init__(
+        self, scenario: str = "academy_3_vs_1_with_keeper", n_agents: int | None = None, rewards: str = "scoring"
+    ) -> None:
         if scenario not in SCENARIO_AGENTS:
             raise ValueError(f"scenario must be one of {sorted(SCENARIO_AGENTS)}, got {scenario!r}")
         if rewards not in REWARDS:
@@ -87,9 +88,7 @@ class FootballEnv(ParallelEnv):
         football = import_gfootball()
         team_size = len(football.config.Config({"level": scenario}).ScenarioConfig().left_team)
         if n_agents > team_size:
-            raise ValueError(
-                f"n_agents must be at most {team_size} (the left team of {scenario}), got {n_agents}"
-            )
+            raise ValueError(f"n_agents must be at most {team_size} (the left team of {scenario}), got {n_agents}")
         from gfootball.env.wrappers import Simple115StateWrapper
 
         self.scenario, self.rewards = scenario, rewards
@@ -97,7 +96,9 @@ class FootballEnv(ParallelEnv):
         with warnings.catch_warnings():  # gym 0.25 warns about the old step API, which step() adapts
             warnings.filterwarnings("ignore", message=".*old step API", category=DeprecationWarning)
             self._env = football.create_environment(
-                env_name=scenario, representation="raw", rewards=rewards,
+                env_name=scenario,
+                representation="raw",
+                rewards=rewards,
                 number_of_left_players_agent_controls=int(n_agents),
             )
         self._config = self._env.unwrapped._config
@@ -109,8 +110,9 @@ class FootballEnv(ParallelEnv):
         # state() gathers the flat (n * 115) observations at _state_index: shared part (97), game mode (7),
         # then each agent's active one-hot (11); agent i's observation is state()[_obs_index[i]].
         self._state_index = np.concatenate([_SHARED, _MODE, *(i * OBS_DIM + _ACTIVE for i in range(n))])
-        self._obs_index = [np.concatenate([np.arange(97), 104 + 11 * i + np.arange(11), 97 + np.arange(7)])
-                           for i in range(n)]
+        self._obs_index = [
+            np.concatenate([np.arange(97), 104 + 11 * i + np.arange(11), 97 + np.arange(7)]) for i in range(n)
+        ]
         self.state_space = spaces.Box(-np.inf, np.inf, shape=(len(self._state_index),), dtype=np.float32)
         self._rng = np.random.default_rng()
         self.engine_seed: int | None = None
@@ -147,8 +149,7 @@ class FootballEnv(ParallelEnv):
     def step(self, actions: dict[str, Any]):
         """One joint step of the controlled players (gfootball's 4-tuple step, adapted)."""
         if not self.agents:
-            raise ValueError("FootballEnv.step called before reset() or after the episode ended; "
-                             "call reset()")
+            raise ValueError("FootballEnv.step called before reset() or after the episode ended; call reset()")
         joint = check_actions(actions, self.possible_agents, self._action_spaces)
         raw, reward, done, _ = self._env.step([int(joint[agent]) for agent in self.possible_agents])
         per_player = np.atleast_1d(np.asarray(reward, dtype=np.float64))

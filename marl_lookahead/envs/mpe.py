@@ -63,7 +63,10 @@ def mpe2_module(task_version: int) -> ModuleType:
         upper = [str(s) for s in SpecifierSet(optional.supported("mpe2")) if s.operator in ("<", "<=")]
         v4_range = ",".join([f">={V4_SINCE}", *upper])
         raise optional.IncompatiblePackageError(
-            "mpe2", feature, version, v4_range,
+            "mpe2",
+            feature,
+            version,
+            v4_range,
             f"simple_spread_v4 came with mpe2 {V4_SINCE} (with this mpe2, use mpe/simple_spread-v3)",
         )
     # mpe2 >= 1.2 builds the v3 task from simple_spread_v4 (its defaults are the v3 task)
@@ -83,12 +86,23 @@ class SimpleSpread(ParallelEnv):
     :param task_version: 3 (mpe2's ``simple_spread_v3`` task) or 4 (``simple_spread_v4``, mpe2 >= 1.2).
     """
 
-    metadata = {"render_modes": ["human", "rgb_array"], "name": "simple_spread_v4",
-                "is_parallelizable": True, "render_fps": 10}
+    metadata = {
+        "render_modes": ["human", "rgb_array"],
+        "name": "simple_spread_v4",
+        "is_parallelizable": True,
+        "render_fps": 10,
+    }
 
-    def __init__(self, N: int = 3, local_ratio: float = 0.5, max_cycles: int = 25,
-                 continuous_actions: bool = False, terminate_on_success: bool = False,
-                 render_mode: str | None = None, task_version: int = 4) -> None:
+    def __init__(
+        self,
+        N: int = 3,
+        local_ratio: float = 0.5,
+        max_cycles: int = 25,
+        continuous_actions: bool = False,
+        terminate_on_success: bool = False,
+        render_mode: str | None = None,
+        task_version: int = 4,
+    ) -> None:
         _check_kwargs(N, local_ratio, max_cycles, continuous_actions, terminate_on_success, render_mode)
         module = mpe2_module(task_version)
         self.task_version = task_version
@@ -96,8 +110,11 @@ class SimpleSpread(ParallelEnv):
         # mpe2's AEC env itself, stepped agent by agent: its parallel_env wrapper adds per-agent
         # wrappers and computes (then drops) one observation per agent per sub-step.
         self._env = module.raw_env(
-            N=int(N), local_ratio=float(local_ratio), max_cycles=int(max_cycles),
-            continuous_actions=bool(continuous_actions), terminate_on_success=bool(terminate_on_success),
+            N=int(N),
+            local_ratio=float(local_ratio),
+            max_cycles=int(max_cycles),
+            continuous_actions=bool(continuous_actions),
+            terminate_on_success=bool(terminate_on_success),
             render_mode=render_mode,
         )
         self.max_cycles = int(max_cycles)
@@ -134,8 +151,7 @@ class SimpleSpread(ParallelEnv):
     def step(self, actions: dict[str, Any]):
         """One joint step; every agent gets the sum of mpe2's per-agent rewards."""
         if not self.agents:
-            raise ValueError("SimpleSpread.step called before reset() or after the episode ended; "
-                             "call reset()")
+            raise ValueError("SimpleSpread.step called before reset() or after the episode ended; call reset()")
         joint = check_actions(actions, self.possible_agents, self._action_spaces)
         if self.continuous_actions:
             inner = {agent: np.clip(action, 0.0, 1.0) for agent, action in joint.items()}
@@ -169,8 +185,9 @@ class SimpleSpread(ParallelEnv):
         self._env.close()
 
 
-def _check_kwargs(N: Any, local_ratio: Any, max_cycles: Any, continuous_actions: Any,
-                  terminate_on_success: Any, render_mode: Any) -> None:
+def _check_kwargs(
+    N: Any, local_ratio: Any, max_cycles: Any, continuous_actions: Any, terminate_on_success: Any, render_mode: Any
+) -> None:
     """``ValueError`` naming the bad constructor argument, its value and what is allowed."""
     for name, value in (("N", N), ("max_cycles", max_cycles)):
         if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < 1:

@@ -19,7 +19,8 @@ copies.
 from __future__ import annotations
 
 import multiprocessing
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
@@ -51,8 +52,10 @@ class EnvActor:
 
     def reset(self, seeds: Sequence[int | None], mask: Sequence[bool], options: dict | None) -> list:
         """``(obs, info)`` of each copy in ``mask`` (None for the others)."""
-        return [env.reset(seed=seed, options=options) if wanted else None
-                for env, seed, wanted in zip(self.envs, seeds, mask)]
+        return [
+            env.reset(seed=seed, options=options) if wanted else None
+            for env, seed, wanted in zip(self.envs, seeds, mask)
+        ]
 
     def step(self, actions: Sequence[Any]) -> list[tuple]:
         """``(obs, reward, terminated, truncated, final, info)`` of each copy; where the episode ended
@@ -99,9 +102,18 @@ class RayVectorEnv(VectorEnv):
         ``"spawn"``).
     """
 
-    def __init__(self, env_fns: Sequence[Callable[[], Any]], envs_per_actor: int = 1, *, seed: int | None = None,
-                 step_timeout: float | None = None, on_worker_failure: str = "restart", max_restarts: int = 3,
-                 address: str | None = None, start_method: str = "forkserver") -> None:
+    def __init__(
+        self,
+        env_fns: Sequence[Callable[[], Any]],
+        envs_per_actor: int = 1,
+        *,
+        seed: int | None = None,
+        step_timeout: float | None = None,
+        on_worker_failure: str = "restart",
+        max_restarts: int = 3,
+        address: str | None = None,
+        start_method: str = "forkserver",
+    ) -> None:
         from marl_lookahead.sweep import init_ray
 
         ray = init_ray(address)
@@ -123,12 +135,18 @@ class RayVectorEnv(VectorEnv):
 
     # ------------------------------------------------------------------ the VectorEnv calls
     def reset(self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None):
-        seeds = list(seed) if isinstance(seed, (list, tuple)) else [
-            None if seed is None else seed + i for i in range(self.num_envs)]
+        seeds = (
+            list(seed)
+            if isinstance(seed, (list, tuple))
+            else [None if seed is None else seed + i for i in range(self.num_envs)]
+        )
         options = dict(options or {})
         mask = options.pop("reset_mask", np.ones(self.num_envs, dtype=bool))
-        refs = {a: actor.reset.remote([seeds[i] for i in chunk], [bool(mask[i]) for i in chunk], options or None)
-                for a, (actor, chunk) in enumerate(zip(self.actors, self.chunks)) if mask[list(chunk)].any()}
+        refs = {
+            a: actor.reset.remote([seeds[i] for i in chunk], [bool(mask[i]) for i in chunk], options or None)
+            for a, (actor, chunk) in enumerate(zip(self.actors, self.chunks))
+            if mask[list(chunk)].any()
+        }
         results, lost = self._gather(refs, "reset")
         for a in lost:
             results[a] = self._recover(a, [seeds[i] for i in self.chunks[a]])
@@ -146,8 +164,10 @@ class RayVectorEnv(VectorEnv):
 
     def step(self, actions: Any):
         actions = list(iterate(self.action_space, actions))
-        refs = {a: actor.step.remote([actions[i] for i in chunk])
-                for a, (actor, chunk) in enumerate(zip(self.actors, self.chunks))}
+        refs = {
+            a: actor.step.remote([actions[i] for i in chunk])
+            for a, (actor, chunk) in enumerate(zip(self.actors, self.chunks))
+        }
         results, lost = self._gather(refs, "step")
         restarted = np.zeros(self.num_envs, dtype=bool)
         for a in lost:
@@ -179,8 +199,10 @@ class RayVectorEnv(VectorEnv):
         values = list(values) if isinstance(values, (list, tuple)) else [values] * self.num_envs
         if len(values) != self.num_envs:
             raise ValueError(f"set_attr {name!r} needs one value per env ({self.num_envs}), got {len(values)}")
-        refs = {a: actor.set_attr.remote(name, [values[i] for i in chunk])
-                for a, (actor, chunk) in enumerate(zip(self.actors, self.chunks))}
+        refs = {
+            a: actor.set_attr.remote(name, [values[i] for i in chunk])
+            for a, (actor, chunk) in enumerate(zip(self.actors, self.chunks))
+        }
         self._get_all(refs, f"set_attr {name}")
 
     def render(self) -> tuple[Any, ...]:
@@ -257,12 +279,16 @@ class RayVectorEnv(VectorEnv):
             return self._get(ref, START_TIMEOUT, a, "restart")
         except RayActorError:
             self.close()
-            raise EnvWorkerError(f"{self._copies(a)} died and could not be restarted (max_restarts="
-                                 f"{self.max_restarts} used up?)", chunk[0], list(chunk)) from None
+            raise EnvWorkerError(
+                f"{self._copies(a)} died and could not be restarted (max_restarts={self.max_restarts} used up?)",
+                chunk[0],
+                list(chunk),
+            ) from None
 
     def _restart_seeds(self, a: int) -> list[int | None]:
-        return [None if self.seed is None else self.seed + i + self.worker_restarts * self.num_envs
-                for i in self.chunks[a]]
+        return [
+            None if self.seed is None else self.seed + i + self.worker_restarts * self.num_envs for i in self.chunks[a]
+        ]
 
     def _get(self, ref: Any, timeout: float, a: int, what: str) -> Any:
         import ray

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import difflib
 import importlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
-from typing import Any, Callable
+from typing import Any
 
 from pettingzoo import ParallelEnv
 
@@ -66,16 +67,12 @@ def register(
     raises unless ``override=True``.
     """
     if not isinstance(env_id, str) or "/" not in env_id or any(c.isspace() for c in env_id):
-        raise ValueError(
-            f"env_id must be a string like 'namespace/Name-v0' without spaces, got {env_id!r}"
-        )
+        raise ValueError(f"env_id must be a string like 'namespace/Name-v0' without spaces, got {env_id!r}")
     for name, point in (("entry_point", entry_point), ("vector_entry_point", vector_entry_point)):
         if name == "vector_entry_point" and point is None:
             continue
         if not (callable(point) or (isinstance(point, str) and ":" in point)):
-            raise ValueError(
-                f"{name} for {env_id!r} must be a callable or a 'module:attr' string, got {point!r}"
-            )
+            raise ValueError(f"{name} for {env_id!r} must be a callable or a 'module:attr' string, got {point!r}")
     if env_id in _REGISTRY and not override:
         raise ValueError(f"env id {env_id!r} is already registered; pass override=True to replace it")
     _REGISTRY[env_id] = EnvSpec(env_id, entry_point, dict(kwargs), vector_entry_point)
@@ -88,8 +85,7 @@ def spec(env_id: str) -> EnvSpec:
         close = difflib.get_close_matches(str(env_id), list(_REGISTRY), n=5, cutoff=0.5)
         hint = f" Did you mean: {', '.join(close)}?" if close else ""
         raise ValueError(
-            f"unknown env id {env_id!r}.{hint} Call marl_lookahead.list_envs() for all "
-            f"{len(_REGISTRY)} registered ids."
+            f"unknown env id {env_id!r}.{hint} Call marl_lookahead.list_envs() for all {len(_REGISTRY)} registered ids."
         )
     return _REGISTRY[env_id]
 
@@ -153,7 +149,11 @@ def _register_builtins() -> None:
     register("toy/SlowLanes-v0", "marl_lookahead.envs.toy:SlowLanes")  # 2.5 ms of CPU per step, like GRF
     for version in (3, 4):  # mpe2's simple_spread_v3 / simple_spread_v4 tasks (see envs/mpe.py)
         register(f"mpe/simple_spread-v{version}", "marl_lookahead.envs.mpe:SimpleSpread", task_version=version)
-        register(f"mpe/simple_spread-continuous-v{version}", "marl_lookahead.envs.mpe:SimpleSpread",
-                 task_version=version, continuous_actions=True)
+        register(
+            f"mpe/simple_spread-continuous-v{version}",
+            "marl_lookahead.envs.mpe:SimpleSpread",
+            task_version=version,
+            continuous_actions=True,
+        )
     for scenario in ("academy_3_vs_1_with_keeper", "academy_counterattack_hard", "academy_corner"):
         register(f"grf/{scenario}-v0", "marl_lookahead.envs.grf:FootballEnv", scenario=scenario)

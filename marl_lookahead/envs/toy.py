@@ -170,9 +170,7 @@ class MaskedLanes(ParallelEnv):
 
     def __init__(self, illegal_action: str = "raise") -> None:
         if illegal_action not in self.ILLEGAL_ACTIONS:
-            raise ValueError(
-                f"illegal_action={illegal_action!r} is not allowed; use one of {self.ILLEGAL_ACTIONS}"
-            )
+            raise ValueError(f"illegal_action={illegal_action!r} is not allowed; use one of {self.ILLEGAL_ACTIONS}")
         self.illegal_action = illegal_action
         self.possible_agents = ["agent_0", "agent_1"]
         self.agents: list[str] = []

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
@@ -23,8 +24,7 @@ def check_actions(
     extra = [agent for agent in actions if agent not in action_spaces]
     if missing or extra:
         raise ValueError(
-            f"actions must have exactly one entry per agent {list(agents)}; "
-            f"missing: {missing}, unknown: {extra}"
+            f"actions must have exactly one entry per agent {list(agents)}; missing: {missing}, unknown: {extra}"
         )
     return {agent: check_action(agent, actions[agent], action_spaces[agent]) for agent in agents}
 
@@ -38,21 +38,17 @@ def check_action(agent: str, action: Any, space: spaces.Space) -> np.ndarray:
     if isinstance(space, spaces.Discrete):
         if array.shape != () or not np.issubdtype(array.dtype, np.integer) and not _integral(array):
             raise ValueError(
-                f"action for {agent!r} must be one integer in [{space.start}, {space.start + space.n}), "
-                f"got {action!r}"
+                f"action for {agent!r} must be one integer in [{space.start}, {space.start + space.n}), got {action!r}"
             )
         value = int(array)
         if not space.start <= value < space.start + space.n:
             raise ValueError(
-                f"action for {agent!r} must be an integer in [{space.start}, {space.start + space.n}), "
-                f"got {value}"
+                f"action for {agent!r} must be an integer in [{space.start}, {space.start + space.n}), got {value}"
             )
         return np.asarray(value, dtype=np.int64)
     if isinstance(space, spaces.Box):
         if array.shape != space.shape:
-            raise ValueError(
-                f"action for {agent!r} must have shape {space.shape}, got shape {array.shape}"
-            )
+            raise ValueError(f"action for {agent!r} must have shape {space.shape}, got shape {array.shape}")
         if not (np.issubdtype(array.dtype, np.number) or array.dtype == np.bool_):
             raise ValueError(f"action for {agent!r} must be numeric, got dtype {array.dtype}")
         if np.iscomplexobj(array) or not np.all(np.isfinite(array)):

@@ -17,7 +17,8 @@ import queue
 import signal
 import sys
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
@@ -105,9 +106,7 @@ class VecParallelEnv(NonFiniteChecks):
         if step_timeout is not None:
             number = isinstance(step_timeout, (int, float)) and not isinstance(step_timeout, bool)
             if not (number and step_timeout > 0):
-                raise ValueError(
-                    f"step_timeout must be a positive number of seconds or None, got {step_timeout!r}"
-                )
+                raise ValueError(f"step_timeout must be a positive number of seconds or None, got {step_timeout!r}")
             if backend == "sync":
                 raise ValueError(
                     f"step_timeout={step_timeout!r} needs backend='async' or 'ray' (an env stepped in this "
@@ -134,14 +133,17 @@ class VecParallelEnv(NonFiniteChecks):
             from marl_lookahead.envs.ray_vector import RayVectorEnv
 
             self._vec = RayVectorEnv(
-                joint_fns, envs_per_actor or 1, seed=seed, step_timeout=step_timeout,
-                on_worker_failure=on_worker_failure, max_restarts=max_restarts, address=address,
+                joint_fns,
+                envs_per_actor or 1,
+                seed=seed,
+                step_timeout=step_timeout,
+                on_worker_failure=on_worker_failure,
+                max_restarts=max_restarts,
+                address=address,
                 start_method=self.start_method,
             )
         else:
-            self._vec = _AsyncVectorEnv(
-                joint_fns, autoreset_mode=AutoresetMode.SAME_STEP, context=self.start_method
-            )
+            self._vec = _AsyncVectorEnv(joint_fns, autoreset_mode=AutoresetMode.SAME_STEP, context=self.start_method)
         self.num_envs = len(env_fns)
         self._seed = seed
         self.non_finite_count = 0
@@ -200,8 +202,14 @@ class VecParallelEnv(NonFiniteChecks):
             if masks is not None:
                 for agent, fresh in self._action_masks(reset_info, mask).items():
                     masks[agent][mask] = fresh[mask]
-        info.update(state=state, final_obs=final_obs, final_state=final_state, done=done, non_finite=mask,
-                    episode_success=success)
+        info.update(
+            state=state,
+            final_obs=final_obs,
+            final_state=final_state,
+            done=done,
+            non_finite=mask,
+            episode_success=success,
+        )
         if masks is not None:
             info["action_masks"] = masks
         return obs, rewards, terminated, truncated, info
@@ -227,7 +235,7 @@ class VecParallelEnv(NonFiniteChecks):
     def close(self) -> None:
         self._vec.close()
 
-    def __enter__(self) -> "VecParallelEnv":
+    def __enter__(self) -> VecParallelEnv:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -248,7 +256,8 @@ class VecParallelEnv(NonFiniteChecks):
             self._shut_down()
             raise EnvTimeoutError(
                 f"env worker(s) {silent} did not answer {method} within step_timeout={self.step_timeout} s; "
-                "all workers were killed", silent,
+                "all workers were killed",
+                silent,
             ) from None
         except EnvWorkerError:
             self._shut_down()
@@ -259,8 +268,9 @@ class VecParallelEnv(NonFiniteChecks):
             dead = self._dead_workers()
             self._shut_down()
             reasons = ", ".join(f"env {i} ({_exit_reason(code)})" for i, code in dead) or "unknown workers"
-            raise EnvWorkerError(f"env worker(s) died during {method}: {reasons}",
-                                 dead[0][0] if dead else None) from error
+            raise EnvWorkerError(
+                f"env worker(s) died during {method}: {reasons}", dead[0][0] if dead else None
+            ) from error
 
     def _dead_workers(self, wait: float = 1.0) -> list[tuple[int, int | None]]:
         """``(index, exit code)`` of the finished worker processes, waiting up to ``wait`` s for one."""
@@ -282,9 +292,7 @@ class VecParallelEnv(NonFiniteChecks):
     def _check_actions(self, actions: Any) -> dict[str, np.ndarray]:
         return batch_actions(actions, self.possible_agents, self._action_spaces, self.num_envs)
 
-    def _reset_copies(
-        self, mask: np.ndarray, obs: dict[str, np.ndarray], state: np.ndarray
-    ) -> dict[str, Any]:
+    def _reset_copies(self, mask: np.ndarray, obs: dict[str, np.ndarray], state: np.ndarray) -> dict[str, Any]:
         """Reset the copies in ``mask``, write their new first obs/state into ``obs``/``state`` and
         return the reset's batched info (valid in the ``mask`` rows)."""
         observation, info = self._call("reset", options={"reset_mask": mask})
@@ -342,22 +350,27 @@ def _exit_reason(code: int | None) -> str:
     return f"exit code {code}"
 
 
-def _check_ray_options(backend: str, envs_per_actor: int | None, on_worker_failure: str, max_restarts: int,
-                       address: str | None) -> None:
+def _check_ray_options(
+    backend: str, envs_per_actor: int | None, on_worker_failure: str, max_restarts: int, address: str | None
+) -> None:
     """The Ray actor options of :class:`VecParallelEnv` (non-default values need ``backend="ray"``)."""
     from marl_lookahead.envs.ray_vector import ON_WORKER_FAILURE
 
-    if envs_per_actor is not None and (not isinstance(envs_per_actor, (int, np.integer)) or
-                                       isinstance(envs_per_actor, bool) or envs_per_actor < 1):
+    if envs_per_actor is not None and (
+        not isinstance(envs_per_actor, (int, np.integer)) or isinstance(envs_per_actor, bool) or envs_per_actor < 1
+    ):
         raise ValueError(f"envs_per_actor must be None or a positive integer, got {envs_per_actor!r}")
     if on_worker_failure not in ON_WORKER_FAILURE:
         raise ValueError(f"on_worker_failure must be one of {ON_WORKER_FAILURE}, got {on_worker_failure!r}")
     if isinstance(max_restarts, bool) or not isinstance(max_restarts, int) or max_restarts < -1:
         raise ValueError(f"max_restarts must be an integer >= -1 (-1: unlimited), got {max_restarts!r}")
     if backend != "ray":
-        for name, value, default in (("envs_per_actor", envs_per_actor, None), ("address", address, None),
-                                     ("on_worker_failure", on_worker_failure, "restart"),
-                                     ("max_restarts", max_restarts, 3)):
+        for name, value, default in (
+            ("envs_per_actor", envs_per_actor, None),
+            ("address", address, None),
+            ("on_worker_failure", on_worker_failure, "restart"),
+            ("max_restarts", max_restarts, 3),
+        ):
             if value != default:
                 raise ValueError(f"{name}={value!r} needs backend='ray', got backend={backend!r}")
 
@@ -369,8 +382,10 @@ def _worker_start_method(start_method: str | None, backend: str) -> str | None:
     if backend == "ray":
         safe = tuple(m for m in ("forkserver", "spawn") if m in allowed)
         if start_method is not None and start_method not in safe:
-            raise ValueError(f"start_method for env processes inside Ray actors must be None or one of {safe} "
-                             f"(a forked child of a Ray worker can hang), got {start_method!r}")
+            raise ValueError(
+                f"start_method for env processes inside Ray actors must be None or one of {safe} "
+                f"(a forked child of a Ray worker can hang), got {start_method!r}"
+            )
         return start_method or safe[0]
     if start_method is not None:
         if backend != "async":
@@ -411,8 +426,10 @@ class _AsyncVectorEnv(AsyncVectorEnv):
         if not reports:
             raise EnvWorkerError("an env worker failed with an error that could not be sent to this process")
         index, error_type, value, trace = min(reports, key=lambda report: report[0])
-        error = value if isinstance(value, EnvWorkerError) else EnvWorkerError(
-            f"env {index} raised {error_type.__name__}: {value}", index
+        error = (
+            value
+            if isinstance(value, EnvWorkerError)
+            else EnvWorkerError(f"env {index} raised {error_type.__name__}: {value}", index)
         )
         error.worker_traceback = trace
         raise error
@@ -484,8 +501,10 @@ def make_vec(
     if backend is None:
         backend = NATIVE_BACKEND if env_spec.vector_entry_point is not None else "sync"
     if backend not in allowed:
-        raise ValueError(f"backend must be None or one of {allowed} for {env_id!r}, got {backend!r}"
-                         + ("" if backend != NATIVE_BACKEND else " (this env has no native vector env)"))
+        raise ValueError(
+            f"backend must be None or one of {allowed} for {env_id!r}, got {backend!r}"
+            + ("" if backend != NATIVE_BACKEND else " (this env has no native vector env)")
+        )
     if backend == NATIVE_BACKEND:
         for name, value in (("step_timeout", step_timeout), ("start_method", start_method)):
             if value is not None:
@@ -493,6 +512,15 @@ def make_vec(
         _check_ray_options(NATIVE_BACKEND, envs_per_actor, on_worker_failure, max_restarts, address)
         return env_spec.make_vec(int(n_envs), seed=seed, on_non_finite=on_non_finite, **env_kwargs)
     factory = _RegisteredEnvFactory(env_id, env_kwargs)
-    return VecParallelEnv([factory] * int(n_envs), backend=backend, seed=seed, step_timeout=step_timeout,
-                          on_non_finite=on_non_finite, start_method=start_method, envs_per_actor=envs_per_actor,
-                          on_worker_failure=on_worker_failure, max_restarts=max_restarts, address=address)
+    return VecParallelEnv(
+        [factory] * int(n_envs),
+        backend=backend,
+        seed=seed,
+        step_timeout=step_timeout,
+        on_non_finite=on_non_finite,
+        start_method=start_method,
+        envs_per_actor=envs_per_actor,
+        on_worker_failure=on_worker_failure,
+        max_restarts=max_restarts,
+        address=address,
+    )

@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -62,9 +63,7 @@ class ReplayBuffer:
         self._state = np.zeros((n, s), np.float32)
         self._next_state = np.zeros((n, s), np.float32)
         self._obs = {a: np.zeros((n, d), np.float32) for a, d in zip(signature.agents, signature.obs_dims)}
-        self._next_obs = {
-            a: np.zeros((n, d), np.float32) for a, d in zip(signature.agents, signature.obs_dims)
-        }
+        self._next_obs = {a: np.zeros((n, d), np.float32) for a, d in zip(signature.agents, signature.obs_dims)}
         self._actions = {
             a: np.zeros((n, spec.dim), np.float32) if spec.kind == "box" else np.zeros(n, np.int64)
             for a, spec in zip(signature.agents, signature.actions)
@@ -79,7 +78,7 @@ class ReplayBuffer:
         )
 
     @classmethod
-    def for_env(cls, env: Any, capacity: int, masks: bool = False) -> "ReplayBuffer":
+    def for_env(cls, env: Any, capacity: int, masks: bool = False) -> ReplayBuffer:
         """An empty buffer for the spaces of ``env`` (a ParallelEnv with ``state_space``); ``masks``:
         also store action masks (for envs that give them)."""
         return cls(EnvSignature.from_env(env), capacity, masks)
@@ -148,9 +147,7 @@ class ReplayBuffer:
         named = [("obs", obs), ("next_obs", next_obs), ("actions", actions)]
         for name, value in named + ([("masks", masks)] if self.has_masks else []):
             if set(value) != set(sig.agents):
-                raise ValueError(
-                    f"{name} must have one entry per agent {list(sig.agents)}, got {sorted(value)}"
-                )
+                raise ValueError(f"{name} must have one entry per agent {list(sig.agents)}, got {sorted(value)}")
         for agent, dim, spec in zip(sig.agents, sig.obs_dims, sig.actions):
             per_agent[agent] = (
                 _rows(obs[agent], (n, dim), f"obs[{agent!r}]"),
@@ -203,8 +200,7 @@ class ReplayBuffer:
             raise ValueError("the replay buffer is empty; add or collect transitions first")
         if indices.size and (indices.min() < -self._size or indices.max() >= self._size):
             raise IndexError(
-                f"buffer indices must lie in [-{self._size}, {self._size}), "
-                f"got {indices.min()}..{indices.max()}"
+                f"buffer indices must lie in [-{self._size}, {self._size}), got {indices.min()}..{indices.max()}"
             )
         return (self._next - self._size + indices % self._size) % self.capacity
 
@@ -216,9 +212,7 @@ class ReplayBuffer:
         """The newest ``min(n, len)`` transitions, oldest first."""
         return self.get(np.arange(max(0, self._size - int(n)), self._size))
 
-    def sample(
-        self, n: int, rng: np.random.Generator | int | None = None, window: int | None = None
-    ) -> Transitions:
+    def sample(self, n: int, rng: np.random.Generator | int | None = None, window: int | None = None) -> Transitions:
         """``n`` transitions drawn uniformly with replacement, from the newest ``window`` (all if None)."""
         if self._size == 0:
             raise ValueError("the replay buffer is empty; add or collect transitions first")
@@ -248,7 +242,7 @@ class ReplayBuffer:
             np.savez(file, **arrays)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "ReplayBuffer":
+    def load(cls, path: str | os.PathLike) -> ReplayBuffer:
         """Read a buffer written by :meth:`save`."""
         with np.load(path, allow_pickle=False) as data:
             meta = json.loads(str(data["meta"]))

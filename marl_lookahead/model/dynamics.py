@@ -36,8 +36,9 @@ The reward has two heads (``reward_head``):
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -180,9 +181,7 @@ class DynamicsEnsemble(Trainable):
         }
         self.signature = signature
         self.generator = th.Generator().manual_seed(seed)
-        self.net = _DynamicsModule(
-            signature, members, elites, hidden, termination_hidden, reward_head, self.generator
-        )
+        self.net = _DynamicsModule(signature, members, elites, hidden, termination_hidden, reward_head, self.generator)
         self.optimizer = th.optim.AdamW(self.net.parameters(), lr=lr, weight_decay=weight_decay)
         self.projection = (
             None
@@ -200,7 +199,7 @@ class DynamicsEnsemble(Trainable):
         termination_hidden: Sequence[int] = (64, 64),
         projection_hidden: Sequence[int] = (128, 128),
         **kwargs: Any,
-    ) -> "DynamicsEnsemble":
+    ) -> DynamicsEnsemble:
         """An unfitted ensemble for ``env``: with termination classifiers if the env has no
         ``is_terminal`` and a projection net if it has no ``obs_indices``."""
         return cls(
@@ -290,9 +289,7 @@ class DynamicsEnsemble(Trainable):
         net.fitted.fill_(True)
         projection = None
         if self.projection is not None:
-            projection = self.projection.fit(
-                buffer, max_epochs, max_steps, holdout, max_holdout, batch_size, patience
-            )
+            projection = self.projection.fit(buffer, max_epochs, max_steps, holdout, max_holdout, batch_size, patience)
         return FitReport(
             epochs=result.epochs,
             steps=result.steps,
@@ -348,9 +345,7 @@ class DynamicsEnsemble(Trainable):
             logits = head(z[rows])[..., 0]
             return F.binary_cross_entropy_with_logits(logits, labels[rows], reduction="none").mean(-1)
 
-        train_members(
-            list(head.parameters()), self.optimizer, lambda idx: bce(train[idx]), lambda: bce(hold), *budget
-        )
+        train_members(list(head.parameters()), self.optimizer, lambda idx: bce(train[idx]), lambda: bce(hold), *budget)
         with th.no_grad():
             predicted = th.sigmoid(head(z[hold].expand(members, -1, -1))[..., 0]).mean(0) > 0.5
         return float((predicted == terminated[hold]).float().mean())
@@ -410,9 +405,7 @@ class DynamicsEnsemble(Trainable):
         as_numpy = isinstance(states, np.ndarray)
         states = th.as_tensor(states)
         if states.dim() != 2 or states.shape[1] != self.signature.state_dim:
-            raise ValueError(
-                f"states must have shape (B, {self.signature.state_dim}), got {tuple(states.shape)}"
-            )
+            raise ValueError(f"states must have shape (B, {self.signature.state_dim}), got {tuple(states.shape)}")
         out = self.step(states, self.signature.encode_actions(actions, len(states)), sample, generator)
         result = (out.next_states, out.rewards, out.disagreement)
         return tuple(t.numpy() for t in result) if as_numpy else result

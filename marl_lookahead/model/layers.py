@@ -9,7 +9,7 @@ snapshots (early stopping) are plain indexing.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch as th
 from torch import nn
@@ -34,14 +34,10 @@ class EnsembleLinear(nn.Module):
 class EnsembleMLP(nn.Module):
     """``E`` MLPs with SiLU activations: ``(E', B, in) -> (E', B, out)`` for all members or a subset."""
 
-    def __init__(
-        self, members: int, in_dim: int, out_dim: int, hidden: Sequence[int], generator: th.Generator
-    ) -> None:
+    def __init__(self, members: int, in_dim: int, out_dim: int, hidden: Sequence[int], generator: th.Generator) -> None:
         super().__init__()
         sizes = [in_dim, *hidden, out_dim]
-        self.layers = nn.ModuleList(
-            EnsembleLinear(members, a, b, generator) for a, b in zip(sizes[:-1], sizes[1:])
-        )
+        self.layers = nn.ModuleList(EnsembleLinear(members, a, b, generator) for a, b in zip(sizes[:-1], sizes[1:]))
 
     def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> th.Tensor:
         for layer in self.layers[:-1]:
@@ -57,9 +53,7 @@ class GaussianEnsemble(nn.Module):
     keeps them tight.
     """
 
-    def __init__(
-        self, members: int, in_dim: int, out_dim: int, hidden: Sequence[int], generator: th.Generator
-    ) -> None:
+    def __init__(self, members: int, in_dim: int, out_dim: int, hidden: Sequence[int], generator: th.Generator) -> None:
         super().__init__()
         self.mlp = EnsembleMLP(members, in_dim, 2 * out_dim, hidden, generator)
         self.max_logvar = nn.Parameter(th.full((members, 1, out_dim), 0.5))
@@ -69,9 +63,7 @@ class GaussianEnsemble(nn.Module):
     def members(self) -> int:
         return self.max_logvar.shape[0]
 
-    def forward(
-        self, x: th.Tensor, members: th.Tensor | None = None
-    ) -> tuple[th.Tensor, th.Tensor]:
+    def forward(self, x: th.Tensor, members: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor]:
         """``x`` (E', B, in) for all members or the ``members`` subset -> mean, logvar (E', B, out)."""
         mean, raw = self.mlp(x, members).chunk(2, dim=-1)
         low = self.min_logvar if members is None else self.min_logvar[members]

@@ -171,11 +171,7 @@ class BatchedModelEnv:
         out = self.dynamics.step(
             states, self.signature.encode_actions(actions, self.num_envs), self.sample, self.generator
         )
-        finite = (
-            th.isfinite(out.next_states).all(1)
-            & th.isfinite(out.rewards)
-            & th.isfinite(out.disagreement)
-        )
+        finite = th.isfinite(out.next_states).all(1) & th.isfinite(out.rewards) & th.isfinite(out.disagreement)
         next_states = th.where(finite[:, None], out.next_states, states)
         rewards = th.where(finite, out.rewards, 0.0).to(self.dtype)
         disagreement = th.where(finite, out.disagreement, 0.0)
@@ -248,8 +244,7 @@ class BatchedModelEnv:
         flags = np.asarray(self.is_terminal(states.numpy()))
         if flags.shape != (len(states),):
             raise ValueError(
-                f"env.is_terminal returned shape {flags.shape} for {len(states)} states; "
-                f"expected ({len(states)},)"
+                f"env.is_terminal returned shape {flags.shape} for {len(states)} states; expected ({len(states)},)"
             )
         return th.as_tensor(flags.astype(bool))
 
@@ -336,20 +331,15 @@ class ModelParallelEnv(ParallelEnv):
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise ValueError("step() called on a finished model episode; call reset() first")
-        checked = check_actions(
-            actions, self.possible_agents, {a: self.action_space(a) for a in self.possible_agents}
-        )
-        obs, rewards, terminated, truncated, info = self.batched.step(
-            {a: v[None] for a, v in checked.items()}
-        )
+        checked = check_actions(actions, self.possible_agents, {a: self.action_space(a) for a in self.possible_agents})
+        obs, rewards, terminated, truncated, info = self.batched.step({a: v[None] for a, v in checked.items()})
         self._state = info["final_state"][0].numpy().astype(self.state_space.dtype)
         agents, masks = self.agents, self.batched.action_masks
         if bool(info["done"][0]):
             self._pending, self._pending_masks, self.agents = obs, masks, []
             masks = self.batched.masks_of(info["final_state"]) if self.batched.masked else None
         step_info = {
-            key: info[key][0].item()
-            for key in ("disagreement", "cut_by_disagreement", "non_finite", "clipped")
+            key: info[key][0].item() for key in ("disagreement", "cut_by_disagreement", "non_finite", "clipped")
         }
         infos = {agent: dict(step_info) for agent in agents}
         self._add_masks(infos, masks)

@@ -8,8 +8,8 @@ out of the loss. Loss: ``sum_i -log N(o_i | mu_o(s, i), Sigma_o(s, i))`` average
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch as th
 from torch import nn
@@ -99,10 +99,7 @@ class ProjectionNet(Trainable):
         data = buffer.all()
         states = th.as_tensor(data.next_state)
         obs = th.stack(
-            [
-                F.pad(th.as_tensor(data.next_obs[a]), (0, max(self._dims) - d))
-                for a, d in zip(self._agents, self._dims)
-            ]
+            [F.pad(th.as_tensor(data.next_obs[a]), (0, max(self._dims) - d)) for a, d in zip(self._agents, self._dims)]
         )  # (N, n, width)
         net = self.net
         net.state_norm.fit(states)

@@ -8,8 +8,9 @@ model input (Box actions clipped to their bounds, Discrete actions one-hot).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import torch as th
 from gymnasium import spaces
@@ -27,16 +28,12 @@ class ActionSpec:
     start: int = 0
 
     @classmethod
-    def from_space(cls, agent: str, space: spaces.Space) -> "ActionSpec":
+    def from_space(cls, agent: str, space: spaces.Space) -> ActionSpec:
         if isinstance(space, spaces.Box) and len(space.shape) == 1:
-            return cls(
-                "box", int(space.shape[0]), tuple(map(float, space.low)), tuple(map(float, space.high))
-            )
+            return cls("box", int(space.shape[0]), tuple(map(float, space.low)), tuple(map(float, space.high)))
         if isinstance(space, spaces.Discrete):
             return cls("discrete", int(space.n), start=int(space.start))
-        raise ValueError(
-            f"action space of {agent!r} is {space}; the model twin supports 1-D Box and Discrete actions"
-        )
+        raise ValueError(f"action space of {agent!r} is {space}; the model twin supports 1-D Box and Discrete actions")
 
 
 @dataclass(frozen=True)
@@ -49,21 +46,17 @@ class EnvSignature:
     actions: tuple[ActionSpec, ...]
 
     @classmethod
-    def from_env(cls, env: Any) -> "EnvSignature":
+    def from_env(cls, env: Any) -> EnvSignature:
         """Read the signature of a PettingZoo ``ParallelEnv`` that has a 1-D Box ``state_space``."""
         state_space = getattr(env, "state_space", None)
         if not isinstance(state_space, spaces.Box) or len(state_space.shape) != 1:
-            raise ValueError(
-                f"the model twin needs an env with a 1-D Box state_space and state(), got {state_space!r}"
-            )
+            raise ValueError(f"the model twin needs an env with a 1-D Box state_space and state(), got {state_space!r}")
         agents = tuple(env.possible_agents)
         obs_dims = []
         for agent in agents:
             space = env.observation_space(agent)
             if not isinstance(space, spaces.Box) or len(space.shape) != 1:
-                raise ValueError(
-                    f"observation space of {agent!r} is {space}; the model twin needs 1-D Box obs"
-                )
+                raise ValueError(f"observation space of {agent!r} is {space}; the model twin needs 1-D Box obs")
             obs_dims.append(int(space.shape[0]))
         actions = tuple(ActionSpec.from_space(agent, env.action_space(agent)) for agent in agents)
         return cls(agents, int(state_space.shape[0]), tuple(obs_dims), actions)
@@ -83,14 +76,14 @@ class EnvSignature:
         }
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "EnvSignature":
+    def from_dict(cls, data: Mapping[str, Any]) -> EnvSignature:
         actions = tuple(
             ActionSpec(a["kind"], int(a["dim"]), tuple(a["low"]), tuple(a["high"]), int(a["start"]))
             for a in data["actions"]
         )
         return cls(tuple(data["agents"]), int(data["state_dim"]), tuple(map(int, data["obs_dims"])), actions)
 
-    def require_same(self, other: "EnvSignature", what: str, against: str) -> None:
+    def require_same(self, other: EnvSignature, what: str, against: str) -> None:
         """Raise ``ValueError`` naming the first difference between ``other`` (``what``) and self."""
         for field in ("agents", "state_dim", "obs_dims", "actions"):
             mine, theirs = getattr(self, field), getattr(other, field)
@@ -114,10 +107,7 @@ class EnvSignature:
             raise ValueError(
                 f"actions need one entry per agent {list(self.agents)}; missing {missing}, unknown {unknown}"
             )
-        return {
-            agent: _check_one(agent, actions[agent], spec, batch)
-            for agent, spec in zip(self.agents, self.actions)
-        }
+        return {agent: _check_one(agent, actions[agent], spec, batch) for agent, spec in zip(self.agents, self.actions)}
 
     def encode_actions(self, actions: Any, batch: int) -> th.Tensor:
         """Check a batch of joint actions (see :meth:`check_actions`) and flatten it into the model
@@ -138,9 +128,7 @@ def _check_one(agent: str, value: Any, spec: ActionSpec, batch: int) -> th.Tenso
     tensor = th.as_tensor(value)
     if spec.kind == "box":
         if tuple(tensor.shape) != (batch, spec.dim):
-            raise ValueError(
-                f"actions[{agent!r}] must have shape ({batch}, {spec.dim}), got {tuple(tensor.shape)}"
-            )
+            raise ValueError(f"actions[{agent!r}] must have shape ({batch}, {spec.dim}), got {tuple(tensor.shape)}")
         if not (tensor.is_floating_point() or tensor.dtype in _INTEGER_DTYPES):
             raise ValueError(f"actions[{agent!r}] must be numeric, got dtype {tensor.dtype}")
         tensor = tensor.to(th.float32)
@@ -150,9 +138,7 @@ def _check_one(agent: str, value: Any, spec: ActionSpec, batch: int) -> th.Tenso
     if tensor.dim() == 2 and tensor.shape[1] == 1:
         tensor = tensor[:, 0]
     if tuple(tensor.shape) != (batch,):
-        raise ValueError(
-            f"actions[{agent!r}] (Discrete) must have shape ({batch},), got {tuple(tensor.shape)}"
-        )
+        raise ValueError(f"actions[{agent!r}] (Discrete) must have shape ({batch},), got {tuple(tensor.shape)}")
     if tensor.is_floating_point():
         if not bool((tensor == th.round(tensor)).all()):
             raise ValueError(f"actions[{agent!r}] (Discrete) must hold integers, got {tensor.tolist()[:8]}")
@@ -162,9 +148,7 @@ def _check_one(agent: str, value: Any, spec: ActionSpec, batch: int) -> th.Tenso
     low, high = spec.start, spec.start + spec.dim
     bad = (tensor < low) | (tensor >= high)
     if bool(bad.any()):
-        raise ValueError(
-            f"actions[{agent!r}] must be integers in [{low}, {high}), got {tensor[bad].tolist()[:8]}"
-        )
+        raise ValueError(f"actions[{agent!r}] must be integers in [{low}, {high}), got {tensor[bad].tolist()[:8]}")
     return tensor
 
 

@@ -4,8 +4,9 @@ a fitted model as one dict of tensors and plain values (``torch.load(weights_onl
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import torch as th
 from torch import nn
@@ -29,9 +30,7 @@ class TrainResult:
     stopped_early: bool
 
 
-def split_indices(
-    n: int, holdout: float, max_holdout: int, generator: th.Generator
-) -> tuple[th.Tensor, th.Tensor]:
+def split_indices(n: int, holdout: float, max_holdout: int, generator: th.Generator) -> tuple[th.Tensor, th.Tensor]:
     """Random disjoint (train, holdout) index tensors over ``range(n)``; the holdout has
     ``clip(round(holdout * n), 1, max_holdout)`` rows and the train part at least one."""
     if not 0.0 < holdout < 1.0:
@@ -75,9 +74,7 @@ def train_members(
     snapshot = [p.detach().clone() for p in params]
     result = TrainResult(0, 0, [], [float(best.mean())], best, False)
     stale = 0
-    while (max_epochs is None or result.epochs < max_epochs) and (
-        max_steps is None or result.steps < max_steps
-    ):
+    while (max_epochs is None or result.epochs < max_epochs) and (max_steps is None or result.steps < max_steps):
         order = th.argsort(th.rand(members, n_train, generator=generator), dim=1)
         losses = []
         for start in range(0, n_train, batch_size):
@@ -150,7 +147,7 @@ class Trainable:
         self.generator.set_state(state["generator"])
 
     @classmethod
-    def from_state_dict(cls, state: dict[str, Any]) -> "Trainable":
+    def from_state_dict(cls, state: dict[str, Any]) -> Trainable:
         config = dict(state["config"])
         model = cls(EnvSignature.from_dict(config.pop("signature")), **config)
         model.load_state_dict(state)
@@ -160,5 +157,5 @@ class Trainable:
         th.save(self.state_dict(), path)
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "Trainable":
+    def load(cls, path: str | os.PathLike) -> Trainable:
         return cls.from_state_dict(th.load(path, weights_only=True))

@@ -11,9 +11,10 @@ algorithm, the training steps and seed, the command that trained it and its eval
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import yaml
 
@@ -55,8 +56,9 @@ def export(models: Mapping[str, Any], out: str | Path, meta: Mapping[str, Any]) 
     for agent, model in models.items():
         policy = model.policy
         trained = policy.optimizer
-        policy.optimizer = policy.optimizer_class(policy.parameters(), lr=trained.param_groups[0]["lr"],
-                                                  **policy.optimizer_kwargs)
+        policy.optimizer = policy.optimizer_class(
+            policy.parameters(), lr=trained.param_groups[0]["lr"], **policy.optimizer_kwargs
+        )
         try:
             model.save(out / f"{agent}.zip")
         finally:

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 from marl_lookahead.envs.mamujoco.scenarios import Scenario
 
@@ -57,9 +58,7 @@ def custom_factorization(
             f"agent_factorization['partition'] must give each actuated joint to exactly one agent and "
             f"every agent at least one joint; missing: {missing}, repeated: {repeated}; joints: {list(actuated)}"
         )
-    edges = (
-        _label_lists(value["edges"], labels, "agent_factorization['edges']") if "edges" in value else scenario.edges
-    )
+    edges = _label_lists(value["edges"], labels, "agent_factorization['edges']") if "edges" in value else scenario.edges
     global_labels = [node.label for node in scenario.globals]
     if "globals" in value:
         globals_ = _label_lists([value["globals"]], global_labels, "agent_factorization['globals']")[0]
@@ -70,8 +69,10 @@ def custom_factorization(
 
 def _label_lists(value: Any, allowed: Sequence[str], name: str) -> tuple[tuple[str, ...], ...]:
     """A list of lists of labels, each label one of ``allowed``."""
-    if isinstance(value, str) or not isinstance(value, Sequence) or any(
-        isinstance(entry, str) or not isinstance(entry, Sequence) for entry in value
+    if (
+        isinstance(value, str)
+        or not isinstance(value, Sequence)
+        or any(isinstance(entry, str) or not isinstance(entry, Sequence) for entry in value)
     ):
         raise ValueError(f"{name} must be a list of lists of node labels, got {value!r}; labels: {list(allowed)}")
     unknown = [label for entry in value for label in entry if label not in allowed]

@@ -48,8 +48,16 @@ def coupled_xml() -> str:
             twin_motor.set("joint", f"{motor.get('joint')}{i}")
             actuators.append(twin_motor)
     tendon = ET.Element("tendon")
-    spatial = ET.SubElement(tendon, "spatial", name="tendon0", width="0.05", rgba=".95 .3 .3 1",
-                            limited="true", range="1.5 3.5", stiffness="0.1")
+    spatial = ET.SubElement(
+        tendon,
+        "spatial",
+        name="tendon0",
+        width="0.05",
+        rgba=".95 .3 .3 1",
+        limited="true",
+        range="1.5 3.5",
+        stiffness="0.1",
+    )
     for site in ("t0", "t1"):
         ET.SubElement(spatial, "site", site=site)
     root.insert(list(root).index(actuators), tendon)
@@ -76,14 +84,26 @@ class CoupledHalfCheetahEnv(MujocoEnv, EzPickle):
         default_camera_config: dict[str, float] | None = None,
         **kwargs,
     ):
-        EzPickle.__init__(self, frame_skip, forward_reward_weight, ctrl_cost_weight, reset_noise_scale,
-                          default_camera_config, **kwargs)
+        EzPickle.__init__(
+            self,
+            frame_skip,
+            forward_reward_weight,
+            ctrl_cost_weight,
+            reset_noise_scale,
+            default_camera_config,
+            **kwargs,
+        )
         self._forward_reward_weight = forward_reward_weight
         self._ctrl_cost_weight = ctrl_cost_weight
         self._reset_noise_scale = reset_noise_scale
-        MujocoEnv.__init__(self, cached_xml("coupled_half_cheetah", coupled_xml()), frame_skip,
-                           observation_space=None,
-                           default_camera_config=default_camera_config or {"distance": 4.0}, **kwargs)
+        MujocoEnv.__init__(
+            self,
+            cached_xml("coupled_half_cheetah", coupled_xml()),
+            frame_skip,
+            observation_space=None,
+            default_camera_config=default_camera_config or {"distance": 4.0},
+            **kwargs,
+        )
         index = ModelIndex(self.model)
         self._root_x = [index.qpos("rootx0")[0], index.qpos("rootx1")[0]]
         self.observation_quantities = self._layout(index)
@@ -109,8 +129,7 @@ class CoupledHalfCheetahEnv(MujocoEnv, EzPickle):
         self.do_simulation(action, self.frame_skip)
         x_velocity = (self.data.qpos[self._root_x] - x_before) / self.dt
         half = len(action) // 2
-        ctrl_costs = [self._ctrl_cost_weight * float(np.square(part).sum())
-                      for part in (action[:half], action[half:])]
+        ctrl_costs = [self._ctrl_cost_weight * float(np.square(part).sum()) for part in (action[:half], action[half:])]
         forward_reward = self._forward_reward_weight * (x_velocity[0] + x_velocity[1]) / 2.0
         reward = forward_reward - (ctrl_costs[0] + ctrl_costs[1]) / 2.0
         info = {

@@ -9,7 +9,8 @@ from __future__ import annotations
 import contextlib
 import math
 import warnings
-from typing import Any, Iterator
+from collections.abc import Iterator
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -79,7 +80,8 @@ class MaMuJoCoEnv(ParallelEnv):
             spec.local_categories if local_categories is None else local_categories, allowed, agent_obsk
         )
         global_ = arguments.category_list(
-            DEFAULT_GLOBAL_CATEGORIES if global_categories is None else global_categories, allowed,
+            DEFAULT_GLOBAL_CATEGORIES if global_categories is None else global_categories,
+            allowed,
             "global_categories",
         )
         try:
@@ -117,8 +119,12 @@ class MaMuJoCoEnv(ParallelEnv):
             for agent, labels in zip(self.possible_agents, partition):
                 depths = nodes_by_depth(labels, edges, agent_obsk, order)
                 wanted[agent] = observation_quantities(
-                    [[nodes[label] for label in depth] for depth in depths], local, global_nodes, global_,
-                    index, spec.clips,
+                    [[nodes[label] for label in depth] for depth in depths],
+                    local,
+                    global_nodes,
+                    global_,
+                    index,
+                    spec.clips,
                 )
         layout = spec.layout(base, index)
         self._setup_state(layout, wanted, spec.rule(base, layout) if spec.rule is not None else None)
@@ -352,9 +358,30 @@ def _mujoco_warnings_as_python_warnings() -> Iterator[None]:
 
 # mjData fields computed by the forward pass that rewards and observations read between steps.
 _DERIVED_FIELDS = (
-    "xpos", "xquat", "xmat", "xipos", "ximat", "xanchor", "xaxis", "geom_xpos", "geom_xmat", "site_xpos",
-    "site_xmat", "subtree_com", "cinert", "cdof", "cvel", "cacc", "cfrc_int", "cfrc_ext", "qfrc_actuator",
-    "actuator_force", "actuator_length", "actuator_velocity", "ten_length", "sensordata",
+    "xpos",
+    "xquat",
+    "xmat",
+    "xipos",
+    "ximat",
+    "xanchor",
+    "xaxis",
+    "geom_xpos",
+    "geom_xmat",
+    "site_xpos",
+    "site_xmat",
+    "subtree_com",
+    "cinert",
+    "cdof",
+    "cvel",
+    "cacc",
+    "cfrc_int",
+    "cfrc_ext",
+    "qfrc_actuator",
+    "actuator_force",
+    "actuator_length",
+    "actuator_velocity",
+    "ten_length",
+    "sensordata",
 )
 
 

@@ -8,8 +8,8 @@ categories. Per-body categories (``cinert``, ``cvel``, ``cfrc_ext``) list each b
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Mapping, Sequence
 
 from marl_lookahead.envs.mamujoco.quantities import BODY_FIELD_WIDTH, ModelIndex, Quantity
 
@@ -57,10 +57,7 @@ def observation_quantities(
     """An agent's observation as quantities: local part (depth by depth, node by node, category by
     category), then the global part (category by category, node by node)."""
     local = [
-        (node, category)
-        for depth, nodes in enumerate(depths)
-        for node in nodes
-        for category in local_categories[depth]
+        (node, category) for depth, nodes in enumerate(depths) for node in nodes for category in local_categories[depth]
     ]
     global_ = [(node, category) for category in global_categories for node in global_nodes]
     return _section(local, index, clips) + _section(global_, index, clips)

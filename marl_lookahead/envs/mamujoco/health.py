@@ -10,8 +10,8 @@ observation holds: x and y are not in it). Envs that never terminate, or built w
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv

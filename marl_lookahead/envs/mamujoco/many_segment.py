@@ -50,8 +50,16 @@ def swimmer_xml(n_segments: int) -> str:
         sign = 1 if i == 0 or last else (-1) ** (i + 1)
         body = ET.SubElement(parent, "body", name="back" if last and i else f"mid{i}", pos=position)
         ET.SubElement(body, "geom", density="1000", fromto="0 0 0 -1 0 0", size="0.1", type="capsule")
-        ET.SubElement(body, "joint", axis=f"0 0 {sign}", limited="true", name=f"rot{i}", pos="0 0 0",
-                      range="-100 100", type="hinge")
+        ET.SubElement(
+            body,
+            "joint",
+            axis=f"0 0 {sign}",
+            limited="true",
+            name=f"rot{i}",
+            pos="0 0 0",
+            range="-100 100",
+            type="hinge",
+        )
         ET.SubElement(actuators, "motor", ctrllimited="true", ctrlrange="-1 1", gear="150.0", joint=f"rot{i}")
         parent, position = body, "-1 0 0"
     return ET.tostring(root, encoding="unicode")
@@ -69,8 +77,17 @@ def ant_xml(n_segments: int) -> str:
         if s == 0:
             torso = ET.SubElement(world, "body", name="torso_0", pos="0 0 0.75")
             ET.SubElement(torso, "camera", name="track", mode="trackcom", pos="0 -3 0.3", xyaxes="1 0 0 0 0 1")
-            ET.SubElement(torso, "joint", armature="0", damping="0", limited="false", margin="0.01",
-                          name="root", pos="0 0 0", type="free")
+            ET.SubElement(
+                torso,
+                "joint",
+                armature="0",
+                damping="0",
+                limited="false",
+                margin="0.01",
+                name="root",
+                pos="0 0 0",
+                type="free",
+            )
         else:
             torso = ET.SubElement(parent, "body", name=f"torso_{s}", pos="-1 0 0")
             ET.SubElement(torso, "geom", density="100", fromto="1 0 0 0 0 0", size="0.1", type="capsule")
@@ -85,6 +102,7 @@ def ant_xml(n_segments: int) -> str:
 
 def _add_leg(torso: ET.Element, suffix: str, aux: tuple, vector: tuple, ankle_axis: str, ankle_range: str) -> None:
     """A leg: a strut to the hip, a hinged thigh along ``vector``, then a hinged foot twice as long."""
+
     def point(xy: tuple, scale: float = 1.0) -> str:
         return f"{xy[0] * scale:g} {xy[1] * scale:g} 0"
 

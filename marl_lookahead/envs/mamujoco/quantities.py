@@ -9,8 +9,8 @@ single-agent observation and reads the rest (the "extras") itself each step with
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import mujoco
 import numpy as np

@@ -14,7 +14,7 @@ values (``cfrc_ext`` flattened to ``(B, nbody * 6)`` etc.).
 from __future__ import annotations
 
 import types
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
@@ -104,8 +104,12 @@ class Hopper(BatchedRobot):
         survive = _healthy_reward(env, healthy)
         ctrl = env._ctrl_cost_weight * square_sum(action)
         info = {
-            "x_position": x, "z_distance_from_origin": qpos[:, 1] - env.init_qpos[1], "x_velocity": x_velocity,
-            "reward_forward": forward, "reward_ctrl": -ctrl, "reward_survive": survive,
+            "x_position": x,
+            "z_distance_from_origin": qpos[:, 1] - env.init_qpos[1],
+            "x_velocity": x_velocity,
+            "reward_forward": forward,
+            "reward_ctrl": -ctrl,
+            "reward_survive": survive,
         }
         return (forward + survive) - ctrl, _terminated(env, healthy), info
 
@@ -137,9 +141,15 @@ class Ant(BatchedRobot):
         low, high = env._contact_force_range
         contact = env._contact_cost_weight * square_sum(np.clip(fields["cfrc_ext"], low, high))
         info = {
-            "x_position": qpos[:, 0].copy(), "y_position": qpos[:, 1].copy(),
-            "distance_from_origin": norms(qpos[:, 0:2]), "x_velocity": velocity[:, 0], "y_velocity": velocity[:, 1],
-            "reward_forward": forward, "reward_ctrl": -ctrl, "reward_contact": -contact, "reward_survive": survive,
+            "x_position": qpos[:, 0].copy(),
+            "y_position": qpos[:, 1].copy(),
+            "distance_from_origin": norms(qpos[:, 0:2]),
+            "x_velocity": velocity[:, 0],
+            "y_velocity": velocity[:, 1],
+            "reward_forward": forward,
+            "reward_ctrl": -ctrl,
+            "reward_contact": -contact,
+            "reward_survive": survive,
         }
         return (forward + survive) - (ctrl + contact), _terminated(env, healthy), info
 
@@ -154,8 +164,12 @@ class Swimmer(BatchedRobot):
         forward = env._forward_reward_weight * velocity[:, 0]
         ctrl = env._ctrl_cost_weight * square_sum(action)
         info = {
-            "x_position": xy[:, 0], "y_position": xy[:, 1], "distance_from_origin": norms(xy),
-            "x_velocity": velocity[:, 0], "y_velocity": velocity[:, 1], "reward_forward": forward,
+            "x_position": xy[:, 0],
+            "y_position": xy[:, 1],
+            "distance_from_origin": norms(xy),
+            "x_velocity": velocity[:, 0],
+            "y_velocity": velocity[:, 1],
+            "reward_forward": forward,
             "reward_ctrl": -ctrl,
         }
         return forward - ctrl, self._no_termination(fields), info
@@ -190,9 +204,16 @@ class Humanoid(BatchedRobot):
         ctrl = env._ctrl_cost_weight * square_sum(fields["ctrl"])
         contact = np.clip(env._contact_cost_weight * square_sum(fields["cfrc_ext"]), *env._contact_cost_range)
         info = {
-            "x_position": qpos[:, 0].copy(), "y_position": qpos[:, 1].copy(), **_tendon_info(fields),
-            "distance_from_origin": norms(qpos[:, 0:2]), "x_velocity": velocity[:, 0], "y_velocity": velocity[:, 1],
-            "reward_survive": survive, "reward_forward": forward, "reward_ctrl": -ctrl, "reward_contact": -contact,
+            "x_position": qpos[:, 0].copy(),
+            "y_position": qpos[:, 1].copy(),
+            **_tendon_info(fields),
+            "distance_from_origin": norms(qpos[:, 0:2]),
+            "x_velocity": velocity[:, 0],
+            "y_velocity": velocity[:, 1],
+            "reward_survive": survive,
+            "reward_forward": forward,
+            "reward_ctrl": -ctrl,
+            "reward_contact": -contact,
         }
         return (forward + survive) - (ctrl + contact), _terminated(env, healthy), info
 
@@ -209,9 +230,13 @@ class HumanoidStandup(BatchedRobot):
         ctrl = env._ctrl_cost_weight * square_sum(fields["ctrl"])
         impact = np.clip(env._impact_cost_weight * square_sum(fields["cfrc_ext"]), *env._impact_cost_range)
         info = {
-            "x_position": qpos[:, 0].copy(), "y_position": qpos[:, 1].copy(),
-            "z_distance_from_origin": qpos[:, 2] - env.init_qpos[2], **_tendon_info(fields),
-            "reward_linup": uph, "reward_quadctrl": -ctrl, "reward_impact": -impact,
+            "x_position": qpos[:, 0].copy(),
+            "y_position": qpos[:, 1].copy(),
+            "z_distance_from_origin": qpos[:, 2] - env.init_qpos[2],
+            **_tendon_info(fields),
+            "reward_linup": uph,
+            "reward_quadctrl": -ctrl,
+            "reward_impact": -impact,
         }
         return uph - ctrl - impact + 1, self._no_termination(fields), info
 
@@ -259,23 +284,41 @@ class CoupledHalfCheetah(BatchedRobot):
         ctrl = [env._ctrl_cost_weight * square_sum(part) for part in (action[:, :half], action[:, half:])]
         forward = env._forward_reward_weight * (velocity[:, 0] + velocity[:, 1]) / 2.0
         info = {
-            "x_position1": x[:, 0], "x_position2": x[:, 1], "x_velocity1": velocity[:, 0],
-            "x_velocity2": velocity[:, 1], "reward_run": forward, "reward_ctrl1": ctrl[0], "reward_ctrl2": ctrl[1],
+            "x_position1": x[:, 0],
+            "x_position2": x[:, 1],
+            "x_velocity1": velocity[:, 0],
+            "x_velocity2": velocity[:, 1],
+            "reward_run": forward,
+            "reward_ctrl1": ctrl[0],
+            "reward_ctrl2": ctrl[1],
         }
         return forward - (ctrl[0] + ctrl[1]) / 2.0, self._no_termination(fields), info
 
 
 def _robots() -> dict[type, Callable[[MujocoEnv], BatchedRobot]]:
     from gymnasium.envs.mujoco import (
-        ant_v5, half_cheetah_v5, hopper_v5, humanoid_v5, humanoidstandup_v5, pusher_v5, reacher_v5, swimmer_v5,
+        ant_v5,
+        half_cheetah_v5,
+        hopper_v5,
+        humanoid_v5,
+        humanoidstandup_v5,
+        pusher_v5,
+        reacher_v5,
+        swimmer_v5,
         walker2d_v5,
     )
 
     return {
-        half_cheetah_v5.HalfCheetahEnv: HalfCheetah, ant_v5.AntEnv: Ant, hopper_v5.HopperEnv: Hopper,
-        walker2d_v5.Walker2dEnv: Walker2d, humanoid_v5.HumanoidEnv: Humanoid,
-        humanoidstandup_v5.HumanoidStandupEnv: HumanoidStandup, swimmer_v5.SwimmerEnv: Swimmer,
-        reacher_v5.ReacherEnv: Reacher, pusher_v5.PusherEnv: Pusher, CoupledHalfCheetahEnv: CoupledHalfCheetah,
+        half_cheetah_v5.HalfCheetahEnv: HalfCheetah,
+        ant_v5.AntEnv: Ant,
+        hopper_v5.HopperEnv: Hopper,
+        walker2d_v5.Walker2dEnv: Walker2d,
+        humanoid_v5.HumanoidEnv: Humanoid,
+        humanoidstandup_v5.HumanoidStandupEnv: HumanoidStandup,
+        swimmer_v5.SwimmerEnv: Swimmer,
+        reacher_v5.ReacherEnv: Reacher,
+        pusher_v5.PusherEnv: Pusher,
+        CoupledHalfCheetahEnv: CoupledHalfCheetah,
     }
 
 

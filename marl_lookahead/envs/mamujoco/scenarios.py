@@ -23,8 +23,9 @@ from __future__ import annotations
 
 import functools
 import re
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import gymnasium
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
@@ -145,8 +146,13 @@ def _coupled(render_mode: str | None = None, **kwargs: Any) -> tuple[MujocoEnv, 
 # --- fixed scenarios ----------------------------------------------------------------------------
 
 _CHEETAH_LEG_JOINTS = CHEETAH_JOINTS[3:]  # bthigh, bshin, bfoot, fthigh, fshin, ffoot
-_CHEETAH_EDGES = (("bfoot", "bshin"), ("bshin", "bthigh"), ("bthigh", "fthigh"), ("fthigh", "fshin"),
-                  ("fshin", "ffoot"))
+_CHEETAH_EDGES = (
+    ("bfoot", "bshin"),
+    ("bshin", "bthigh"),
+    ("bthigh", "fthigh"),
+    ("fthigh", "fshin"),
+    ("fshin", "ffoot"),
+)
 
 HALF_CHEETAH = Scenario(
     name="HalfCheetah",
@@ -162,10 +168,14 @@ HALF_CHEETAH = Scenario(
 )
 
 _ANT_BODIES = {  # mamujoco_v1's bodies per joint (the ankle bodies have no names)
-    "hip_1": ("torso", "front_left_leg"), "ankle_1": ("front_left_leg", "aux_1", 4),
-    "hip_2": ("torso", "front_right_leg"), "ankle_2": ("front_right_leg", "aux_2", 7),
-    "hip_3": ("torso", "back_leg"), "ankle_3": ("back_leg", "aux_3", 10),
-    "hip_4": ("torso", "right_back_leg"), "ankle_4": ("right_back_leg", "aux_4", 13),
+    "hip_1": ("torso", "front_left_leg"),
+    "ankle_1": ("front_left_leg", "aux_1", 4),
+    "hip_2": ("torso", "front_right_leg"),
+    "ankle_2": ("front_right_leg", "aux_2", 7),
+    "hip_3": ("torso", "back_leg"),
+    "ankle_3": ("back_leg", "aux_3", 10),
+    "hip_4": ("torso", "right_back_leg"),
+    "ankle_4": ("right_back_leg", "aux_4", 13),
 }
 # mamujoco_v1 clips every per-body quantity of the ant legs to [-1, 1].
 _ANT_CLIPS = {"cinert": _UNIT, "cvel": _UNIT, "cfrc_ext": _UNIT}
@@ -174,8 +184,13 @@ _ANT_CATEGORIES = (("qpos", "qvel", "cfrc_ext"), ("qpos",))
 ANT = Scenario(
     name="Ant",
     nodes=tuple(Node(j, j, bodies) for j, bodies in _ANT_BODIES.items()),
-    edges=(("ankle_4", "hip_4"), ("ankle_1", "hip_1"), ("ankle_2", "hip_2"), ("ankle_3", "hip_3"),
-           ("hip_4", "hip_1", "hip_2", "hip_3")),
+    edges=(
+        ("ankle_4", "hip_4"),
+        ("ankle_1", "hip_1"),
+        ("ankle_2", "hip_2"),
+        ("ankle_3", "hip_3"),
+        ("hip_4", "hip_1", "hip_2", "hip_3"),
+    ),
     globals=(Node("root", "root"),),
     partitions={
         "2x4": (("hip_1", "ankle_1", "hip_2", "ankle_2"), ("hip_3", "ankle_3", "hip_4", "ankle_4")),
@@ -201,22 +216,29 @@ HOPPER = Scenario(
     clips={"qvel": (-10.0, 10.0)},  # mamujoco_v1 observes Hopper's velocities clipped, like Hopper-v5
 )
 
-_WALKER_JOINTS = ("thigh_joint", "leg_joint", "foot_joint", "thigh_left_joint", "leg_left_joint",
-                  "foot_left_joint")
+_WALKER_JOINTS = ("thigh_joint", "leg_joint", "foot_joint", "thigh_left_joint", "leg_left_joint", "foot_left_joint")
 
 WALKER2D = Scenario(
     name="Walker2d",
     nodes=tuple(Node(j, j) for j in _WALKER_JOINTS),
-    edges=(("foot_joint", "leg_joint"), ("leg_joint", "thigh_joint"), ("foot_left_joint", "leg_left_joint"),
-           ("leg_left_joint", "thigh_left_joint"), ("thigh_joint", "thigh_left_joint")),
+    edges=(
+        ("foot_joint", "leg_joint"),
+        ("leg_joint", "thigh_joint"),
+        ("foot_left_joint", "leg_left_joint"),
+        ("leg_left_joint", "thigh_left_joint"),
+        ("thigh_joint", "thigh_left_joint"),
+    ),
     globals=_planar_root(),
     partitions={
-        "2x3": (("foot_joint", "leg_joint", "thigh_joint"),
-                ("foot_left_joint", "leg_left_joint", "thigh_left_joint")),
-        "3x2": (("foot_joint", "leg_joint"), ("thigh_joint", "foot_left_joint"),
-                ("leg_left_joint", "thigh_left_joint")),
-        "6x1": _singletons(("foot_joint", "leg_joint", "thigh_joint", "foot_left_joint", "leg_left_joint",
-                            "thigh_left_joint")),
+        "2x3": (("foot_joint", "leg_joint", "thigh_joint"), ("foot_left_joint", "leg_left_joint", "thigh_left_joint")),
+        "3x2": (
+            ("foot_joint", "leg_joint"),
+            ("thigh_joint", "foot_left_joint"),
+            ("leg_left_joint", "thigh_left_joint"),
+        ),
+        "6x1": _singletons(
+            ("foot_joint", "leg_joint", "thigh_joint", "foot_left_joint", "leg_left_joint", "thigh_left_joint")
+        ),
     },
     make_env=_gymnasium("Walker2d-v5"),
     layout=_CLIPPED_VELOCITY_LAYOUT,  # while mamujoco_v1 observes Walker2d's raw velocities
@@ -224,12 +246,17 @@ WALKER2D = Scenario(
 )
 
 _HUMANOID_BODIES = {
-    "abdomen_y": ("torso", "lwaist", "pelvis"), "abdomen_z": ("torso", "lwaist", "pelvis"),
+    "abdomen_y": ("torso", "lwaist", "pelvis"),
+    "abdomen_z": ("torso", "lwaist", "pelvis"),
     "abdomen_x": ("pelvis", "right_thigh", "left_thigh"),
-    "right_hip_x": ("right_thigh", "right_shin"), "right_hip_z": ("right_thigh", "right_shin"),
-    "right_hip_y": ("right_thigh", "right_shin"), "right_knee": ("right_shin", "right_foot"),
-    "left_hip_x": ("left_thigh", "left_shin"), "left_hip_z": ("left_thigh", "left_shin"),
-    "left_hip_y": ("left_thigh", "left_shin"), "left_knee": ("left_shin", "left_foot"),
+    "right_hip_x": ("right_thigh", "right_shin"),
+    "right_hip_z": ("right_thigh", "right_shin"),
+    "right_hip_y": ("right_thigh", "right_shin"),
+    "right_knee": ("right_shin", "right_foot"),
+    "left_hip_x": ("left_thigh", "left_shin"),
+    "left_hip_z": ("left_thigh", "left_shin"),
+    "left_hip_y": ("left_thigh", "left_shin"),
+    "left_knee": ("left_shin", "left_foot"),
     "right_shoulder1": ("torso", "right_upper_arm", "right_lower_arm"),
     "right_shoulder2": ("torso", "right_upper_arm", "right_lower_arm"),
     "right_elbow": ("right_lower_arm",),
@@ -238,10 +265,24 @@ _HUMANOID_BODIES = {
     "left_elbow": ("left_lower_arm",),
 }
 _ABDOMEN = ("abdomen_x", "abdomen_y", "abdomen_z")
-_UPPER_BODY = _ABDOMEN + ("right_shoulder1", "right_shoulder2", "right_elbow", "left_shoulder1",
-                          "left_shoulder2", "left_elbow")
-_LOWER_BODY = ("right_hip_x", "right_hip_y", "right_hip_z", "right_knee", "left_hip_x", "left_hip_y",
-               "left_hip_z", "left_knee")
+_UPPER_BODY = _ABDOMEN + (
+    "right_shoulder1",
+    "right_shoulder2",
+    "right_elbow",
+    "left_shoulder1",
+    "left_shoulder2",
+    "left_elbow",
+)
+_LOWER_BODY = (
+    "right_hip_x",
+    "right_hip_y",
+    "right_hip_z",
+    "right_knee",
+    "left_hip_x",
+    "left_hip_y",
+    "left_hip_z",
+    "left_knee",
+)
 
 
 def _humanoid(name: str, env_id: str, rule: Rule | None) -> Scenario:
@@ -296,12 +337,18 @@ REACHER = Scenario(
     name="Reacher",
     nodes=(
         Node("joint0", "joint0", ("body0", "body1"), custom={"qpos": _sin_cos("joint0")}),
-        Node("joint1", "joint1", ("body1", "fingertip"),
-             custom={"qpos": _sin_cos("joint1"), "fingertip_dist": _body_offset("fingertip", "target")}),
+        Node(
+            "joint1",
+            "joint1",
+            ("body1", "fingertip"),
+            custom={"qpos": _sin_cos("joint1"), "fingertip_dist": _body_offset("fingertip", "target")},
+        ),
     ),
     edges=(("joint0", "joint1"),),
-    globals=(Node("target_x", "target_x", custom={"qvel": _hidden}),
-             Node("target_y", "target_y", custom={"qvel": _hidden})),
+    globals=(
+        Node("target_x", "target_x", custom={"qvel": _hidden}),
+        Node("target_y", "target_y", custom={"qvel": _hidden}),
+    ),
     partitions={"2x1": (("joint0",), ("joint1",))},
     make_env=_gymnasium("Reacher-v5"),
     layout=layouts.reacher_layout,
@@ -309,22 +356,39 @@ REACHER = Scenario(
     extra_categories=("fingertip_dist",),
 )
 
-_PUSHER_JOINTS = ("r_shoulder_pan_joint", "r_shoulder_lift_joint", "r_upper_arm_roll_joint",
-                  "r_elbow_flex_joint", "r_forearm_roll_joint", "r_wrist_flex_joint", "r_wrist_roll_joint")
+_PUSHER_JOINTS = (
+    "r_shoulder_pan_joint",
+    "r_shoulder_lift_joint",
+    "r_upper_arm_roll_joint",
+    "r_elbow_flex_joint",
+    "r_forearm_roll_joint",
+    "r_wrist_flex_joint",
+    "r_wrist_roll_joint",
+)
 
 PUSHER = Scenario(
     name="Pusher",
     nodes=tuple(Node(j, j) for j in _PUSHER_JOINTS),
     edges=_chain(_PUSHER_JOINTS),
-    globals=tuple(Node(body, custom={"qpos": _body_position(body), "qvel": _hidden})
-                  for body in ("tips_arm", "object", "goal")),
+    globals=tuple(
+        Node(body, custom={"qpos": _body_position(body), "qvel": _hidden}) for body in ("tips_arm", "object", "goal")
+    ),
     partitions={"3p": (_PUSHER_JOINTS[:3], _PUSHER_JOINTS[3:4], _PUSHER_JOINTS[4:])},
     make_env=_gymnasium("Pusher-v5"),
     layout=layouts.pusher_layout,
     # mamujoco_v1 labels both shoulder joints "r_wrist_roll_joint"; this order reproduces its sort.
-    order=("r_elbow_flex_joint", "r_forearm_roll_joint", "r_upper_arm_roll_joint", "r_wrist_flex_joint",
-           "r_shoulder_pan_joint", "r_shoulder_lift_joint", "r_wrist_roll_joint",
-           "tips_arm", "object", "goal"),
+    order=(
+        "r_elbow_flex_joint",
+        "r_forearm_roll_joint",
+        "r_upper_arm_roll_joint",
+        "r_wrist_flex_joint",
+        "r_shoulder_pan_joint",
+        "r_shoulder_lift_joint",
+        "r_wrist_roll_joint",
+        "tips_arm",
+        "object",
+        "goal",
+    ),
 )
 
 _TENDON = {name: _tendon(name) for name in ("ten_J", "ten_length", "ten_velocity")}
@@ -332,9 +396,7 @@ _TENDON = {name: _tendon(name) for name in ("ten_J", "ten_length", "ten_velocity
 COUPLED_HALF_CHEETAH = Scenario(
     name="CoupledHalfCheetah",
     nodes=tuple(
-        Node(f"{j}{i}", f"{j}{i}", custom=_TENDON if j == "bthigh" else {})
-        for i in (0, 1)
-        for j in _CHEETAH_LEG_JOINTS
+        Node(f"{j}{i}", f"{j}{i}", custom=_TENDON if j == "bthigh" else {}) for i in (0, 1) for j in _CHEETAH_LEG_JOINTS
     ),
     edges=tuple((f"{a}{i}", f"{b}{i}") for i in (0, 1) for a, b in _CHEETAH_EDGES),
     globals=_planar_root("0", "xyz") + _planar_root("1", "xyz"),
@@ -347,8 +409,18 @@ COUPLED_HALF_CHEETAH = Scenario(
 
 FIXED_SCENARIOS = {
     s.name: s
-    for s in (HALF_CHEETAH, ANT, HOPPER, WALKER2D, HUMANOID, HUMANOID_STANDUP, SWIMMER, REACHER, PUSHER,
-              COUPLED_HALF_CHEETAH)
+    for s in (
+        HALF_CHEETAH,
+        ANT,
+        HOPPER,
+        WALKER2D,
+        HUMANOID,
+        HUMANOID_STANDUP,
+        SWIMMER,
+        REACHER,
+        PUSHER,
+        COUPLED_HALF_CHEETAH,
+    )
 }
 
 # --- many-segment scenarios ---------------------------------------------------------------------
@@ -379,8 +451,10 @@ def many_segment_ant(n_agents: int, segments_per_agent: int) -> Scenario:
     nodes, edges = [], []
     for s in range(n_segments):
         for leg in (1, 2):
-            nodes += [Node(f"hip{leg}_{s}", f"hip{leg}_{s}", (f"torso_{s}", f"leg{leg}_{s}")),
-                      Node(f"ankle{leg}_{s}", f"ankle{leg}_{s}", (f"leg{leg}_{s}", f"aux{leg}_{s}", f"foot{leg}_{s}"))]
+            nodes += [
+                Node(f"hip{leg}_{s}", f"hip{leg}_{s}", (f"torso_{s}", f"leg{leg}_{s}")),
+                Node(f"ankle{leg}_{s}", f"ankle{leg}_{s}", (f"leg{leg}_{s}", f"aux{leg}_{s}", f"foot{leg}_{s}")),
+            ]
             edges.append((f"ankle{leg}_{s}", f"hip{leg}_{s}"))
         edges.append((f"hip1_{s}", f"hip2_{s}"))
         if s:

@@ -44,15 +44,25 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
     backend = "native"
     has_action_masks = False
 
-    def __init__(self, n_envs: int, scenario: str, agent_conf: str | None = None, seed: int | None = None, *,
-                 on_non_finite: str = "ignore", n_threads: int = 1, **env_kwargs: Any) -> None:
+    def __init__(
+        self,
+        n_envs: int,
+        scenario: str,
+        agent_conf: str | None = None,
+        seed: int | None = None,
+        *,
+        on_non_finite: str = "ignore",
+        n_threads: int = 1,
+        **env_kwargs: Any,
+    ) -> None:
         if not isinstance(n_envs, (int, np.integer)) or isinstance(n_envs, bool) or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
         if on_non_finite not in ON_NON_FINITE:
             raise ValueError(f"on_non_finite must be one of {ON_NON_FINITE}, got {on_non_finite!r}")
         if not isinstance(n_threads, (int, np.integer)) or isinstance(n_threads, bool) or n_threads < 1:
-            raise ValueError(f"n_threads must be a positive integer (1: step the copies in this thread), "
-                             f"got {n_threads!r}")
+            raise ValueError(
+                f"n_threads must be a positive integer (1: step the copies in this thread), got {n_threads!r}"
+            )
         self.envs = [MaMuJoCoEnv(scenario, agent_conf, **env_kwargs) for _ in range(int(n_envs))]
         probe = self.envs[0]
         self.robot = batched_robot(probe.single_agent_env)
@@ -99,8 +109,11 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         mask = self._count(bad)
         if bad and self.on_non_finite != "ignore":
             self._raise_non_finite(bad, "reset")
-        return obs, {**_batched({}, np.zeros(self.num_envs, bool), dict(enumerate(infos)), self.num_envs),
-                     "state": state, "non_finite": mask}
+        return obs, {
+            **_batched({}, np.zeros(self.num_envs, bool), dict(enumerate(infos)), self.num_envs),
+            "state": state,
+            "non_finite": mask,
+        }
 
     def step(self, actions: dict[str, np.ndarray]):
         if self._state is None:
@@ -119,8 +132,11 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         reset_infos = {int(i): self._reset_copy(int(i)) for i in np.flatnonzero(done)} if ended else {}
         obs, state = self._observations(self._state), self._state.copy()  # new gathers: own arrays
         # observations are gathers of the state (plus one-hot ids): a finite state means finite ones
-        finite = (np.isfinite(rewards).all() and np.isfinite(final_state).all()
-                  and (not reset_infos or np.isfinite(state).all()))
+        finite = (
+            np.isfinite(rewards).all()
+            and np.isfinite(final_state).all()
+            and (not reset_infos or np.isfinite(state).all())
+        )
         bad = {} if finite else self._non_finite(obs, state, (rewards, final_obs, final_state, done))
         mask = self._count(bad) if bad else np.zeros(self.num_envs, dtype=bool)
         if bad and self.on_non_finite == "raise":
@@ -140,8 +156,14 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
                 array[mask] = np.nan_to_num(array[mask], nan=0.0, posinf=0.0, neginf=0.0)
             terminated[mask], truncated[mask] = False, True
             done = terminated | truncated
-        info.update(state=state, final_obs=final_obs, final_state=final_state, done=done, non_finite=mask,
-                    episode_success=np.full(self.num_envs, np.nan))
+        info.update(
+            state=state,
+            final_obs=final_obs,
+            final_state=final_state,
+            done=done,
+            non_finite=mask,
+            episode_success=np.full(self.num_envs, np.nan),
+        )
         return obs, rewards, terminated, truncated, info
 
     def get_env_states(self) -> list[dict[str, Any]]:
@@ -161,8 +183,9 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
             raise ValueError(f"snapshots must hold one entry per env ({self.num_envs}), got {len(snapshots)}")
         ended = [i for i, snapshot in enumerate(snapshots) if not snapshot.get("running", False)]
         if ended:
-            raise ValueError(f"snapshots {ended} are of envs between episodes; a vector env restores copies "
-                             "mid-episode only")
+            raise ValueError(
+                f"snapshots {ended} are of envs between episodes; a vector env restores copies mid-episode only"
+            )
         if self._state is None:
             self._state = np.zeros((self.num_envs, *self.state_space.shape))
         for i, (env, snapshot) in enumerate(zip(self.envs, snapshots)):
@@ -180,7 +203,7 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         for env in self.envs:
             env.close()
 
-    def __enter__(self) -> "MaMuJoCoVecEnv":
+    def __enter__(self) -> MaMuJoCoVecEnv:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -243,8 +266,10 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
 
     def _observations(self, state: np.ndarray) -> dict[str, np.ndarray]:
         if self._onehots is not None:
-            return {a: np.concatenate((state, np.broadcast_to(h, (len(state), h.size))), axis=1)
-                    for a, h in self._onehots.items()}
+            return {
+                a: np.concatenate((state, np.broadcast_to(h, (len(state), h.size))), axis=1)
+                for a, h in self._onehots.items()
+            }
         return {agent: state.take(index, axis=1) for agent, index in self._obs_index.items()}  # C order
 
 
@@ -264,8 +289,9 @@ def _masked(values: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, np.nda
     return out
 
 
-def _batched(step_info: dict[str, np.ndarray], done: np.ndarray, reset_infos: dict[int, dict[str, Any]],
-             n: int) -> dict[str, Any]:
+def _batched(
+    step_info: dict[str, np.ndarray], done: np.ndarray, reset_infos: dict[int, dict[str, Any]], n: int
+) -> dict[str, Any]:
     """``{"team": ..., "_team": all True}`` as gymnasium's same-step autoreset batches a shared info:
     the step's info where no episode ended, the new episode's reset info where one did."""
     team = _masked(step_info, ~done)

@@ -30,12 +30,22 @@ import numpy as np
 
 from marl_lookahead import optional
 
-MAPS = ("3m", "2s3z", "3s5z", "8m", "5m_vs_6m", "10m_vs_11m", "3s_vs_5z", "6h_vs_8z", "25m",
-        "27m_vs_30m", "3s5z_vs_3s6z")
+MAPS = (
+    "3m",
+    "2s3z",
+    "3s5z",
+    "8m",
+    "5m_vs_6m",
+    "10m_vs_11m",
+    "3s_vs_5z",
+    "6h_vs_8z",
+    "25m",
+    "27m_vs_30m",
+    "3s5z_vs_3s6z",
+)
 """The jaxmarl SMAX maps registered as ``smax/<map>-v0`` (fixed unit types and start positions)."""
 
-ENV_OPTIONS = ("max_steps", "enemy_shoots", "attack_mode", "see_enemy_actions", "walls_cause_death",
-               "won_battle_bonus")
+ENV_OPTIONS = ("max_steps", "enemy_shoots", "attack_mode", "see_enemy_actions", "walls_cause_death", "won_battle_bonus")
 """Keyword options passed on to jaxmarl's ``HeuristicEnemySMAX`` (defaults: jaxmarl's)."""
 
 MAX_SEED = 2**32
@@ -70,9 +80,13 @@ def import_jax():
             import jax.numpy as jnp
             from jaxmarl.environments.smax import HeuristicEnemySMAX, map_name_to_scenario
     except ImportError as error:
-        raise optional.IncompatiblePackageError("jaxmarl", "SMAX envs", versions["jaxmarl"],
-                                                optional.supported("jaxmarl"),
-                                                f"{type(error).__name__}: {error}") from error
+        raise optional.IncompatiblePackageError(
+            "jaxmarl",
+            "SMAX envs",
+            versions["jaxmarl"],
+            optional.supported("jaxmarl"),
+            f"{type(error).__name__}: {error}",
+        ) from error
     return jax, jnp, HeuristicEnemySMAX, map_name_to_scenario
 
 
@@ -169,7 +183,7 @@ class SMAXCore:
         obs, state, rewards, _, _ = self.env.step_env(step_key, state, joint)
         alive = state.state.unit_alive
         allies_dead = ~jnp.any(alive[: self.n_allies])
-        enemies_dead = ~jnp.any(alive[self.n_allies:])
+        enemies_dead = ~jnp.any(alive[self.n_allies :])
         terminated = allies_dead | enemies_dead
         return Transition(
             key=key,
@@ -220,7 +234,7 @@ class SMAXCore:
         parts, start = [], 0
         for shape in shapes:
             width = int(np.prod(shape))
-            parts.append(buffer[..., start: start + width].reshape(*lead, *shape))
+            parts.append(buffer[..., start : start + width].reshape(*lead, *shape))
             start += width
         flags = parts[-1]
         return HostStep(
@@ -255,7 +269,7 @@ class SMAXCore:
         return [self._jax.tree.map(lambda leaf: leaf[i], tree) for i in range(n)]  # noqa: B023 (called at once)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _cached_core(map_name: str, options: tuple[tuple[str, Any], ...]) -> SMAXCore:
     return SMAXCore(map_name, dict(options))
 

@@ -78,8 +78,7 @@ class SMAXEnv(ParallelEnv):
 
     def step(self, actions: dict[str, Any]):
         if self._needs_reset:
-            raise ValueError("SMAXEnv.step called before reset() or after the episode ended; "
-                             "call reset() first")
+            raise ValueError("SMAXEnv.step called before reset() or after the episode ended; call reset() first")
         joint = check_actions(actions, self.possible_agents, self._action_spaces)
         for i, agent in enumerate(self.possible_agents):
             if not self._view.masks[i, joint[agent]]:
@@ -98,8 +97,13 @@ class SMAXEnv(ParallelEnv):
                 info["success"] = bool(step.success)
             self.agents, self._needs_reset = [], True
         agents = self.possible_agents
-        return (obs, {a: reward for a in agents}, {a: terminated for a in agents},
-                {a: truncated for a in agents}, infos)
+        return (
+            obs,
+            {a: reward for a in agents},
+            {a: terminated for a in agents},
+            {a: truncated for a in agents},
+            infos,
+        )
 
     def state(self) -> np.ndarray:
         """The world state ``(S,)`` float32 (see the class docstring)."""
@@ -124,13 +128,13 @@ class SMAXEnv(ParallelEnv):
         units = states[:, : n_units * _unit_width(core)].reshape(len(states), n_units, _unit_width(core))
         alive = units[:, :, 0] > 0
         unit_type = np.clip(np.rint(states[:, -n_units + i]), 0, len(self._attack_ranges) - 1).astype(int)
-        offset = units[:, core.n_allies:, 1:3] - units[:, i: i + 1, 1:3]
+        offset = units[:, core.n_allies :, 1:3] - units[:, i : i + 1, 1:3]
         distance = np.sqrt(offset[..., 0] * offset[..., 0] + offset[..., 1] * offset[..., 1])
         in_range = distance < self._attack_ranges[unit_type][:, None]
         mask = np.zeros((len(states), core.n_actions), dtype=bool)
-        mask[:, :4] = alive[:, i: i + 1]
+        mask[:, :4] = alive[:, i : i + 1]
         mask[:, 4] = True
-        mask[:, 5:] = alive[:, i: i + 1] & alive[:, core.n_allies:] & in_range
+        mask[:, 5:] = alive[:, i : i + 1] & alive[:, core.n_allies :] & in_range
         return mask
 
     def get_env_state(self) -> dict[str, Any]:

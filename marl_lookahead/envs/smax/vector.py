@@ -37,8 +37,15 @@ class SMAXVecEnv(NonFiniteChecks):
     backend = "native"
     has_action_masks = True
 
-    def __init__(self, n_envs: int, map_name: str = "3m", seed: int | None = None, *,
-                 on_non_finite: str = "ignore", **options: Any) -> None:
+    def __init__(
+        self,
+        n_envs: int,
+        map_name: str = "3m",
+        seed: int | None = None,
+        *,
+        on_non_finite: str = "ignore",
+        **options: Any,
+    ) -> None:
         if not isinstance(n_envs, (int, np.integer)) or isinstance(n_envs, bool) or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
         if on_non_finite not in ON_NON_FINITE:
@@ -100,8 +107,15 @@ class SMAXVecEnv(NonFiniteChecks):
                 array[mask] = np.nan_to_num(array[mask], nan=0.0, posinf=0.0, neginf=0.0)
             terminated[mask], truncated[mask], episode_success[mask] = False, True, np.nan
             done = terminated | truncated
-        info = {"state": state, "final_obs": final_obs, "final_state": final_state, "done": done,
-                "non_finite": mask, "action_masks": self._masks(), "episode_success": episode_success}
+        info = {
+            "state": state,
+            "final_obs": final_obs,
+            "final_state": final_state,
+            "done": done,
+            "non_finite": mask,
+            "action_masks": self._masks(),
+            "episode_success": episode_success,
+        }
         return obs, rewards, terminated, truncated, info
 
     def get_env_states(self) -> list[dict[str, Any]]:
@@ -110,8 +124,10 @@ class SMAXVecEnv(NonFiniteChecks):
             raise ValueError("SMAXVecEnv.get_env_states called before reset()")
         keys, states = self._core.to_numpy((self._keys, self._states))
         per_copy = zip(self._core.unstack(keys, self.num_envs), self._core.unstack(states, self.num_envs))
-        return [{"key": key, "state": state, "view": tuple(part[i].copy() for part in self._view),
-                 "needs_reset": False} for i, (key, state) in enumerate(per_copy)]
+        return [
+            {"key": key, "state": state, "view": tuple(part[i].copy() for part in self._view), "needs_reset": False}
+            for i, (key, state) in enumerate(per_copy)
+        ]
 
     def set_env_states(self, snapshots: list[dict[str, Any]]) -> None:
         """Restore the copies from snapshots of copies mid-episode (this env's or single envs')."""
@@ -119,8 +135,10 @@ class SMAXVecEnv(NonFiniteChecks):
             raise ValueError(f"snapshots must hold one entry per env ({self.num_envs}), got {len(snapshots)}")
         ended = [i for i, snapshot in enumerate(snapshots) if snapshot.get("needs_reset", True)]
         if ended:
-            raise ValueError(f"snapshots {ended} are of envs between episodes (needs_reset); a native "
-                             "vector env restores copies mid-episode only")
+            raise ValueError(
+                f"snapshots {ended} are of envs between episodes (needs_reset); a native "
+                "vector env restores copies mid-episode only"
+            )
         self._keys = self._core.to_jax(self._core.stack([s["key"] for s in snapshots]))
         self._states = self._core.to_jax(self._core.stack([s["state"] for s in snapshots]))
         self._view = View(*(np.stack([np.asarray(s["view"][k]) for s in snapshots]) for k in range(3)))
@@ -128,7 +146,7 @@ class SMAXVecEnv(NonFiniteChecks):
     def close(self) -> None:
         self._keys = self._states = self._view = None
 
-    def __enter__(self) -> "SMAXVecEnv":
+    def __enter__(self) -> SMAXVecEnv:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -155,8 +173,7 @@ class SMAXVecEnv(NonFiniteChecks):
         is allowed (the action space, then the current action mask)."""
         if not isinstance(actions, Mapping) or set(actions) != set(self.possible_agents):
             got = sorted(actions) if isinstance(actions, Mapping) else type(actions).__name__
-            raise ValueError(f"actions must be a dict with exactly the keys {self.possible_agents}, "
-                             f"got {got}")
+            raise ValueError(f"actions must be a dict with exactly the keys {self.possible_agents}, got {got}")
         columns = []
         for i, agent in enumerate(self.possible_agents):
             column = batch_action(agent, actions[agent], self._action_spaces[agent], self.num_envs)
@@ -174,8 +191,9 @@ class SMAXVecEnv(NonFiniteChecks):
         """Reset the copies in ``mask`` (new episodes from their own keys); the new obs and states."""
         self._keys, self._states, fresh = self._core.vreset_where(self._keys, self._states, mask)
         fresh = View(*self._core.to_numpy(tuple(fresh)))
-        self._view = View(*(np.where(mask.reshape(-1, *[1] * (old.ndim - 1)), new, old)
-                            for new, old in zip(fresh, self._view)))
+        self._view = View(
+            *(np.where(mask.reshape(-1, *[1] * (old.ndim - 1)), new, old) for new, old in zip(fresh, self._view))
+        )
         obs, state = self._observations(self._view.obs), self._view.world_state.copy()
         still = {i: w for i, w in self._non_finite(obs, state).items() if mask[i]}
         if still:
