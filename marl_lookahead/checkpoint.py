@@ -18,6 +18,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from marl_lookahead.validation import check_positive
+
 MANIFEST = "manifest.json"
 FORMAT = 1
 _TMP, _OLD = ".tmp-", ".old-"  # infixes of the hidden staging dirs: .<name>.tmp-<random suffix>, .<name>.old-<pid>
@@ -44,8 +46,7 @@ def write_checkpoint(path: str | os.PathLike, write_files: Callable[[Path], Any]
         ``path`` itself is always kept. None keeps them all.
     """
     path = Path(path)
-    if keep is not None and (isinstance(keep, bool) or not isinstance(keep, int) or keep < 1):
-        raise ValueError(f"keep must be a positive integer or None (keep all), got {keep!r}")
+    check_positive("keep", keep, integer=True, none_ok=True)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}{_TMP}", dir=path.parent))
     try:

@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from marl_lookahead.validation import check_positive
+
 GL_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0"
 _GL_PROBE = "import mujoco; c = mujoco.GLContext(16, 16); c.make_current(); c.free()"
 
@@ -59,8 +61,7 @@ def play(
     """
     import marl_lookahead as ml
 
-    if not isinstance(frame_every, int) or frame_every < 1:
-        raise ValueError(f"frame_every must be a positive integer, got {frame_every!r}")
+    check_positive("frame_every", frame_every, integer=True)
     env = ml.make(env_id, render_mode="rgb_array", **env_kwargs)
     try:
         obs, _ = env.reset(seed=seed)

@@ -49,8 +49,8 @@ def test_broken_gfootball_is_not_called_missing(monkeypatch):
     [
         ({"scenario": "11_vs_11_stochastic"}, r"scenario must be one of \['academy_3_vs_1_with_keeper'"),
         ({"rewards": "checkpoints"}, r"rewards must be one of \('scoring', 'scoring,checkpoints'\)"),
-        ({"n_agents": 0}, "n_agents must be a positive integer, got 0"),
-        ({"n_agents": 2.0}, "n_agents must be a positive integer, got 2.0"),
+        ({"n_agents": 0}, "n_agents=0 is not allowed; it must be a positive finite int"),
+        ({"n_agents": 2.0}, "n_agents=2.0 is not allowed; it must be a positive finite int"),
     ],
 )
 def test_bad_kwargs_fail_before_gfootball_is_needed(kwargs, message):

@@ -43,7 +43,11 @@ from marl_lookahead.envs.mamujoco import parallel_env
         (("Ant", "2x4"), {"agent_obsk": None}, r"agent_obsk must be an int >= 0"),
         (("Ant", "2x4"), {"obs_mode": "full"}, r"obs_mode must be one of \['local', 'global'\], got 'full'"),
         (("Ant", "2x4"), {"render_mode": "rgb"}, r"render_mode must be one of \[None, 'human', 'rgb_array'"),
-        (("Ant", "2x4"), {"max_episode_steps": 0}, r"max_episode_steps must be an int >= 1, got 0"),
+        (
+            ("Ant", "2x4"),
+            {"max_episode_steps": 0},
+            "max_episode_steps=0 is not allowed; it must be a positive finite int",
+        ),
         (("Ant", "2x4"), {"healthy_z": (0, 1)}, r"invalid keyword arguments \['healthy_z'\] for Ant"),
         (
             ("Hopper", None),

@@ -133,7 +133,7 @@ def test_worker_threads_give_the_same_numbers():
         for _ in range(20):
             actions = _actions(plain, rng)
             assert_same(threaded.step(actions), plain.step(actions))
-    with pytest.raises(ValueError, match="n_threads must be a positive integer"):
+    with pytest.raises(ValueError, match="n_threads=0 is not allowed; it must be a positive finite int"):
         MaMuJoCoVecEnv(2, "Hopper", "3x1", n_threads=0)
 
 

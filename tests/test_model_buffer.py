@@ -148,7 +148,7 @@ def test_bad_input_is_reported_clearly():
         buffer.add(**{**row, "obs": {"agent_0": np.zeros(2)}})
     with pytest.raises(ValueError, match=r"actions\['agent_1'\] must have shape \(1, 1\), got \(1, 2\)"):
         buffer.add(**{**row, "actions": {"agent_0": np.zeros(2), "agent_1": np.zeros(2)}})
-    with pytest.raises(ValueError, match="capacity must be a positive integer"):
+    with pytest.raises(ValueError, match="capacity=0 is not allowed; it must be a positive finite int"):
         ReplayBuffer.for_env(LinearEnv(), 0)
     empty = ReplayBuffer.for_env(LinearEnv(), 5)
     for call in (empty.all, lambda: empty.sample(3), lambda: empty.recent_states(2)):

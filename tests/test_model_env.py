@@ -258,9 +258,12 @@ def test_bad_input_is_reported_clearly():
     with pytest.raises(ValueError, match=r"start_states must have shape \(4, 4\)"):
         batched.reset(start_states=np.zeros((3, 4)))
     for kwargs, message in (
-        ({"horizon": 0}, "horizon must be a positive integer"),
-        ({"max_disagreement": -1.0}, "max_disagreement must be > 0"),
-        ({"start_window": 0}, "start_window must be a positive integer"),
+        ({"horizon": 0}, "horizon=0 is not allowed; it must be a positive finite int"),
+        (
+            {"max_disagreement": -1.0},
+            "max_disagreement=-1.0 is not allowed; it must be a positive finite number or None",
+        ),
+        ({"start_window": 0}, "start_window=0 is not allowed; it must be a positive finite int or None"),
     ):
         with pytest.raises(ValueError, match=message):
             BatchedModelEnv(env, dyn, buffer, **kwargs)

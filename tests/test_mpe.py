@@ -342,8 +342,8 @@ def test_step_needs_reset():
 @pytest.mark.parametrize(
     "kwargs, message",
     [
-        ({"N": 0}, "N must be a positive integer, got 0"),
-        ({"max_cycles": 2.5}, "max_cycles must be a positive integer, got 2.5"),
+        ({"N": 0}, "N=0 is not allowed; it must be a positive finite int"),
+        ({"max_cycles": 2.5}, "max_cycles=2.5 is not allowed; it must be a positive finite int"),
         ({"local_ratio": 1.5}, r"local_ratio must be a number in \[0, 1\], got 1.5"),
         ({"continuous_actions": "yes"}, "continuous_actions must be True or False"),
         ({"terminate_on_success": 1}, "terminate_on_success must be True or False, got 1"),

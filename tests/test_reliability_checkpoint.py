@@ -91,7 +91,7 @@ def test_keep_the_last_k_and_never_the_new_one(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["step-0000000048", "step-0000000064"]
     write_checkpoint(tmp_path / "step-0000000008", files, keep=2)  # older by name, but just written
     assert len(list(tmp_path.iterdir())) == 3
-    with pytest.raises(ValueError, match=r"keep must be a positive integer or None \(keep all\), got 0"):
+    with pytest.raises(ValueError, match="keep=0 is not allowed; it must be a positive finite int or None"):
         write_checkpoint(tmp_path / "x", files, keep=0)
 
 

@@ -203,7 +203,10 @@ def test_snapshots_of_envs_without_them_fail_without_breaking_the_workers():
     "kwargs, message",
     [
         ({"step_timeout": 1.0}, r"step_timeout=1.0 needs backend='async'"),
-        ({"backend": "async", "step_timeout": -1}, r"step_timeout must be a positive number of seconds or None"),
+        (
+            {"backend": "async", "step_timeout": -1},
+            "step_timeout=-1 is not allowed; it must be a positive finite number or None",
+        ),
         ({"on_non_finite": "skip"}, r"on_non_finite must be one of \('ignore', 'reset', 'raise'\), got 'skip'"),
     ],
 )

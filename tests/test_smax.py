@@ -347,7 +347,7 @@ def test_non_finite_numbers(vec, monkeypatch, mode):
         (lambda: ml.make_vec("smax/3m-v0", 2, step_timeout=1.0), "step_timeout=1.0 needs backend='async'"),
         (lambda: ml.make_vec("smax/3m-v0", 2, on_non_finite="skip"), "on_non_finite must be one of"),
         (lambda: ml.make_vec("smax/3m-v0", 2, seed=2**32 - 1), r"seed \+ n_envs must be at most 2\*\*32"),
-        (lambda: SMAXVecEnv(0), "n_envs must be a positive integer"),
+        (lambda: SMAXVecEnv(0), "n_envs=0 is not allowed; it must be a positive finite int"),
         (lambda: SMAXVecEnv(2, max_steps=MAX_STEPS).step({}), "before reset"),
     ],
 )

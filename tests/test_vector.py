@@ -90,7 +90,7 @@ def test_default_backend_is_sync_without_a_native_vector_env():
 
 @pytest.mark.parametrize("n_envs", [0, -2, 1.5, True])
 def test_bad_n_envs(n_envs):
-    with pytest.raises(ValueError, match="n_envs must be a positive integer"):
+    with pytest.raises(ValueError, match="n_envs=.* is not allowed; it must be a positive finite int"):
         ml.make_vec("toy/TwoVariable-v0", n_envs)
 
 

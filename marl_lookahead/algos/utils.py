@@ -10,13 +10,9 @@ from typing import Any
 
 import numpy as np
 
+from marl_lookahead.validation import check_positive
 
-def check_positive(name: str, value: float, integer: bool = False) -> None:
-    """Raise ``ValueError`` naming ``name`` unless ``value`` is a positive number (an int if asked)."""
-    kind = "int" if integer else "number"
-    ok = isinstance(value, (int, np.integer)) if integer else isinstance(value, (int, float, np.number))
-    if isinstance(value, bool) or not ok or not value > 0 or not np.isfinite(value):
-        raise ValueError(f"{name}={value!r} is not allowed; it must be a positive finite {kind}")
+__all__ = ["check_positive", "check_fraction", "minibatches", "timed", "to_json", "from_json"]
 
 
 def check_fraction(name: str, value: float) -> None:

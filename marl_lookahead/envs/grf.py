@@ -32,7 +32,6 @@ is built (``make grf`` builds it; see the README).
 
 from __future__ import annotations
 
-import numbers
 import warnings
 from typing import Any
 
@@ -42,6 +41,7 @@ from pettingzoo import ParallelEnv
 
 from marl_lookahead import optional
 from marl_lookahead.envs.validation import check_actions
+from marl_lookahead.validation import check_positive
 
 #: The registered scenarios and their default number of agents.
 SCENARIO_AGENTS = {"academy_3_vs_1_with_keeper": 3, "academy_counterattack_hard": 4, "academy_corner": 11}
@@ -83,8 +83,7 @@ class FootballEnv(ParallelEnv):
         if rewards not in REWARDS:
             raise ValueError(f"rewards must be one of {REWARDS}, got {rewards!r}")
         n_agents = SCENARIO_AGENTS[scenario] if n_agents is None else n_agents
-        if not isinstance(n_agents, numbers.Integral) or isinstance(n_agents, bool) or n_agents < 1:
-            raise ValueError(f"n_agents must be a positive integer, got {n_agents!r}")
+        check_positive("n_agents", n_agents, integer=True)
         football = import_gfootball()
         team_size = len(football.config.Config({"level": scenario}).ScenarioConfig().left_team)
         if n_agents > team_size:

@@ -42,6 +42,7 @@ from pettingzoo import ParallelEnv
 
 from marl_lookahead import optional
 from marl_lookahead.envs.validation import check_actions
+from marl_lookahead.validation import check_positive
 
 TASK_VERSIONS = (3, 4)
 V4_SINCE = "1.2"  # the first mpe2 release with simple_spread_v4 (and without simple_spread_v3)
@@ -189,9 +190,8 @@ def _check_kwargs(
     N: Any, local_ratio: Any, max_cycles: Any, continuous_actions: Any, terminate_on_success: Any, render_mode: Any
 ) -> None:
     """``ValueError`` naming the bad constructor argument, its value and what is allowed."""
-    for name, value in (("N", N), ("max_cycles", max_cycles)):
-        if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    check_positive("N", N, integer=True)
+    check_positive("max_cycles", max_cycles, integer=True)
     real = isinstance(local_ratio, numbers.Real) and not isinstance(local_ratio, bool)
     if not real or not 0.0 <= local_ratio <= 1.0:
         raise ValueError(f"local_ratio must be a number in [0, 1], got {local_ratio!r}")

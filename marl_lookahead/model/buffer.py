@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from marl_lookahead.model.signature import EnvSignature
+from marl_lookahead.validation import check_positive
 
 
 @dataclass
@@ -50,8 +51,7 @@ class ReplayBuffer:
     with ``masks=True`` also every agent's action mask (all agents need Discrete actions)."""
 
     def __init__(self, signature: EnvSignature, capacity: int, masks: bool = False) -> None:
-        if not isinstance(capacity, (int, np.integer)) or capacity < 1:
-            raise ValueError(f"capacity must be a positive integer, got {capacity!r}")
+        check_positive("capacity", capacity, integer=True)
         boxes = [a for a, spec in zip(signature.agents, signature.actions) if spec.kind != "discrete"]
         if masks and boxes:
             raise ValueError(f"masks=True needs Discrete actions for every agent; {boxes} have Box actions")

@@ -56,6 +56,7 @@ from marl_lookahead.model.layers import (
 from marl_lookahead.model.projection import ProjectionNet, ProjectionReport
 from marl_lookahead.model.signature import EnvSignature, env_method
 from marl_lookahead.model.training import Trainable, split_indices, train_members
+from marl_lookahead.validation import check_positive
 
 REWARD_HEADS = ("gaussian", "twohot")
 
@@ -161,8 +162,7 @@ class DynamicsEnsemble(Trainable):
     ) -> None:
         if reward_head not in REWARD_HEADS:
             raise ValueError(f"reward_head={reward_head!r} is not allowed; use one of {REWARD_HEADS}")
-        if not isinstance(members, int) or members < 1:
-            raise ValueError(f"members must be a positive integer, got {members!r}")
+        check_positive("members", members, integer=True)
         if not isinstance(elites, int) or not 1 <= elites <= members:
             raise ValueError(f"elites must be an integer in [1, members={members}], got {elites!r}")
         self.config = {

@@ -34,6 +34,7 @@ from marl_lookahead.model.buffer import ReplayBuffer
 from marl_lookahead.model.dynamics import DynamicsEnsemble
 from marl_lookahead.model.masks import MaskClassifier, rule_masks
 from marl_lookahead.model.signature import EnvSignature, env_method
+from marl_lookahead.validation import check_positive
 
 COUNTERS = ("steps", "episodes", "terminated", "truncated", "cut_by_disagreement", "non_finite", "clipped")
 
@@ -74,13 +75,10 @@ class BatchedModelEnv:
         signature = EnvSignature.from_env(env)
         signature.require_same(dynamics.signature, "the dynamics ensemble", "the env")
         signature.require_same(buffer.signature, "the buffer", "the env")
-        for name, value in (("horizon", horizon), ("batch_size", batch_size)):
-            if not isinstance(value, (int, np.integer)) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if start_window is not None and (not isinstance(start_window, (int, np.integer)) or start_window < 1):
-            raise ValueError(f"start_window must be a positive integer or None, got {start_window!r}")
-        if max_disagreement is not None and not max_disagreement > 0:
-            raise ValueError(f"max_disagreement must be > 0 or None, got {max_disagreement!r}")
+        check_positive("horizon", horizon, integer=True)
+        check_positive("batch_size", batch_size, integer=True)
+        check_positive("start_window", start_window, integer=True, none_ok=True)
+        check_positive("max_disagreement", max_disagreement, none_ok=True)
         if not clip_margin >= 0:
             raise ValueError(f"clip_margin must be >= 0, got {clip_margin!r}")
         self.is_terminal = env_method(env, "is_terminal")

@@ -12,6 +12,7 @@ import torch as th
 from torch import nn
 
 from marl_lookahead.model.signature import EnvSignature
+from marl_lookahead.validation import check_positive
 
 
 @dataclass
@@ -66,8 +67,7 @@ def train_members(
     """
     if max_epochs is not None and max_epochs < 0 or max_steps is not None and max_steps < 0:
         raise ValueError(f"max_epochs and max_steps must be >= 0 or None, got {max_epochs}, {max_steps}")
-    if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    check_positive("batch_size", batch_size, integer=True)
     members = params[0].shape[0]
     with th.no_grad():
         best = holdout_fn()

@@ -23,6 +23,7 @@ from marl_lookahead.envs.mamujoco.health import CompiledHealthRule, HealthRule
 from marl_lookahead.envs.mamujoco.quantities import ModelIndex, Quantity, QuantityReader
 from marl_lookahead.envs.mamujoco.scenarios import build_scenario
 from marl_lookahead.envs.validation import check_actions
+from marl_lookahead.validation import check_positive
 
 OBS_MODES = ("local", "global")
 RENDER_MODES = ("human", "rgb_array", "depth_array")
@@ -90,8 +91,7 @@ class MaMuJoCoEnv(ParallelEnv):
         except TypeError as error:
             raise ValueError(f"invalid keyword arguments {sorted(gym_kwargs)} for {scenario}: {error}") from None
         max_episode_steps = default_steps if max_episode_steps is None else max_episode_steps
-        if type(max_episode_steps) is not int or max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be an int >= 1, got {max_episode_steps!r}")
+        check_positive("max_episode_steps", max_episode_steps, integer=True)
 
         index = ModelIndex(base.model)
         actuated = {node.label: index.actuator(node.joint) for node in spec.nodes}

@@ -14,6 +14,7 @@ from marl_lookahead.envs.mamujoco.env import MaMuJoCoEnv
 from marl_lookahead.envs.mamujoco.quantities import QuantityReader, as_slice, dense_tendon_jacobian
 from marl_lookahead.envs.mamujoco.rewards import batched_robot
 from marl_lookahead.envs.vector import ON_NON_FINITE, NonFiniteChecks, batch_actions
+from marl_lookahead.validation import check_positive
 
 
 class MaMuJoCoVecEnv(NonFiniteChecks):
@@ -55,14 +56,10 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         n_threads: int = 1,
         **env_kwargs: Any,
     ) -> None:
-        if not isinstance(n_envs, (int, np.integer)) or isinstance(n_envs, bool) or n_envs < 1:
-            raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
+        check_positive("n_envs", n_envs, integer=True)
         if on_non_finite not in ON_NON_FINITE:
             raise ValueError(f"on_non_finite must be one of {ON_NON_FINITE}, got {on_non_finite!r}")
-        if not isinstance(n_threads, (int, np.integer)) or isinstance(n_threads, bool) or n_threads < 1:
-            raise ValueError(
-                f"n_threads must be a positive integer (1: step the copies in this thread), got {n_threads!r}"
-            )
+        check_positive("n_threads", n_threads, integer=True)  # 1: step the copies in this thread
         self.envs = [MaMuJoCoEnv(scenario, agent_conf, **env_kwargs) for _ in range(int(n_envs))]
         probe = self.envs[0]
         self.robot = batched_robot(probe.single_agent_env)

@@ -11,6 +11,7 @@ from gymnasium import spaces
 from marl_lookahead.envs.checks import ON_NON_FINITE, NonFiniteChecks, batch_action
 from marl_lookahead.envs.smax.core import MAX_SEED, View, check_seed
 from marl_lookahead.envs.smax.env import SMAXEnv
+from marl_lookahead.validation import check_positive
 
 
 class SMAXVecEnv(NonFiniteChecks):
@@ -46,8 +47,7 @@ class SMAXVecEnv(NonFiniteChecks):
         on_non_finite: str = "ignore",
         **options: Any,
     ) -> None:
-        if not isinstance(n_envs, (int, np.integer)) or isinstance(n_envs, bool) or n_envs < 1:
-            raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}")
+        check_positive("n_envs", n_envs, integer=True)
         if on_non_finite not in ON_NON_FINITE:
             raise ValueError(f"on_non_finite must be one of {ON_NON_FINITE}, got {on_non_finite!r}")
         self._seed = None if seed is None else self._check_base_seed(seed, int(n_envs))
