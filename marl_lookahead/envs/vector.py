@@ -12,18 +12,19 @@ the native vector envs are in :mod:`~marl_lookahead.envs.checks`.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
-import queue
 import signal
 import sys
 import time
-from collections.abc import Callable
+import traceback
+import warnings
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
-from gymnasium.vector.async_vector_env import AsyncState
 from pettingzoo import ParallelEnv
 
 from marl_lookahead.envs.checks import ON_NON_FINITE, NonFiniteChecks, batch_actions, infos_have_action_masks
@@ -142,7 +143,7 @@ class VecParallelEnv(NonFiniteChecks):
                 start_method=self.start_method,
             )
         else:
-            self._vec = _AsyncVectorEnv(joint_fns, autoreset_mode=AutoresetMode.SAME_STEP, context=self.start_method)
+            self._vec = AsyncVectorEnv(joint_fns, autoreset_mode=AutoresetMode.SAME_STEP, context=self.start_method)
         self.num_envs = len(env_fns)
         self._seed = seed
         self.non_finite_count = 0
@@ -245,10 +246,13 @@ class VecParallelEnv(NonFiniteChecks):
         """``self._vec.<method>(...)``; on the async backend with the step timeout, and worker faults
         turned into :class:`EnvWorkerError` / :class:`EnvTimeoutError` after closing everything."""
         try:
-            if self.backend == "async" and method in ("reset", "step", "call"):
-                getattr(self._vec, f"{method}_async")(*args, **kwargs)
-                return getattr(self._vec, f"{method}_wait")(timeout=self.step_timeout)
-            return getattr(self._vec, method)(*args, **kwargs)
+            if self.backend != "async":
+                return getattr(self._vec, method)(*args, **kwargs)
+            with _without_worker_error_logs():
+                if method in ("reset", "step", "call"):
+                    getattr(self._vec, f"{method}_async")(*args, **kwargs)
+                    return getattr(self._vec, f"{method}_wait")(timeout=self.step_timeout)
+                return getattr(self._vec, method)(*args, **kwargs)
         except multiprocessing.TimeoutError:
             pipes = self._vec.parent_pipes
             silent = [i for i, pipe in enumerate(pipes) if pipe is not None and not pipe.poll()]
@@ -258,9 +262,11 @@ class VecParallelEnv(NonFiniteChecks):
                 "all workers were killed",
                 silent,
             ) from None
-        except EnvWorkerError:
+        except EnvWorkerError as error:
             self._shut_down()
-            raise
+            # gymnasium re-raises a worker's exception as ``type(e)(e)``: hand back the worker's own
+            original = error.args[0] if error.args and isinstance(error.args[0], EnvWorkerError) else error
+            raise original from None
         except (EOFError, OSError) as error:  # a worker's pipe broke: the process died
             if self.backend != "async":
                 raise
@@ -283,7 +289,7 @@ class VecParallelEnv(NonFiniteChecks):
     def _shut_down(self) -> None:
         """Close after a fault; on the async backend kill the workers instead of asking them to stop."""
         if self.backend == "async":
-            self._vec.kill_workers()
+            _kill_workers(self._vec)
         else:
             self._vec.close()
 
@@ -397,38 +403,58 @@ def _worker_start_method(start_method: str | None, backend: str) -> str | None:
     return default
 
 
-class _AsyncVectorEnv(AsyncVectorEnv):
-    """``AsyncVectorEnv`` whose worker errors keep the env index and the worker's traceback."""
+@contextlib.contextmanager
+def _without_worker_error_logs() -> Iterator[None]:
+    """Drop the warnings by which gymnasium logs a worker's exception: the :class:`EnvWorkerError` raised
+    instead carries its message, copy and traceback."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"(\x1b\[\d+m)?ERROR: ", category=UserWarning)
+        yield
 
-    def kill_workers(self) -> None:
-        """Kill and reap every worker, dropping any pending call, and mark the env closed."""
-        for process in self.processes:
-            if process.is_alive():
-                process.kill()
-            process.join()
-        self._state = AsyncState.DEFAULT  # nothing is awaited any more: close must not wait for answers
-        self.close(terminate=True)
 
-    def _raise_if_errors(self, successes) -> None:
-        if all(successes):
-            return
-        self._state = AsyncState.DEFAULT
-        reports = []
-        for _ in range(self.num_envs - sum(successes)):
-            try:
-                reports.append(self.error_queue.get(timeout=5.0))
-            except queue.Empty:  # an exception that could not be pickled never arrives
-                break
-        if not reports:
-            raise EnvWorkerError("an env worker failed with an error that could not be sent to this process")
-        index, error_type, value, trace = min(reports, key=lambda report: report[0])
-        error = (
-            value
-            if isinstance(value, EnvWorkerError)
-            else EnvWorkerError(f"env {index} raised {error_type.__name__}: {value}", index)
-        )
-        error.worker_traceback = trace
-        raise error
+def _kill_workers(vec: AsyncVectorEnv) -> None:
+    """Kill and reap every worker of ``vec``, drop any pending call, and close ``vec``. The pipes are closed
+    first, so that ``close`` finds nothing left to wait for (a closed pipe never answers)."""
+    for process in vec.processes:
+        if process.is_alive():
+            process.kill()
+        process.join()
+    for pipe in vec.parent_pipes:
+        if pipe is not None:
+            pipe.close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # gymnasium's "close while waiting for a pending call": dropped on purpose
+        vec.close(terminate=True)
+
+
+class _WorkerJointEnv(JointEnv):
+    """The :class:`JointEnv` of a worker process. gymnasium sends only a worker's exception back (and
+    re-raises it as ``type(e)(e)``), so every fault here is an :class:`EnvWorkerError` naming the copy
+    and carrying the worker's traceback text (``worker_traceback``); snapshot faults included."""
+
+    def _fault(self, what: str, error: Exception) -> EnvWorkerError:
+        fault = super()._fault(what, error)
+        fault.worker_traceback = traceback.format_exc()
+        return fault
+
+    @property
+    def env_state(self) -> dict[str, Any]:
+        try:
+            return JointEnv.env_state.fget(self)
+        except Exception as error:
+            raise self._snapshot_fault(error) from error
+
+    @env_state.setter
+    def env_state(self, snapshot: dict[str, Any]) -> None:
+        try:
+            JointEnv.env_state.fset(self, snapshot)
+        except Exception as error:
+            raise self._snapshot_fault(error) from error
+
+    def _snapshot_fault(self, error: Exception) -> EnvWorkerError:
+        fault = EnvWorkerError(f"env {self.index} raised {type(error).__name__}: {error}", self.index)
+        fault.worker_traceback = traceback.format_exc()
+        return fault
 
 
 class _JointFactory:
@@ -439,10 +465,11 @@ class _JointFactory:
         self.env_fn, self.index, self.in_worker = env_fn, index, in_worker
 
     def __call__(self) -> JointEnv:
-        if self.in_worker:
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-            signal.signal(signal.SIGTERM, signal.SIG_DFL)
-        return JointEnv(self.env_fn(), self.index)
+        if not self.in_worker:
+            return JointEnv(self.env_fn(), self.index)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        return _WorkerJointEnv(self.env_fn(), self.index)
 
 
 class _RegisteredEnvFactory:
