@@ -14,6 +14,7 @@ values (``cfrc_ext`` flattened to ``(B, nbody * 6)`` etc.).
 from __future__ import annotations
 
 import types
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 
 import numpy as np
@@ -25,7 +26,7 @@ Fields = dict[str, np.ndarray]
 Step = tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]
 
 
-class BatchedRobot:
+class BatchedRobot(ABC):
     """One v5 robot's ``step`` after the physics: ``before`` reads what the reward needs from the
     state before the step, ``after`` turns the new state into ``(reward (B,), terminated (B,) bool,
     info {key: (B, ...)})``, the single env's info dict batched (same keys)."""
@@ -38,8 +39,9 @@ class BatchedRobot:
     def before(self, fields: Fields) -> np.ndarray:
         return fields["qpos"][:, 0].copy()
 
+    @abstractmethod
     def after(self, before: np.ndarray, fields: Fields, action: np.ndarray) -> Step:
-        raise NotImplementedError
+        """Reward, termination and info of the step from ``before`` to ``fields`` (each robot's own rule)."""
 
     def _velocity(self, before: np.ndarray, after: np.ndarray) -> np.ndarray:
         return (after - before) / self.dt
