@@ -297,24 +297,49 @@ def value_of(iteration: dict, key: str, arm: dict) -> float:
 
 
 def write_outputs(out: Path, results: Path) -> list[dict]:
-    """Rewrite the study's files from every finished run under ``out``; returns the CSV rows."""
+    """Rewrite the study's files from every finished run under ``out``; returns the CSV rows. Rows and
+    curves of runs that are not under ``out`` (an earlier machine's, whose run folders are gone) are kept
+    from the existing files, so a study continued elsewhere adds to them."""
     runs = finished_runs(out)
     if not runs:
         return []
     rows = summarize(runs)
+    table, curves_file = results / "lookahead-study.csv", results / "lookahead-study-curves.csv"
+    rows = kept_rows(table, {(r["env"], r["steps"], r["arm"]) for r in rows}, ("env", "steps", "arm")) + rows
     results.mkdir(parents=True, exist_ok=True)
-    with open(results / "lookahead-study.csv", "w", newline="") as f:
+    with open(table, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)
         writer.writeheader()
         writer.writerows(rows)
     curves = [dict(run_key(r), commit=r["commits"][-1][:12], **c) for r in runs for c in r["curve"]]
-    write_csv(results / "lookahead-study-curves.csv", curves)
+    fresh = {tuple(run_key(r).values()) for r in runs}
+    curves = kept_rows(curves_file, fresh, ("env", "budget", "arm", "seed")) + curves
+    write_csv(curves_file, curves)
     keys = ("steps", "active", *DIAGNOSTICS)
     iterations = [dict(run_key(r), **{k: it.get(k, "") for k in keys}) for r in runs for it in r["iterations"]]
     if iterations:
         write_csv(out / "iterations.csv", iterations)
-    plot(runs, results / "lookahead-study.png")
+    plot(curves, results / "lookahead-study.png")
     return rows
+
+
+def kept_rows(path: Path, fresh: set[tuple], key: tuple[str, ...]) -> list[dict]:
+    """The rows of the CSV file ``path`` (numbers parsed) whose ``key`` columns are not in ``fresh``."""
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        rows = [{k: parse_number(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    return [r for r in rows if tuple(r[k] for k in key) not in fresh]
+
+
+def parse_number(text: str) -> int | float | str:
+    """``text`` as an int, else a float (``nan`` included), else unchanged."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
 
 
 def run_key(run: dict) -> dict:
@@ -366,27 +391,29 @@ def markdown(rows: list[dict], runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def plot(runs: list[dict], path: Path) -> None:
-    """Per env and budget, the mean evaluation curve of each arm over its finished seeds, one standard
-    error shaded (plain arms dashed)."""
+def plot(curves: list[dict], path: Path) -> None:
+    """Per env and budget, the mean evaluation curve of each arm over its seeds (rows of the curves
+    CSV), one standard error shaded (plain arms dashed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = groups(runs)
+    panels: dict[tuple, dict[str, dict[int, list[dict]]]] = {}
+    for c in curves:
+        panels.setdefault((c["env"], c["budget"]), {}).setdefault(c["arm"], {}).setdefault(c["seed"], []).append(c)
     fig, axes = plt.subplots(1, len(panels), figsize=(9 * len(panels), 5.5), squeeze=False)
     colors = plt.get_cmap("tab20").colors
-    for ax, ((env, steps), group) in zip(axes[0], panels.items()):
-        for i, arm in enumerate(dict.fromkeys(r["arm"] for r in group)):
-            curves = [r["curve"] for r in group if r["arm"] == arm]
-            n = min(len(c) for c in curves)
-            x = np.array([curves[0][k]["steps"] for k in range(n)])
-            y = np.array([[c[k]["eval_return"] for c in curves] for k in range(n)])
+    for ax, ((env, steps), arms) in zip(axes[0], sorted(panels.items())):
+        for i, (arm, seeds) in enumerate(arms.items()):
+            runs = [sorted(points, key=lambda c: c["steps"]) for points in seeds.values()]
+            n = min(len(r) for r in runs)
+            x = np.array([runs[0][k]["steps"] for k in range(n)])
+            y = np.array([[r[k]["eval_return"] for r in runs] for k in range(n)])
             mean = y.mean(1)
             se = y.std(1, ddof=1) / np.sqrt(y.shape[1]) if y.shape[1] > 1 else np.zeros(n)
             style = "--" if ARMS.get(arm, {}).get("lookahead") is False else "-"
-            ax.plot(x, mean, style, color=colors[i % 20], label=f"{arm} (n={len(curves)})")
+            ax.plot(x, mean, style, color=colors[i % 20], label=f"{arm} (n={len(runs)})")
             ax.fill_between(x, mean - se, mean + se, color=colors[i % 20], alpha=0.15)
         ax.set(xlabel="env steps", ylabel="deterministic evaluation return", title=f"{env}, {steps} steps")
         ax.legend(fontsize=7, ncol=2)
@@ -395,7 +422,6 @@ def plot(runs: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-# ---------------------------------------------------------------------------------------- main
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="mamujoco/HalfCheetah-2x3-v0")
