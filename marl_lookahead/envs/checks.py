@@ -1,5 +1,6 @@
 """Checks every vector backend shares (sync/async/ray, the native MA-MuJoCo and SMAX vector envs):
-NaN/inf detection in what the copies return, the batched action checks and action-mask detection.
+NaN/inf detection in what the copies return, cutting the episodes that held NaN/inf, the batched action
+checks and action-mask detection.
 
 A leaf module (numpy, gymnasium and :mod:`~marl_lookahead.envs.errors`), so that the native vector envs do not import
 :mod:`marl_lookahead.envs.vector`.
@@ -63,6 +64,23 @@ class NonFiniteChecks:
             index,
             parts,
         )
+
+
+def cut_episodes(
+    mask: np.ndarray,
+    rewards: np.ndarray,
+    final_obs: dict[str, np.ndarray],
+    final_state: np.ndarray,
+    terminated: np.ndarray,
+    truncated: np.ndarray,
+) -> np.ndarray:
+    """End the episodes of the copies in ``mask`` ``(n,)`` that returned NaN/inf (``on_non_finite="reset"``),
+    in place: their ``rewards`` ``(n,)``, ``final_obs`` ``{agent: (n, ...)}`` and ``final_state`` ``(n, ...)``
+    get NaN/inf replaced by 0, and they count as truncated, not terminated. Returns ``done`` ``(n,)``."""
+    for array in (rewards, final_state, *final_obs.values()):
+        array[mask] = np.nan_to_num(array[mask], nan=0.0, posinf=0.0, neginf=0.0)
+    terminated[mask], truncated[mask] = False, True
+    return terminated | truncated
 
 
 def infos_have_action_masks(infos: Mapping[str, Mapping[str, Any]], agents: list[str]) -> bool:

@@ -27,7 +27,13 @@ from gymnasium import spaces
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
 from pettingzoo import ParallelEnv
 
-from marl_lookahead.envs.checks import ON_NON_FINITE, NonFiniteChecks, batch_actions, infos_have_action_masks
+from marl_lookahead.envs.checks import (
+    ON_NON_FINITE,
+    NonFiniteChecks,
+    batch_actions,
+    cut_episodes,
+    infos_have_action_masks,
+)
 from marl_lookahead.envs.contract import ResetInfo, StepInfo
 from marl_lookahead.envs.errors import EnvTimeoutError, EnvWorkerError
 from marl_lookahead.envs.joint import JointEnv, no_snapshots
@@ -194,10 +200,7 @@ class VecParallelEnv(NonFiniteChecks):
         masks = self._action_masks(info) if self.has_action_masks else None
         if bad and self.on_non_finite == "reset":
             reset_info = self._reset_copies(mask, obs, state)
-            for array in (rewards, final_state, *final_obs.values()):
-                array[mask] = np.nan_to_num(array[mask], nan=0.0, posinf=0.0, neginf=0.0)
-            terminated[mask], truncated[mask] = False, True
-            done = terminated | truncated
+            done = cut_episodes(mask, rewards, final_obs, final_state, terminated, truncated)
             success[mask] = np.nan  # the episode was cut, not played to its end
             if masks is not None:
                 for agent, fresh in self._action_masks(reset_info, mask).items():

@@ -10,10 +10,10 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from marl_lookahead.envs.checks import ON_NON_FINITE, NonFiniteChecks, batch_actions, cut_episodes
 from marl_lookahead.envs.mamujoco.env import MaMuJoCoEnv
 from marl_lookahead.envs.mamujoco.quantities import QuantityReader, as_slice, dense_tendon_jacobian
 from marl_lookahead.envs.mamujoco.rewards import batched_robot
-from marl_lookahead.envs.vector import ON_NON_FINITE, NonFiniteChecks, batch_actions
 from marl_lookahead.validation import check_positive
 
 
@@ -149,10 +149,7 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
             still = {i: w for i, w in self._non_finite(obs, state).items() if mask[i]}
             if still:
                 self._raise_non_finite(still, "reset")
-            for array in (rewards, final_state, *final_obs.values()):
-                array[mask] = np.nan_to_num(array[mask], nan=0.0, posinf=0.0, neginf=0.0)
-            terminated[mask], truncated[mask] = False, True
-            done = terminated | truncated
+            done = cut_episodes(mask, rewards, final_obs, final_state, terminated, truncated)
         info.update(
             state=state,
             final_obs=final_obs,
