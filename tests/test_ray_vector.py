@@ -50,7 +50,10 @@ def test_ray_backend_equals_sync_across_auto_resets(ray_address):
     ray_vec.close()
 
 
-def test_env_exception_in_an_actor_names_the_copy(ray_address, tmp_path):
+def faulty_vec(tmp_path, fault: str, at_step: int, action: float = 0.5, **kwargs):
+    """4 reset copies of ``test/FaultyTwoVariable-v0`` in 2 Ray actors (2 copies each), one of which faults
+    (``fault``: "raise", "exit" or "hang") at its ``at_step``-th step, and the actions ``{agent: (4, 1)}``
+    that play ``action`` in every copy; ``kwargs`` go to ``make_vec``."""
     vec = ml.make_vec(
         "test/FaultyTwoVariable-v0",
         4,
@@ -58,28 +61,22 @@ def test_env_exception_in_an_actor_names_the_copy(ray_address, tmp_path):
         envs_per_actor=2,
         seed=0,
         marker=str(tmp_path / "m"),
-        fault="raise",
-        at_step=1,
+        fault=fault,
+        at_step=at_step,
+        **kwargs,
     )
     vec.reset()
+    return vec, {a: np.full((4, 1), action, np.float32) for a in vec.possible_agents}
+
+
+def test_env_exception_in_an_actor_names_the_copy(ray_address, tmp_path):
+    vec, actions = faulty_vec(tmp_path, "raise", at_step=1)
     with pytest.raises(EnvWorkerError, match=r"env \d raised RuntimeError in step: injected fault"):
-        vec.step({a: np.full((4, 1), 0.5, np.float32) for a in vec.possible_agents})
+        vec.step(actions)
 
 
 def test_dead_actor_with_raise_names_its_copies(ray_address, tmp_path):
-    vec = ml.make_vec(
-        "test/FaultyTwoVariable-v0",
-        4,
-        backend="ray",
-        envs_per_actor=2,
-        seed=0,
-        marker=str(tmp_path / "m"),
-        fault="exit",
-        at_step=2,
-        on_worker_failure="raise",
-    )
-    vec.reset()
-    actions = {a: np.full((4, 1), 0.5, np.float32) for a in vec.possible_agents}
+    vec, actions = faulty_vec(tmp_path, "exit", at_step=2, on_worker_failure="raise")
     vec.step(actions)
     with pytest.raises(EnvWorkerError, match=r"env actor \d \(env copies \[\d, \d\]\) died during step") as error:
         vec.step(actions)
@@ -87,19 +84,7 @@ def test_dead_actor_with_raise_names_its_copies(ray_address, tmp_path):
 
 
 def test_hung_actor_is_killed_restarted_and_its_step_marked(ray_address, tmp_path):
-    vec = ml.make_vec(
-        "test/FaultyTwoVariable-v0",
-        4,
-        backend="ray",
-        envs_per_actor=2,
-        seed=0,
-        step_timeout=3.0,
-        marker=str(tmp_path / "m"),
-        fault="hang",
-        at_step=2,
-    )
-    vec.reset()
-    actions = {a: np.full((4, 1), 1.0, np.float32) for a in vec.possible_agents}
+    vec, actions = faulty_vec(tmp_path, "hang", at_step=2, action=1.0, step_timeout=3.0)
     vec.step(actions)
     _, rewards, terminated, truncated, info = vec.step(actions)
     lost = info["worker_restarted"]
