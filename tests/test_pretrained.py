@@ -1,16 +1,21 @@
 """The shipped policy (package data) loads with SB3 alone, walks, and stays small; export round-trips."""
 
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-import tomllib
 from stable_baselines3 import PPO
 
 import marl_lookahead as ml
 from marl_lookahead import pretrained
 from marl_lookahead.algos.rollout import evaluate_policies
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # tomllib is new in 3.11; tomli (the test extra on 3.10) is the same parser
+    import tomli as tomllib
 
 ROOT = Path(pretrained.__file__).parent
 
