@@ -78,6 +78,11 @@ ARMS: dict[str, dict] = {
     "ensemble-4-e5-auto": {"lookahead": True, "regime": None, "config": {
         "lookahead_ensemble": 4, "lookahead_epochs": 5, "lookahead_scale": "auto",
     }},
+    # the authors' whole MA-MuJoCo setting (xlnwel/grl2-jax): their regime, one HAPPO order per iteration with
+    # the first agent at pi^k, and a lookahead copy of the critic
+    "grl2-authors": {"lookahead": True, "regime": "grl2", "config": {
+        "shared_order": True, "first_agent": "start", "lookahead_critic": "copy",
+    }},
 }  # fmt: skip
 COLUMNS = (
     "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain",
