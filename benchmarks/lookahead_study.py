@@ -83,6 +83,9 @@ ARMS: dict[str, dict] = {
     "grl2-authors": {"lookahead": True, "regime": "grl2", "config": {
         "shared_order": True, "first_agent": "start", "lookahead_critic": "copy",
     }},
+    # grl2 within the 2x cost bound: 400 x 10 twin steps (as many rows as the real batch) instead of 800 x 10,
+    # so the lookahead psi pass costs what the real one does (lookahead-grl2 ran at 2.5x in-run)
+    "lookahead-grl2-400": {"lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400}},
 }  # fmt: skip
 COLUMNS = (
     "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain",
