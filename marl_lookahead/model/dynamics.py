@@ -59,6 +59,7 @@ from marl_lookahead.model.training import Trainable, split_indices, train_member
 from marl_lookahead.validation import check_positive
 
 REWARD_HEADS = ("gaussian", "twohot")
+OPTIMIZER_IMPLS = (None, "foreach", "fused")  # AdamW implementations; None: PyTorch's default
 
 
 @dataclass
@@ -143,6 +144,10 @@ class DynamicsEnsemble(Trainable):
     ``reward_head``: ``"gaussian"`` or ``"twohot"`` (sparse rewards), see the module docstring.
     Disagreement is the root mean over the Gaussian's target dims (Delta s, and r with the Gaussian
     reward head) of the elite means' variance, in normalized units.
+    ``optimizer_impl``: the AdamW implementation of the ensemble's optimizer (not the projection
+    net's): None (PyTorch's default, the per-tensor for-loop on CPU), ``"foreach"`` (one call per
+    operation over all tensors; the same numbers as the for-loop on CPU, bit for bit) or ``"fused"``
+    (one kernel; equal up to float rounding). ``benchmarks/twin_fit_cost.py`` measures them.
     """
 
     def __init__(
@@ -159,9 +164,15 @@ class DynamicsEnsemble(Trainable):
         nll_beta: float = 0.5,
         reward_head: str = "gaussian",
         seed: int = 0,
+        optimizer_impl: str | None = None,
     ) -> None:
         if reward_head not in REWARD_HEADS:
             raise ValueError(f"reward_head={reward_head!r} is not allowed; use one of {REWARD_HEADS}")
+        if optimizer_impl not in OPTIMIZER_IMPLS:
+            raise ValueError(
+                f"optimizer_impl={optimizer_impl!r} is not allowed; use one of {OPTIMIZER_IMPLS} "
+                "(None: PyTorch's default AdamW)"
+            )
         check_positive("members", members, integer=True)
         if not isinstance(elites, int) or not 1 <= elites <= members:
             raise ValueError(f"elites must be an integer in [1, members={members}], got {elites!r}")
@@ -179,10 +190,13 @@ class DynamicsEnsemble(Trainable):
             "reward_head": reward_head,
             "seed": seed,
         }
+        if optimizer_impl is not None:  # only when set: default models' configs and saved states are unchanged
+            self.config["optimizer_impl"] = optimizer_impl
         self.signature = signature
         self.generator = th.Generator().manual_seed(seed)
         self.net = _DynamicsModule(signature, members, elites, hidden, termination_hidden, reward_head, self.generator)
-        self.optimizer = th.optim.AdamW(self.net.parameters(), lr=lr, weight_decay=weight_decay)
+        impl = {} if optimizer_impl is None else {optimizer_impl: True}
+        self.optimizer = th.optim.AdamW(self.net.parameters(), lr=lr, weight_decay=weight_decay, **impl)
         self.projection = (
             None
             if projection_hidden is None
