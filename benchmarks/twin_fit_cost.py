@@ -287,7 +287,7 @@ def main() -> None:
     )
     parser.add_argument(
         "--variants", nargs="+", default=[v.name for v in VARIANTS if v.name != "40x256 fused"],
-        choices=[v.name for v in VARIANTS],
+        choices=[v.name for v in VARIANTS], help="default: all but '40x256 fused' (its own first fit, ~40 s CPU)",
     )  # fmt: skip
     args = parser.parse_args()
     th.set_num_threads(1)
