@@ -103,17 +103,15 @@ def _train_config(args: argparse.Namespace) -> dict:
     ml.spec(args.env)  # unknown ids fail here with the close matches
     config: dict = {}
     if args.preset is not None:
-        if args.preset != "paper":
-            raise UserError(f"--preset must be 'paper', got {args.preset!r}")
-        config.update(runs.preset_config(args.env, args.algo or "happo"))
+        config.update(runs.preset_config(args.env, args.algo or "happo", args.preset))
     if args.config:
         config = {**config, **runs.load_file(args.config)}
     config["env"] = args.env
     for key, value in (("algo", args.algo), ("steps", args.steps), ("n_envs", args.n_envs)):
         if value is not None:
             config[key] = value
-    if args.lookahead:
-        config["lookahead"] = True
+    if args.lookahead:  # with a preset, the lookahead settings of the same regime, written out
+        config["lookahead"] = True if args.preset is None else runs.preset_lookahead(args.env, args.preset)
     config.setdefault("steps", 100_000)
     config.setdefault("checkpoint_every", 0)
     config.setdefault("keep_checkpoints", runs.DEFAULT_KEEP)
@@ -249,7 +247,12 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--seed", type=int, default=0)
     train.add_argument("--seeds", help="several seeds, comma-separated (overrides --seed)")
     train.add_argument("--n-envs", type=int, dest="n_envs")
-    train.add_argument("--preset", help="'paper': the reference hyperparameters of the task")
+    train.add_argument(
+        "--preset",
+        help="'paper': the task's reference hyperparameters (its default regime: grl2 on HalfCheetah 2x3, harl on "
+        "the other MA-MuJoCo tasks), or a regime of the task ('harl', 'grl2'); with --lookahead its lookahead "
+        "settings too",
+    )
     train.add_argument("--config", help="YAML run config (see marl_lookahead/runs.py for the keys)")
     train.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
     train.add_argument("--out", help="run group directory; seeds go to OUT/seed-S")

@@ -2,12 +2,14 @@
 
 1. The paper's Figure 3 on TwoVariable: MAPPO vs lookahead-MAPPO over several seeds, with a PNG of the
    learning curves and the optimisation paths over the reward landscape.
-2. A short MA-MuJoCo HalfCheetah 2x3 run of HAPPO and of lookahead-HAPPO (HARL's preset, smaller rollouts),
+2. A short MA-MuJoCo HalfCheetah 2x3 run of HAPPO and of lookahead-HAPPO (the paper preset, which is the
+   task's default regime grl2, with 2000-step iterations cut into the preset's number of minibatches),
    as ordinary run directories (``marl-lookahead eval`` / ``plot`` work on them), evaluated every few
    thousand steps (deterministic policies, fresh episodes).
-3. The HAPPO policy this project trained for 1M steps (shipped in the package, see
-   :mod:`marl_lookahead.pretrained`), evaluated here, and a GIF of it running beside the fresh short
-   run's policy (needs headless GL; without it one line says how to get it and the rest still runs).
+3. The HAPPO policy this project trained for 1M steps with HARL's values (``--preset harl``; shipped in
+   the package, see :mod:`marl_lookahead.pretrained`), evaluated here, and a GIF of it running beside the
+   fresh short run's policy (needs headless GL; without it one line says how to get it and the rest
+   still runs).
 Writes ``halfcheetah.png`` (the evaluation points of both runs and of the shipped run's training),
 ``halfcheetah.gif`` and ``summary.csv``, and prints the summary table. About 4 minutes on 2 CPU cores;
 ``quick`` is about one minute.
@@ -51,8 +53,10 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
         f"[2/3] {HALFCHEETAH}: HAPPO vs lookahead-HAPPO, {steps} env steps each, evaluated every "
         f"{eval_every} steps ({episodes} deterministic episodes)"
     )
+    preset = runs.preset_config(HALFCHEETAH, "happo")
+    minibatches = preset["n_envs"] * preset["ppo"]["n_steps"] // preset["ppo"]["batch_size"]  # grl2: 40
     base = {
-        **runs.preset_config(HALFCHEETAH, "happo"),
+        **preset,
         "env": HALFCHEETAH,
         "steps": steps,
         "seed": 0,
@@ -62,8 +66,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
         "eval_episodes": episodes,
     }
     base["ppo"]["n_steps"] = 2000 // n_envs
-    base["ppo"]["batch_size"] = 2000
-    base["critic_kwargs"]["batch_size"] = 2000
+    base["ppo"]["batch_size"] = base["critic_kwargs"]["batch_size"] = 2000 // minibatches
     arms = {"hc-happo": base, "hc-lookahead-happo": {**base, "lookahead": {"warmup_steps": 4_000}}}
     rows: list[dict[str, Any]] = []
     for name, config in arms.items():

@@ -122,16 +122,53 @@ def load_file(path: str | Path) -> dict[str, Any]:
     return validate({} if data is None else data)
 
 
-def preset_config(env_id: str, algo: str) -> dict[str, Any]:
-    """The paper preset of ``env_id`` as a flat run config (activations written as names)."""
+PAPER = "paper"  # the preset name of a task's reference hyperparameters: its default regime
+
+
+def preset_config(env_id: str, algo: str, preset: str = PAPER) -> dict[str, Any]:
+    """The preset of ``env_id`` as a flat run config (activations written as names).
+
+    :param preset: ``"paper"``: the reference hyperparameters (the task's default regime, see
+        :func:`~marl_lookahead.algos.presets.presets`: grl2 on HalfCheetah 2x3, harl on the other
+        MA-MuJoCo tasks), or one of the task's regimes (``"harl"``, ``"grl2"``).
+    """
     from marl_lookahead.algos import presets
 
-    preset = presets(env_id, algo=algo)
-    config = {**preset["trainer"], "ppo": preset["ppo"]}
+    cfg = presets(env_id, algo=algo, regime=preset_regime(env_id, preset))
+    config = {**cfg["trainer"], "ppo": cfg["ppo"]}
     policy_kwargs = config["ppo"].get("policy_kwargs", {})
     if isinstance(policy_kwargs.get("activation_fn"), type):
         policy_kwargs["activation_fn"] = policy_kwargs["activation_fn"].__name__.lower()
     return config
+
+
+def preset_lookahead(env_id: str, preset: str = PAPER, **overrides: Any) -> dict[str, Any]:
+    """Every field of ``LookaheadConfig.for_env(env_id, regime=..., **overrides)`` for the run config's
+    ``lookahead`` key: the lookahead part of the same ``preset`` as :func:`preset_config`, written out
+    in full (``lookahead: true`` would mean the task's default regime). A bad override raises
+    :class:`ConfigError`."""
+    from marl_lookahead.algos import LookaheadConfig
+
+    regime = preset_regime(env_id, preset)
+    try:
+        return LookaheadConfig.for_env(env_id, regime=regime, **overrides).to_dict()
+    except (TypeError, ValueError) as error:
+        raise ConfigError(f"lookahead: {error}") from None
+
+
+def preset_regime(env_id: str, preset: str) -> str | None:
+    """The ``regime`` of :func:`~marl_lookahead.algos.presets.presets` that the preset name ``preset``
+    stands for (``"paper"``: None, the task's default); a name the task lacks raises :class:`ConfigError`
+    listing its names, an env without a preset ``ValueError``."""
+    from marl_lookahead.algos.presets import default_regime, preset_regimes
+
+    allowed = preset_regimes(env_id)
+    if preset != PAPER and preset not in allowed:
+        default = default_regime(env_id)
+        paper = f"{PAPER!r} (its reference hyperparameters" + (f", regime {default!r})" if default else ")")
+        others = f" or one of its regimes {allowed}" if allowed else ""
+        raise ConfigError(f"preset={preset!r} is not allowed for {env_id}; use {paper}{others}")
+    return None if preset == PAPER else preset
 
 
 def apply_set(config: dict[str, Any], assignment: str) -> None:

@@ -55,7 +55,7 @@ SPEC_KEYS = {
     "variants": "{name: LookaheadConfig overrides} for lookahead-<algo>+<name>",
     "seeds": "an integer N (seeds 0..N-1) or a list of seeds",
     "steps": "env steps per trial",
-    "preset": "null or 'paper': start every trial from the env's paper preset",
+    "preset": "null, 'paper' (each env's reference hyperparameters) or a regime every env has ('harl', 'grl2')",
     "config": "run config keys applied to every trial (see marl_lookahead.runs)",
     "grid": "{dotted run config key: [values]}: every combination is its own group",
     "eval": "{every: env steps between evaluations, episodes: per evaluation}",
@@ -153,7 +153,12 @@ def check_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
         )
     _check(out, "steps", _is_int(out["steps"]) and out["steps"] >= 1, "a positive integer")
     out.setdefault("preset", None)
-    _check(out, "preset", out["preset"] in (None, "paper"), "null or 'paper'")
+    _check(out, "preset", out["preset"] is None or isinstance(out["preset"], str), "null, 'paper' or a regime name")
+    for env in out["envs"] if out["preset"] is not None else ():
+        try:
+            runs.preset_regime(env, out["preset"])
+        except ValueError as error:  # no preset for env, or not one of its names
+            raise SweepSpecError(f"sweep spec 'preset': {error}") from None
     out.setdefault("config", {})
     _check(out, "config", isinstance(out["config"], Mapping), "a mapping of run config keys")
     out.setdefault("grid", {})
@@ -240,7 +245,7 @@ def trials(spec: Mapping[str, Any]) -> list[Trial]:
     out = []
     for seed, env, kind, combo in itertools.product(spec["seeds"], spec["envs"], spec["algos"], combos):
         algo, lookahead, variant = parse_kind(kind)
-        config = runs.preset_config(env, algo) if spec["preset"] else {}
+        config = runs.preset_config(env, algo, spec["preset"]) if spec["preset"] else {}
         config = {**config, **copy.deepcopy(dict(spec["config"]))}
         config.update(
             env=env,
@@ -252,10 +257,14 @@ def trials(spec: Mapping[str, Any]) -> list[Trial]:
             checkpoint_every=spec["checkpoint_every"],
             keep_checkpoints=spec["keep_checkpoints"],
         )
-        if lookahead:
-            config["lookahead"] = dict(spec["variants"][variant]) if variant else True
         label = ",".join([kind, *(f"{k}={v}" for k, v in zip(keys, combo))])
         try:
+            if lookahead:  # with a preset, the lookahead settings of the same regime, written out
+                overrides = dict(spec["variants"][variant]) if variant else {}
+                if spec["preset"]:
+                    config["lookahead"] = runs.preset_lookahead(env, spec["preset"], **overrides)
+                else:
+                    config["lookahead"] = overrides or True
             for key, value in zip(keys, combo):
                 runs.apply_set(config, f"{key}={yaml.safe_dump(value, default_flow_style=True).strip()}")
             config = runs.validate(config)

@@ -197,9 +197,11 @@ def test_presets_cover_the_paper_tasks():
         for t in ("HalfCheetah-2x3", "HalfCheetah-6x1", "Ant-2x4", "Ant-4x2", "Walker2d-2x3", "Hopper-3x1")
     }
     assert tasks <= set(preset_envs())
-    cheetah = presets("mamujoco/HalfCheetah-2x3-v0", algo="happo")
+    cheetah = presets("mamujoco/HalfCheetah-2x3-v0", algo="happo", regime="harl")  # HARL's tuned values
     assert cheetah["ppo"]["clip_range"] == 0.05 and cheetah["ppo"]["n_epochs"] == 15
     assert cheetah["trainer"]["algo"] == "happo"
+    default = presets("mamujoco/HalfCheetah-2x3-v0", algo="happo")  # its default regime, grl2
+    assert default["ppo"]["clip_range"] == 0.2 and default["ppo"]["n_epochs"] == 5
     ant = presets("mamujoco/Ant-2x4-v0", algo="mappo")
     assert ant["ppo"]["clip_range"] == 0.2 and ant["ppo"]["learning_rate"] == 5e-4
     assert ant["ppo"]["policy_kwargs"]["net_arch"] == [128, 128, 128]
@@ -208,6 +210,7 @@ def test_presets_cover_the_paper_tasks():
     assert ant["ppo"]["batch_size"] == ant["trainer"]["n_envs"] * ant["ppo"]["n_steps"]  # one minibatch
     assert (ant["ppo"]["ent_coef"], ant["ppo"]["max_grad_norm"], ant["ppo"]["gamma"]) == (0.01, 10.0, 0.99)
     assert presets("mamujoco/Ant-2x4-v0")["ppo"]["clip_range"] == 0.2  # returned copies are independent
+    assert ant == presets("mamujoco/Ant-2x4-v0", algo="mappo", regime="harl")  # the other tasks: harl by default
     with pytest.raises(ValueError, match="no preset for env 'toy/Nope-v0'"):
         presets("toy/Nope-v0")
     with pytest.raises(ValueError, match="algo='dqn' is not allowed"):

@@ -130,7 +130,14 @@ def test_eval_video(tmp_path):
     [
         (["train", "toy/TwoVariabl-v0", "--out", "x"], "Did you mean: toy/TwoVariable-v0"),
         (["train", "toy/TwoVariable-v0", "--algo", "ppo", "--out", "x"], "invalid choice: 'ppo'"),
-        (["train", "toy/TwoVariable-v0", "--preset", "fast", "--out", "x"], "--preset must be 'paper'"),
+        (
+            ["train", "toy/TwoVariable-v0", "--preset", "fast", "--out", "x"],
+            "preset='fast' is not allowed for toy/TwoVariable-v0; use 'paper' (its reference hyperparameters)",
+        ),
+        (
+            ["train", "mamujoco/HalfCheetah-2x3-v0", "--preset", "grl3", "--out", "x"],
+            "use 'paper' (its reference hyperparameters, regime 'grl2') or one of its regimes ['grl2', 'harl']",
+        ),
         (["train", "toy/TwoVariable-v0", "--set", "bogus=1", "--out", "x"], "known keys:"),
         (["train", "toy/TwoVariable-v0", "--set", "ppo.bogus=1", "--out", "x"], "known ppo keys:"),
         (["train", "toy/TwoVariable-v0", "--set", "novalue", "--out", "x"], "--set takes key=value"),
@@ -147,6 +154,28 @@ def test_bad_arguments_exit_with_one_line(tmp_path, args, message):
     assert result.returncode != 0
     assert message in result.stderr
     assert "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize(
+    "preset, epochs, clip, rollouts",
+    [("paper", 5, 0.2, 800), ("grl2", 5, 0.2, 800), ("harl", 15, 0.05, 256)],
+)
+def test_preset_names_a_regime_and_lookahead_follows_it(preset, epochs, clip, rollouts):
+    from marl_lookahead.algos import LookaheadConfig
+    from marl_lookahead.cli import _train_config, build_parser
+
+    env = "mamujoco/HalfCheetah-2x3-v0"
+    args = build_parser().parse_args(["train", env, "--preset", preset, "--lookahead", "--out", "x"])
+    config = _train_config(args)
+    ppo, critic = config["ppo"], config["critic_kwargs"]
+    assert (ppo["n_epochs"], ppo["clip_range"], critic["n_epochs"], critic["clip_range_vf"]) == (epochs, clip) * 2
+    assert config["algo"] == "happo" and config["lookahead"]["model_rollouts"] == rollouts
+    regime = None if preset == "paper" else preset
+    assert LookaheadConfig(**config["lookahead"]) == LookaheadConfig.for_env(env, regime=regime)
+    plain = _train_config(build_parser().parse_args(["train", env, "--preset", preset, "--out", "x"]))
+    assert "lookahead" not in plain and plain["ppo"] == config["ppo"]
+    bare = _train_config(build_parser().parse_args(["train", env, "--lookahead", "--out", "x"]))
+    assert bare["lookahead"] is True and bare["ppo"] == {}  # no preset: the Trainer's defaults
 
 
 def test_config_file_unknown_key(tmp_path):

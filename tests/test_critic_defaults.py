@@ -5,7 +5,7 @@ import json
 import pytest
 
 from marl_lookahead.algos import Trainer, agent_models, presets
-from marl_lookahead.algos.presets import preset_envs
+from marl_lookahead.algos.presets import preset_envs, preset_regimes
 
 ENV = "toy/TwoVariable-v0"
 
@@ -48,6 +48,10 @@ def test_agents_that_disagree_give_the_first_agents_value_with_a_warning():
 
 @pytest.mark.parametrize("env_id", [e for e in preset_envs() if e.startswith("mamujoco/")])
 def test_mamujoco_presets_set_the_critic_explicitly(env_id):
-    """Their results cannot change with the new default: the critic's epochs and minibatch are given."""
-    critic = presets(env_id)["trainer"]["critic_kwargs"]
-    assert {"n_epochs", "batch_size"} <= set(critic)
+    """Their results cannot change with the new default: the critic's epochs and minibatch are given, in
+    the default regime and in every named one."""
+    for regime in (None, *preset_regimes(env_id)):
+        cfg = presets(env_id, regime=regime)
+        critic = cfg["trainer"]["critic_kwargs"]
+        assert {"n_epochs", "batch_size"} <= set(critic)
+        assert (critic["n_epochs"], critic["batch_size"]) == (cfg["ppo"]["n_epochs"], cfg["ppo"]["batch_size"])

@@ -339,4 +339,4 @@ def test_bad_lookahead_settings_are_named():
     with pytest.raises(TypeError, match="lookahead='yes' is not allowed"):
         toy_trainer("toy/TwoVariable-v0", "mappo", lookahead="yes")
     assert presets("toy/TwoVariable-v0")["lookahead"]["warmup_steps"] == 1
-    assert LookaheadConfig.for_env("mamujoco/HalfCheetah-2x3-v0") == LookaheadConfig()
+    assert LookaheadConfig.for_env("mamujoco/HalfCheetah-2x3-v0", regime="harl") == LookaheadConfig()

@@ -5,6 +5,7 @@ lookahead hyperparameters, validation, ``LookaheadConfig.paper()`` and the grl2 
 import copy
 import importlib
 import math
+import re
 
 import numpy as np
 import pytest
@@ -23,6 +24,7 @@ from marl_lookahead.algos.diagnostics import (
 )
 from marl_lookahead.algos.lookahead import Lookahead, average_policies, interpolate_policies
 from marl_lookahead.algos.policies import clone_models
+from marl_lookahead.algos.presets import default_regime, preset_regimes
 from marl_lookahead.algos.rollout import RolloutBatch
 from marl_lookahead.algos.update import _agent_tensors, _log_prob
 from stubs import assert_same_state, chain_trainer, state_of, toy_trainer
@@ -377,10 +379,13 @@ def test_bad_lever_settings_are_named():
 def test_paper_config_is_the_faithful_setting_whatever_the_defaults():
     env = "mamujoco/HalfCheetah-2x3-v0"
     paper = LookaheadConfig.paper(env)
-    assert paper == LookaheadConfig.for_env(env)  # the defaults are still the paper's
+    # the twin sizes of the default regime (grl2), its lookahead epochs back to the real update's
+    assert paper == LookaheadConfig.for_env(env, lookahead_epochs=None)
+    assert (paper.model_rollouts, paper.model_horizon, paper.lookahead_epochs) == (800, 10, None)
     assert (paper.lookahead_scale, paper.lookahead_ensemble, paper.shared_order, paper.lookahead_critic) == (
         1.0, 1, False, "real",
     )  # fmt: skip
+    assert LookaheadConfig.paper(env, regime="harl") == LookaheadConfig.for_env(env, regime="harl") == LookaheadConfig()
     assert LookaheadConfig.paper("toy/TwoVariable-v0").warmup_steps == 1  # the env's preset
     assert LookaheadConfig.paper(model="oracle").model == "oracle"
 
@@ -395,6 +400,44 @@ def test_grl2_regime_applies_to_plain_and_lookahead_presets():
         assert (critic["n_epochs"], critic["batch_size"], critic["clip_range_vf"]) == (5, 100, 0.2)
         assert cfg["lookahead"] == {"model_rollouts": 800, "model_horizon": 10, "lookahead_epochs": 5}
         LookaheadConfig(**cfg["lookahead"])
-    assert presets("mamujoco/HalfCheetah-2x3-v0")["ppo"]["n_epochs"] == 15  # the task's own preset unchanged
-    with pytest.raises(ValueError, match="regime='harl' is not allowed for 'mamujoco/Ant-4x2-v0'"):
-        presets("mamujoco/Ant-4x2-v0", regime="harl")
+        ant = presets("mamujoco/Ant-4x2-v0", algo, regime="grl2")  # on any MA-MuJoCo task, over its values
+        assert (ant["ppo"]["batch_size"], ant["ppo"]["clip_range"], ant["ppo"]["ent_coef"]) == (100, 0.2, 0.0)
+    message = "regime='fast' is not allowed for 'mamujoco/Ant-4x2-v0'; use None (its default, 'harl') or one of"
+    with pytest.raises(ValueError, match=re.escape(f"{message} ['grl2', 'harl']")):
+        presets("mamujoco/Ant-4x2-v0", regime="fast")
+    with pytest.raises(ValueError, match="regime='grl2' is not allowed for 'toy/TwoVariable-v0'; it has no regimes"):
+        presets("toy/TwoVariable-v0", regime="grl2")
+
+
+@pytest.mark.parametrize("algo", ["ippo", "mappo", "happo"])
+def test_halfcheetah_2x3_defaults_to_grl2_and_keeps_harl_one_argument_away(algo):
+    env = "mamujoco/HalfCheetah-2x3-v0"
+    assert default_regime(env) == "grl2" and preset_regimes(env) == ["grl2", "harl"]
+    default, harl = presets(env, algo), presets(env, algo, regime="harl")
+    assert default == presets(env, algo, regime="grl2")
+    assert (default["ppo"]["n_epochs"], default["ppo"]["batch_size"], default["ppo"]["clip_range"]) == (5, 100, 0.2)
+    critic = default["trainer"]["critic_kwargs"]
+    assert (critic["n_epochs"], critic["batch_size"], critic["clip_range_vf"]) == (5, 100, 0.2)
+    assert (harl["ppo"]["n_epochs"], harl["ppo"]["batch_size"], harl["ppo"]["clip_range"]) == (15, 4000, 0.05)
+    critic = harl["trainer"]["critic_kwargs"]
+    assert (critic["n_epochs"], critic["batch_size"], critic["clip_range_vf"]) == (15, 4000, 0.05)
+    assert harl["lookahead"] == {} and default["trainer"]["algo"] == harl["trainer"]["algo"] == algo
+    for field in ("learning_rate", "n_steps", "ent_coef", "gamma", "policy_kwargs"):
+        assert default["ppo"][field] == harl["ppo"][field]  # grl2 changes the minibatches, epochs and clips only
+
+
+def test_lookahead_true_takes_the_default_regimes_lookahead_part():
+    env = "mamujoco/HalfCheetah-2x3-v0"
+    grl2 = LookaheadConfig.for_env(env)
+    assert (grl2.model_rollouts, grl2.model_horizon, grl2.lookahead_epochs) == (800, 10, 5)
+    assert grl2 == LookaheadConfig.for_env(env, regime="grl2") == LookaheadConfig(**presets(env)["lookahead"])
+    assert LookaheadConfig.for_env(env, regime="harl") == LookaheadConfig()
+    assert LookaheadConfig.for_env(env, regime="harl", model_horizon=5).model_horizon == 5
+    assert LookaheadConfig.for_env("mamujoco/Ant-2x4-v0") == LookaheadConfig()  # harl by default
+    assert LookaheadConfig.for_env("mamujoco/Swimmer-2x1-v0") == LookaheadConfig()  # no preset
+    with pytest.raises(ValueError, match="regime='fast' is not allowed"):
+        LookaheadConfig.for_env(env, regime="fast")
+    models = agent_models(env, seed=0, n_steps=5, batch_size=10, n_epochs=1, policy_kwargs=dict(net_arch=[8]))
+    with Trainer(env, models, "happo", n_envs=2, seed=0, verbose=0, lookahead=True,
+                 critic_kwargs=dict(net_arch=[8], batch_size=10)) as trainer:  # fmt: skip
+        assert trainer.lookahead_config == grl2

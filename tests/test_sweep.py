@@ -1,6 +1,7 @@
 """Sweeps (marl_lookahead/sweep.py) on the session's Ray and on local processes, with tiny toy trials."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -137,6 +138,26 @@ def test_sigkilled_driver_resumes_without_rerunning_finished_trials(ray_address,
         assert not (path / sweep.TRIAL_LOG).exists()
     mappo = [row for row in ray_summary if row["algo"] == "mappo"]
     assert without_wall(sweep.read_summary(folder / sweep.SUMMARY)) == without_wall(mappo)
+
+
+def test_preset_names_a_regime_for_every_trial_and_its_lookahead(tmp_path):
+    env = "mamujoco/HalfCheetah-2x3-v0"
+    spec = {"storage": str(tmp_path), "envs": [env], "algos": ["happo", "lookahead-happo+e3"], "steps": 8}
+    spec["variants"] = {"e3": {"lookahead_epochs": 3}}
+    for preset, epochs, rollouts in (("paper", 5, 800), ("harl", 15, 256), ("grl2", 5, 800)):
+        plain, lookahead = sweep.trials(sweep.check_spec({**spec, "preset": preset}))
+        assert plain.config["ppo"]["n_epochs"] == lookahead.config["ppo"]["n_epochs"] == epochs
+        assert "lookahead" not in plain.config
+        settings = lookahead.config["lookahead"]  # every LookaheadConfig field, the variant's over the regime's
+        assert (settings["model_rollouts"], settings["lookahead_epochs"]) == (rollouts, 3)
+    (_, lookahead) = sweep.trials(sweep.check_spec(spec))  # no preset: the variant over the Trainer's defaults
+    assert lookahead.config["lookahead"] == {"lookahead_epochs": 3} and lookahead.config["ppo"] == {}
+    message = "sweep spec 'preset': preset='grl2' is not allowed for toy/TwoVariable-v0; use 'paper' (its reference"
+    with pytest.raises(sweep.SweepSpecError, match=re.escape(message)):
+        sweep.check_spec({**spec, "envs": [env, ENV], "preset": "grl2"})
+    message = "lookahead-happo+e3 seed 0: lookahead: lookahead_epochs=0 is not allowed"
+    with pytest.raises(sweep.SweepSpecError, match=re.escape(message)):
+        sweep.check_spec({**spec, "preset": "harl", "variants": {"e3": {"lookahead_epochs": 0}}})
 
 
 @pytest.mark.parametrize(

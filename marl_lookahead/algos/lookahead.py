@@ -46,9 +46,10 @@ _SIZES = (
 class LookaheadConfig:
     """Every setting of the lookahead. ``Trainer(..., lookahead=True)`` uses :meth:`for_env`.
 
-    The class defaults are the MA-MuJoCo ones, sized so that a lookahead iteration on HalfCheetah 2x3
-    costs at most twice a HAPPO iteration on one CPU core (``benchmarks/train_throughput.py
-    --lookahead`` measures it).
+    The class defaults are the MA-MuJoCo ones of the presets' ``"harl"`` regime, sized so that a
+    lookahead iteration on HalfCheetah 2x3 costs at most twice a HAPPO iteration on one CPU core
+    (``benchmarks/train_throughput.py --lookahead`` measures it); HalfCheetah 2x3's default regime,
+    grl2, sets 800 x 10 model rollouts and 5 lookahead epochs (:meth:`for_env`).
 
     :param lookahead_steps: L, rounds of psi in the twin, each from the newest pi~ (paper C.2);
         0 turns the lookahead off (the trainer is then plain MAPPO / HAPPO).
@@ -82,8 +83,8 @@ class LookaheadConfig:
     :param c_bar: V-trace truncation of the joint ratio in the trace.
     :param advantage: ``"action"`` or ``"lambda"``, see :func:`~marl_lookahead.algos.returns.vtrace`.
 
-    Levers that denoise pi~ (beyond the paper, issue 14; each default is the paper's setting, so
-    :meth:`paper` and the defaults agree until a study measures better ones):
+    Levers that denoise pi~ (beyond the paper, issue 14; each class default is the paper's setting, which
+    :meth:`paper` pins whatever a preset sets, e.g. grl2's ``lookahead_epochs=5``):
 
     :param lookahead_rollouts: twin data per lookahead round as a multiple of the real batch
         (``n_envs * n_steps``): ``ceil(lookahead_rollouts * real batch / model_horizon)`` model
@@ -198,26 +199,32 @@ class LookaheadConfig:
         self.off_policy_config(UpdateConfig())  # checks is_clip, factor_clip, rho_bar and c_bar
 
     @classmethod
-    def paper(cls, env_id: str | None = None, **overrides: Any) -> LookaheadConfig:
-        """The paper's faithful lookahead (Algorithms 1-2): ``env_id``'s preset (class defaults
-        without one) with every denoising lever off: one pi~ on ``model_rollouts`` twin trajectories
-        with the real update's epochs, learning rate and clip, mu = pi~ for every agent, an order
-        per psi pass, the real critic; then ``overrides``."""
+    def paper(cls, env_id: str | None = None, *, regime: str | None = None, **overrides: Any) -> LookaheadConfig:
+        """The paper's faithful lookahead (Algorithms 1-2): :meth:`for_env` (``env_id``'s preset under
+        ``regime``, None: its default; class defaults without ``env_id``) with every lever of issue 14 off:
+        one pi~ on ``model_rollouts`` twin trajectories with the real update's epochs, learning rate and
+        clip (``lookahead_epochs`` None, so grl2's 5 lookahead epochs become its 5 real epochs), mu = pi~
+        for every agent, an order per psi pass, the real critic; then ``overrides``. The twin's sizes
+        (rollouts, horizon, warm-up, model) stay the regime's."""
         faithful = dict(
             lookahead_rollouts=None, lookahead_epochs=None, lookahead_learning_rate=None,
             lookahead_clip_range=None, lookahead_ensemble=1, lookahead_scale=1.0, shared_order=False,
             first_agent="lookahead", lookahead_critic="real",
         )  # fmt: skip
-        base = cls.for_env(env_id) if env_id is not None else cls()
+        base = cls.for_env(env_id, regime=regime) if env_id is not None else cls()
         return dataclasses.replace(base, **{**faithful, **overrides})
 
     @classmethod
-    def for_env(cls, env_id: str, **overrides: Any) -> LookaheadConfig:
-        """The defaults for ``env_id``: the ``lookahead`` part of its preset, if it has one (one
-        iteration of warm-up and a tiny model on the toy games), then ``overrides``."""
+    def for_env(cls, env_id: str, *, regime: str | None = None, **overrides: Any) -> LookaheadConfig:
+        """The defaults for ``env_id`` (what ``Trainer(env_id, lookahead=True)`` uses): the ``lookahead``
+        part of its preset under ``regime`` (None: the task's default regime, see
+        :func:`~marl_lookahead.algos.presets.presets`; HalfCheetah 2x3: grl2's 800 x 10 model rollouts and
+        5 lookahead epochs; ``regime="harl"`` and the other MA-MuJoCo tasks: the class defaults; one
+        iteration of warm-up and a tiny model on the toy games; class defaults for envs without a
+        preset), then ``overrides``."""
         from marl_lookahead.algos.presets import lookahead_preset
 
-        return cls(**{**lookahead_preset(env_id), **overrides})
+        return cls(**{**lookahead_preset(env_id, regime), **overrides})
 
     def off_policy_config(self, on_policy: UpdateConfig) -> UpdateConfig:
         """The config of the real update of a lookahead iteration, psi(mu, pi^k) with mu = pi~:

@@ -19,25 +19,22 @@ def presets(env_id: str, algo: str = "happo", regime: str | None = None) -> dict
     """The preset for ``env_id``: ``{"ppo": agent_models kwargs, "trainer": Trainer kwargs,
     "lookahead": LookaheadConfig kwargs}``.
 
-    :param regime: a named set of overrides from the preset file's ``regimes`` (e.g. ``"grl2"``, the
-        authors' MA-MuJoCo settings, for plain and lookahead runs alike); None: the task's own preset.
+    :param regime: a named set of overrides from the preset file's ``regimes``, applied to plain and
+        lookahead runs alike (:func:`preset_regimes` lists a task's). MA-MuJoCo has ``"harl"`` (HARL's
+        tuned values for the task, no overrides) and ``"grl2"`` (the authors' settings: 5 epochs x 40
+        minibatches, clip 0.2, 800 x 10 model rollouts, 5 lookahead epochs). None: the task's default
+        regime (:func:`default_regime`): ``"grl2"`` on HalfCheetah 2x3, where it measured far better than
+        HARL's values for HAPPO (benchmarks/RESULTS.md, "Lookahead study"), ``"harl"`` on the other
+        MA-MuJoCo tasks (not measured yet); the toy and discrete tasks have no regimes.
 
-    >>> cfg = presets("mamujoco/HalfCheetah-2x3-v0", algo="happo")
+    >>> cfg = presets("mamujoco/HalfCheetah-2x3-v0", algo="happo")  # grl2; regime="harl" for HARL's
     >>> models = agent_models("mamujoco/HalfCheetah-2x3-v0", **cfg["ppo"])
     >>> trainer = Trainer("mamujoco/HalfCheetah-2x3-v0", models, **cfg["trainer"])
     >>> lookahead = LookaheadConfig(**cfg["lookahead"])  # Trainer(..., lookahead=lookahead)
     """
     if algo not in ALGOS:
         raise ValueError(f"algo={algo!r} is not allowed; use one of {ALGOS}")
-    tables = _tables()
-    if env_id not in tables:
-        raise ValueError(f"no preset for env {env_id!r}; presets exist for {sorted(tables)}")
-    preset = copy.deepcopy(tables[env_id])
-    if regime is not None:
-        allowed = _regimes().get(env_id, {})
-        if regime not in allowed:
-            raise ValueError(f"regime={regime!r} is not allowed for {env_id!r}; use None or one of {sorted(allowed)}")
-        preset = _merge(preset, allowed[regime])
+    preset = _preset(env_id, regime)
     preset["trainer"]["algo"] = algo
     policy_kwargs = preset["ppo"].get("policy_kwargs", {})
     if "activation_fn" in policy_kwargs:
@@ -45,35 +42,65 @@ def presets(env_id: str, algo: str = "happo", regime: str | None = None) -> dict
     return preset
 
 
-def lookahead_preset(env_id: str) -> dict[str, Any]:
-    """The ``lookahead`` part of ``env_id``'s preset (``{}`` for envs without a preset)."""
-    return copy.deepcopy(_tables().get(env_id, {}).get("lookahead", {}))
+def lookahead_preset(env_id: str, regime: str | None = None) -> dict[str, Any]:
+    """The ``lookahead`` part of ``env_id``'s preset under ``regime`` (see :func:`presets`; ``{}`` for
+    envs without a preset when ``regime`` is None)."""
+    if regime is None and env_id not in _tasks():
+        return {}
+    return _preset(env_id, regime)["lookahead"]
 
 
 def preset_envs() -> list[str]:
     """The env ids that have a preset."""
-    return sorted(_tables())
+    return sorted(_tasks())
+
+
+def preset_regimes(env_id: str) -> list[str]:
+    """The regimes ``presets(env_id, regime=...)`` takes (those of the task's preset file)."""
+    return sorted(_task(env_id)["regimes"])
+
+
+def default_regime(env_id: str) -> str | None:
+    """The regime ``presets(env_id)`` applies (None: the task's values as they stand)."""
+    return _task(env_id)["regime"]
+
+
+def _preset(env_id: str, regime: str | None) -> dict[str, dict[str, Any]]:
+    task = _task(env_id)
+    if regime is not None and regime not in task["regimes"]:
+        allowed = (
+            f"use None (its default, {task['regime']!r}) or one of {sorted(task['regimes'])}"
+            if task["regimes"]
+            else "it has no regimes: use None"
+        )
+        raise ValueError(f"regime={regime!r} is not allowed for {env_id!r}; {allowed}")
+    name = task["regime"] if regime is None else regime
+    return _merge(task["preset"], task["regimes"][name] if name is not None else {})
+
+
+def _task(env_id: str) -> dict[str, Any]:
+    tasks = _tasks()
+    if env_id not in tasks:
+        raise ValueError(f"no preset for env {env_id!r}; presets exist for {sorted(tasks)}")
+    return tasks[env_id]
 
 
 @cache
-def _tables() -> dict[str, dict[str, Any]]:
-    tables = {}
+def _tasks() -> dict[str, dict[str, Any]]:
+    """``{env_id: {"preset": the file's defaults with the task's entry applied, "regimes": the file's
+    regimes, "regime": the task's default regime}}``; ``regime:`` in the file's defaults or the task's
+    entry names the default (none: None)."""
+    tasks = {}
     for name in CONFIG_FILES:
         data = yaml.safe_load((resources.files("marl_lookahead") / "configs" / name).read_text())
+        regimes = data.get("regimes") or {}
         for env_id, overrides in data["tasks"].items():
-            tables[env_id] = _merge(data["defaults"], overrides or {})
-    return tables
-
-
-@cache
-def _regimes() -> dict[str, dict[str, dict[str, Any]]]:
-    """``{env_id: {regime: overrides}}``: each file's ``regimes`` apply to every task of that file."""
-    out = {}
-    for name in CONFIG_FILES:
-        data = yaml.safe_load((resources.files("marl_lookahead") / "configs" / name).read_text())
-        for env_id in data["tasks"]:
-            out[env_id] = data.get("regimes", {})
-    return out
+            preset = _merge(data["defaults"], overrides or {})
+            default = preset.pop("regime", None)
+            if default is not None and default not in regimes:
+                raise ValueError(f"configs/{name}: {env_id} names regime {default!r}; its regimes: {sorted(regimes)}")
+            tasks[env_id] = {"preset": preset, "regimes": regimes, "regime": default}
+    return tasks
 
 
 def _merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:

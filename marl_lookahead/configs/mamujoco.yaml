@@ -1,9 +1,11 @@
-# HAPPO reference hyperparameters for the paper's MA-MuJoCo tasks (HARL's tuned MA-MuJoCo configs).
-# MAPPO and IPPO use the same values. `ppo` goes to agent_models / PPO, `trainer` to Trainer.
+# HAPPO reference hyperparameters for the paper's MA-MuJoCo tasks: HARL's tuned MA-MuJoCo configs
+# (`defaults` and `tasks`), with each task's default regime applied on top (`regime:`, see `regimes` at the
+# end). MAPPO and IPPO use the same values. `ppo` goes to agent_models / PPO, `trainer` to Trainer.
 # One iteration = n_envs * n_steps = 4000 steps; batch_size 4000 is "1 minibatch".
 # HARL's actors also use LayerNorm and a sigmoid-parametrised std, which stock SB3 MlpPolicy lacks:
 # log_std_init -1.0 gives their initial std of about 0.37.
 defaults:
+  regime: harl  # a task's default regime (presets(env) with regime=None); HalfCheetah 2x3 names its own
   ppo:
     learning_rate: 5.0e-4
     n_steps: 200
@@ -36,7 +38,10 @@ defaults:
   lookahead: {}
 
 tasks:
+  # Default grl2: HAPPO with it beats HAPPO with the HARL values below by far at 300k and 1M steps
+  # (benchmarks/RESULTS.md, "Lookahead study"); presets(..., regime="harl") / `--preset harl` give those.
   mamujoco/HalfCheetah-2x3-v0:
+    regime: grl2
     ppo: {clip_range: 0.05, n_epochs: 15}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, n_epochs: 15}}
   mamujoco/HalfCheetah-6x1-v0: {}
@@ -51,11 +56,14 @@ tasks:
     ppo: {clip_range: 0.05, n_epochs: 10}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, n_epochs: 10}}
 
-# Named regimes, applied on top of a task's preset with presets(env, algo, regime=...), to plain and
-# lookahead runs alike. grl2: the authors' MA-MuJoCo settings (xlnwel/grl2-jax configs/ma_mujoco.yaml as
-# read): 5 epochs x 40 minibatches (batch_size 100 of the 4000-step iteration), clip 0.2 for actors and
-# critic, 800 x 10 model rollouts, 5 lookahead epochs.
+# Named regimes, applied on top of a task's HARL values by presets(env, algo, regime=...) (None: the task's
+# `regime:`), to plain and lookahead runs alike; `marl-lookahead train --preset NAME` takes the same names
+# ('paper': the task's default). harl: HARL's tuned values as above, no overrides (the lookahead then has
+# LookaheadConfig's class defaults). grl2: the authors' MA-MuJoCo settings (xlnwel/grl2-jax
+# configs/ma_mujoco.yaml as read): 5 epochs x 40 minibatches (batch_size 100 of the 4000-step iteration),
+# clip 0.2 for actors and critic, 800 x 10 model rollouts, 5 lookahead epochs.
 regimes:
+  harl: {}
   grl2:
     ppo: {n_epochs: 5, batch_size: 100, clip_range: 0.2}
     trainer: {critic_kwargs: {n_epochs: 5, batch_size: 100, clip_range_vf: 0.2}}
