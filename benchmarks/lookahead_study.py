@@ -15,7 +15,7 @@ Every run uses the code of one git commit (``--commit``, default HEAD), exported
 into ``<out>/code/<commit>/`` and put first on the worker's ``sys.path``: uncommitted edits in the
 working tree never leak into a run, and each run records its commit(s).
 
-An arm is ``{"lookahead": bool, "regime": preset regime or None, "config": LookaheadConfig overrides}``;
+An arm is ``{"lookahead": bool, "regime": preset regime ("harl", "grl2"), "config": LookaheadConfig overrides}``;
 ``--extra-arms`` JSON adds arms (e.g. the best combination). Every run, plain HAPPO included, runs the
 noise-floor diagnostics every ``--diagnostic-every`` iterations (plain HAPPO: ``lookahead_steps=0``,
 which trains exactly as plain HAPPO and only adds the diagnostics).
@@ -51,31 +51,31 @@ from learning import mean_and_stderr, write_csv  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 PLAIN = {"lookahead_steps": 0}
 ARMS: dict[str, dict] = {
-    "happo": {"lookahead": False, "regime": None, "config": {}},
-    "lookahead": {"lookahead": True, "regime": None, "config": {}},
-    "alpha-0.25": {"lookahead": True, "regime": None, "config": {"lookahead_scale": 0.25}},
-    "alpha-0.5": {"lookahead": True, "regime": None, "config": {"lookahead_scale": 0.5}},
-    "ensemble-4": {"lookahead": True, "regime": None, "config": {"lookahead_ensemble": 4}},
-    "rollouts-10x": {"lookahead": True, "regime": None, "config": {"lookahead_rollouts": 10.0}},
+    "happo": {"lookahead": False, "regime": "harl", "config": {}},
+    "lookahead": {"lookahead": True, "regime": "harl", "config": {}},
+    "alpha-0.25": {"lookahead": True, "regime": "harl", "config": {"lookahead_scale": 0.25}},
+    "alpha-0.5": {"lookahead": True, "regime": "harl", "config": {"lookahead_scale": 0.5}},
+    "ensemble-4": {"lookahead": True, "regime": "harl", "config": {"lookahead_ensemble": 4}},
+    "rollouts-10x": {"lookahead": True, "regime": "harl", "config": {"lookahead_rollouts": 10.0}},
     "shared-order": {
-        "lookahead": True, "regime": None, "config": {"shared_order": True, "first_agent": "start"}
+        "lookahead": True, "regime": "harl", "config": {"shared_order": True, "first_agent": "start"}
     },
-    "critic-copy": {"lookahead": True, "regime": None, "config": {"lookahead_critic": "copy"}},
-    "epochs-3": {"lookahead": True, "regime": None, "config": {"lookahead_epochs": 3}},
-    "scale-auto": {"lookahead": True, "regime": None, "config": {"lookahead_scale": "auto"}},
+    "critic-copy": {"lookahead": True, "regime": "harl", "config": {"lookahead_critic": "copy"}},
+    "epochs-3": {"lookahead": True, "regime": "harl", "config": {"lookahead_epochs": 3}},
+    "scale-auto": {"lookahead": True, "regime": "harl", "config": {"lookahead_scale": "auto"}},
     "happo-grl2": {"lookahead": False, "regime": "grl2", "config": {}},
     "lookahead-grl2": {"lookahead": True, "regime": "grl2", "config": {}},
     # the combination chosen before the screen's results (the levers the audit's diagnostics argue for):
-    "combo": {"lookahead": True, "regime": None, "config": {
+    "combo": {"lookahead": True, "regime": "harl", "config": {
         "shared_order": True, "first_agent": "start", "lookahead_scale": "auto", "lookahead_critic": "copy",
     }},
     # chosen after the first seed-0 diagnostics (K = 4 doubled step_cosine over its floor; the shared
     # order made kl_gain positive):
-    "combo-ensemble": {"lookahead": True, "regime": None, "config": {
+    "combo-ensemble": {"lookahead": True, "regime": "harl", "config": {
         "lookahead_ensemble": 4, "shared_order": True, "first_agent": "start", "lookahead_scale": "auto",
     }},
     # K = 4 within the 2x budget: each member a third of the epochs (combo-ensemble cost 3.1x in-run)
-    "ensemble-4-e5-auto": {"lookahead": True, "regime": None, "config": {
+    "ensemble-4-e5-auto": {"lookahead": True, "regime": "harl", "config": {
         "lookahead_ensemble": 4, "lookahead_epochs": 5, "lookahead_scale": "auto",
     }},
     # the authors' whole MA-MuJoCo setting (xlnwel/grl2-jax): their regime, one HAPPO order per iteration with
@@ -128,7 +128,7 @@ def missing_fields(arm: dict, code: Path) -> list[str]:
         "from marl_lookahead.algos import LookaheadConfig, presets;"
         "names = {f.name for f in dataclasses.fields(LookaheadConfig)};"
         "arm = json.loads(sys.argv[2]); miss = [k for k in arm['config'] if k not in names];"
-        "miss += [] if arm['regime'] is None or 'regime' in presets.__code__.co_varnames else ['regime'];"
+        "miss += [] if arm['regime'] in (None, 'harl') or 'regime' in presets.__code__.co_varnames else ['regime'];"
         "miss += [] if 'diagnostic_every' in names else ['diagnostic_every'];"
         "print(json.dumps(miss))"
     )
@@ -146,9 +146,14 @@ def run_dir(out: Path, env: str, steps: int, arm: str, seed: int) -> Path:
 
 def build_trainer(arm: dict, env: str, seed: int, diagnostic_every: int):
     """A fresh Trainer for ``arm``: the env's preset (with the arm's regime) and its LookaheadConfig."""
+    import importlib
+
     from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, presets
 
-    cfg = presets(env, "happo", regime=arm["regime"])
+    regime = regime_of(arm)
+    if regime == "harl" and not hasattr(importlib.import_module("marl_lookahead.algos.presets"), "preset_regimes"):
+        regime = None  # a snapshot before 932d710: HARL's values were every task's own preset, unnamed
+    cfg = presets(env, "happo", regime=regime)
     lookahead = {**cfg["lookahead"], **arm["config"], "diagnostic_every": diagnostic_every}
     if not arm["lookahead"]:
         lookahead.update(PLAIN)
@@ -246,8 +251,14 @@ def finished_runs(out: Path) -> list[dict]:
 
 def plain_arm(arm: dict) -> str | None:
     """The arm whose wall time per step is the reference: plain HAPPO of the same regime."""
-    matches = [n for n, a in ARMS.items() if not a["lookahead"] and a["regime"] == arm["regime"]]
+    matches = [n for n, a in ARMS.items() if not a["lookahead"] and regime_of(a) == regime_of(arm)]
     return matches[0] if matches else None
+
+
+def regime_of(arm: dict) -> str:
+    """The arm's preset regime; ``None`` (recorded by runs before the regimes were named, all of which
+    trained HARL's values) is ``"harl"``."""
+    return arm["regime"] or "harl"
 
 
 def groups(runs: list[dict]) -> dict[tuple[str, int], list[dict]]:
