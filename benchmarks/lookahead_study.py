@@ -326,20 +326,24 @@ def write_outputs(out: Path, results: Path) -> list[dict]:
     table, curves_file = results / "lookahead-study.csv", results / "lookahead-study-curves.csv"
     rows = kept_rows(table, {(r["env"], r["steps"], r["arm"]) for r in rows}, ("env", "steps", "arm")) + rows
     results.mkdir(parents=True, exist_ok=True)
-    with open(table, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS)
-        writer.writeheader()
-        writer.writerows(rows)
+    replace_csv(table, [{k: r[k] for k in COLUMNS} for r in rows])
     curves = [dict(run_key(r), commit=r["commits"][-1][:12], **c) for r in runs for c in r["curve"]]
     fresh = {tuple(run_key(r).values()) for r in runs}
     curves = kept_rows(curves_file, fresh, ("env", "budget", "arm", "seed")) + curves
-    write_csv(curves_file, curves)
+    replace_csv(curves_file, curves)
     keys = ("steps", "active", *DIAGNOSTICS)
     iterations = [dict(run_key(r), **{k: it.get(k, "") for k in keys}) for r in runs for it in r["iterations"]]
     if iterations:
         write_csv(out / "iterations.csv", iterations)
     plot(curves, results / "lookahead-study.png")
     return rows
+
+
+def replace_csv(path: Path, rows: list[dict]) -> None:
+    """Write ``rows`` to ``path`` atomically (two studies may share the results folder)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    write_csv(tmp, rows)
+    os.replace(tmp, path)
 
 
 def kept_rows(path: Path, fresh: set[tuple], key: tuple[str, ...]) -> list[dict]:
