@@ -2,9 +2,11 @@
 
     python examples/halfcheetah_lookahead.py [--steps 60000] [--out runs/hc_lookahead]
 
-HARL's HalfCheetah preset with smaller rollouts (10 envs x 200 steps); the lookahead arm starts its
-model-based phase after 4000 warm-up steps. At this budget both are early in training: the point is the
-pipeline; see benchmarks/RESULTS.md for longer runs.
+The task's default preset (regime grl2) with smaller rollouts: iterations of about 2000 steps (10 envs x
+200 steps by default), cut into the preset's number of minibatches (40 of 50 steps) for the agents and the
+critic (runs.resize_rollout). The lookahead arm starts its model-based phase after 4000 warm-up steps. At
+this budget both are early in training: the point is the pipeline; see benchmarks/RESULTS.md for longer
+runs.
 """
 
 import argparse
@@ -22,15 +24,12 @@ if __name__ == "__main__":
     parser.add_argument("--out", default="runs/hc_lookahead")
     args = parser.parse_args()
     base = {
-        **runs.preset_config(ENV, "happo"),
+        **runs.resize_rollout(runs.preset_config(ENV, "happo"), args.n_envs, 2000 // args.n_envs),
         "env": ENV,
         "steps": args.steps,
         "seed": 0,
-        "n_envs": args.n_envs,
         "checkpoint_every": 0,
     }
-    base["ppo"].update(n_steps=2000 // args.n_envs, batch_size=2000)
-    base["critic_kwargs"]["batch_size"] = 2000
     arms = {"happo": base, "lookahead-happo": {**base, "lookahead": {"warmup_steps": 4_000}}}
     out = Path(args.out)
     for name, config in arms.items():

@@ -53,20 +53,15 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
         f"[2/3] {HALFCHEETAH}: HAPPO vs lookahead-HAPPO, {steps} env steps each, evaluated every "
         f"{eval_every} steps ({episodes} deterministic episodes)"
     )
-    preset = runs.preset_config(HALFCHEETAH, "happo")
-    minibatches = preset["n_envs"] * preset["ppo"]["n_steps"] // preset["ppo"]["batch_size"]  # grl2: 40
     base = {
-        **preset,
+        **runs.resize_rollout(runs.preset_config(HALFCHEETAH, "happo"), n_envs, 2000 // n_envs),  # grl2: 40 x 50
         "env": HALFCHEETAH,
         "steps": steps,
         "seed": 0,
-        "n_envs": n_envs,
         "checkpoint_every": 0,
         "eval_every": eval_every,
         "eval_episodes": episodes,
     }
-    base["ppo"]["n_steps"] = 2000 // n_envs
-    base["ppo"]["batch_size"] = base["critic_kwargs"]["batch_size"] = 2000 // minibatches
     arms = {"hc-happo": base, "hc-lookahead-happo": {**base, "lookahead": {"warmup_steps": 4_000}}}
     rows: list[dict[str, Any]] = []
     for name, config in arms.items():

@@ -142,6 +142,29 @@ def preset_config(env_id: str, algo: str, preset: str = PAPER) -> dict[str, Any]
     return config
 
 
+def resize_rollout(config: Mapping[str, Any], n_envs: int, n_steps: int) -> dict[str, Any]:
+    """A copy of the flat run config ``config`` (e.g. :func:`preset_config`'s) with iterations of
+    ``n_envs x n_steps`` env steps, the agents' and the critic's ``batch_size`` scaled so each keeps its
+    number of minibatches per epoch (HalfCheetah 2x3's default grl2: 40, so 2000-step iterations get
+    ``batch_size`` 50; harl: one minibatch of the whole iteration). A critic without a ``batch_size``
+    keeps the agents' (the Trainer's default)."""
+    old_rollout = config["n_envs"] * config["ppo"]["n_steps"]
+    new_rollout = n_envs * n_steps
+    resized = copy.deepcopy(dict(config))
+    resized["n_envs"] = n_envs
+    resized["ppo"]["n_steps"] = n_steps
+    for part in (resized["ppo"], resized.get("critic_kwargs", {})):
+        if "batch_size" in part:
+            minibatches = max(1, old_rollout // part["batch_size"])
+            if new_rollout < minibatches:
+                raise ValueError(
+                    f"n_envs * n_steps = {n_envs} * {n_steps} = {new_rollout} steps is too few for the "
+                    f"config's {minibatches} minibatches per epoch: use at least {minibatches}"
+                )
+            part["batch_size"] = new_rollout // minibatches
+    return resized
+
+
 def preset_lookahead(env_id: str, preset: str = PAPER, **overrides: Any) -> dict[str, Any]:
     """Every field of ``LookaheadConfig.for_env(env_id, regime=..., **overrides)`` for the run config's
     ``lookahead`` key: the lookahead part of the same ``preset`` as :func:`preset_config`, written out
