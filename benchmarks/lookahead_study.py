@@ -426,9 +426,11 @@ def plot(curves: list[dict], path: Path) -> None:
     for c in curves:
         panels.setdefault((c["env"], c["budget"]), {}).setdefault(c["arm"], {}).setdefault(c["seed"], []).append(c)
     fig, axes = plt.subplots(1, len(panels), figsize=(9 * len(panels), 5.5), squeeze=False)
-    colors = plt.get_cmap("tab20").colors
+    palette = plt.get_cmap("tab20").colors
+    palette = palette[::2] + palette[1::2]  # ten distinct hues first, then their light shades
+    color = {arm: palette[i % 20] for i, arm in enumerate(sorted({c["arm"] for c in curves}))}  # same in every panel
     for ax, ((env, steps), arms) in zip(axes[0], sorted(panels.items())):
-        for i, (arm, seeds) in enumerate(arms.items()):
+        for arm, seeds in arms.items():
             runs = [sorted(points, key=lambda c: c["steps"]) for points in seeds.values()]
             n = min(len(r) for r in runs)
             x = np.array([runs[0][k]["steps"] for k in range(n)])
@@ -436,8 +438,8 @@ def plot(curves: list[dict], path: Path) -> None:
             mean = y.mean(1)
             se = y.std(1, ddof=1) / np.sqrt(y.shape[1]) if y.shape[1] > 1 else np.zeros(n)
             style = "--" if ARMS.get(arm, {}).get("lookahead") is False else "-"
-            ax.plot(x, mean, style, color=colors[i % 20], label=f"{arm} (n={len(runs)})")
-            ax.fill_between(x, mean - se, mean + se, color=colors[i % 20], alpha=0.15)
+            ax.plot(x, mean, style, color=color[arm], label=f"{arm} (n={len(runs)})")
+            ax.fill_between(x, mean - se, mean + se, color=color[arm], alpha=0.15)
         ax.set(xlabel="env steps", ylabel="deterministic evaluation return", title=f"{env}, {steps} steps")
         ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
