@@ -64,7 +64,8 @@ ARMS: dict[str, dict] = {
     "epochs-3": {"lookahead": True, "regime": "harl", "config": {"lookahead_epochs": 3}},
     "scale-auto": {"lookahead": True, "regime": "harl", "config": {"lookahead_scale": "auto"}},
     "happo-grl2": {"lookahead": False, "regime": "grl2", "config": {}},
-    "lookahead-grl2": {"lookahead": True, "regime": "grl2", "config": {}},
+    # the authors' 800 x 10 twin steps (grl2's own 400 x 10 since the study chose it as the default)
+    "lookahead-grl2": {"lookahead": True, "regime": "grl2", "config": {"model_rollouts": 800}},
     # the combination chosen before the screen's results (the levers the audit's diagnostics argue for):
     "combo": {"lookahead": True, "regime": "harl", "config": {
         "shared_order": True, "first_agent": "start", "lookahead_scale": "auto", "lookahead_critic": "copy",

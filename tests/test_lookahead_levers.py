@@ -381,7 +381,7 @@ def test_paper_config_is_the_faithful_setting_whatever_the_defaults():
     paper = LookaheadConfig.paper(env)
     # the twin sizes of the default regime (grl2), its lookahead epochs back to the real update's
     assert paper == LookaheadConfig.for_env(env, lookahead_epochs=None)
-    assert (paper.model_rollouts, paper.model_horizon, paper.lookahead_epochs) == (800, 10, None)
+    assert (paper.model_rollouts, paper.model_horizon, paper.lookahead_epochs) == (400, 10, None)
     assert (paper.lookahead_scale, paper.lookahead_ensemble, paper.shared_order, paper.lookahead_critic) == (
         1.0, 1, False, "real",
     )  # fmt: skip
@@ -398,7 +398,7 @@ def test_grl2_regime_applies_to_plain_and_lookahead_presets():
         assert iteration // cfg["ppo"]["batch_size"] == 40
         critic = cfg["trainer"]["critic_kwargs"]
         assert (critic["n_epochs"], critic["batch_size"], critic["clip_range_vf"]) == (5, 100, 0.2)
-        assert cfg["lookahead"] == {"model_rollouts": 800, "model_horizon": 10, "lookahead_epochs": 5}
+        assert cfg["lookahead"] == {"model_rollouts": 400, "model_horizon": 10, "lookahead_epochs": 5}
         LookaheadConfig(**cfg["lookahead"])
         ant = presets("mamujoco/Ant-4x2-v0", algo, regime="grl2")  # on any MA-MuJoCo task, over its values
         assert (ant["ppo"]["batch_size"], ant["ppo"]["clip_range"], ant["ppo"]["ent_coef"]) == (100, 0.2, 0.0)
@@ -429,7 +429,7 @@ def test_halfcheetah_2x3_defaults_to_grl2_and_keeps_harl_one_argument_away(algo)
 def test_lookahead_true_takes_the_default_regimes_lookahead_part():
     env = "mamujoco/HalfCheetah-2x3-v0"
     grl2 = LookaheadConfig.for_env(env)
-    assert (grl2.model_rollouts, grl2.model_horizon, grl2.lookahead_epochs) == (800, 10, 5)
+    assert (grl2.model_rollouts, grl2.model_horizon, grl2.lookahead_epochs) == (400, 10, 5)
     assert grl2 == LookaheadConfig.for_env(env, regime="grl2") == LookaheadConfig(**presets(env)["lookahead"])
     assert LookaheadConfig.for_env(env, regime="harl") == LookaheadConfig()
     assert LookaheadConfig.for_env(env, regime="harl", model_horizon=5).model_horizon == 5

@@ -49,7 +49,7 @@ class LookaheadConfig:
     The class defaults are the MA-MuJoCo ones of the presets' ``"harl"`` regime, sized so that a
     lookahead iteration on HalfCheetah 2x3 costs at most twice a HAPPO iteration on one CPU core
     (``benchmarks/train_throughput.py --lookahead`` measures it); HalfCheetah 2x3's default regime,
-    grl2, sets 800 x 10 model rollouts and 5 lookahead epochs (:meth:`for_env`).
+    grl2, sets 400 x 10 model rollouts and 5 lookahead epochs (:meth:`for_env`).
 
     :param lookahead_steps: L, rounds of psi in the twin, each from the newest pi~ (paper C.2);
         0 turns the lookahead off (the trainer is then plain MAPPO / HAPPO).
@@ -218,7 +218,7 @@ class LookaheadConfig:
     def for_env(cls, env_id: str, *, regime: str | None = None, **overrides: Any) -> LookaheadConfig:
         """The defaults for ``env_id`` (what ``Trainer(env_id, lookahead=True)`` uses): the ``lookahead``
         part of its preset under ``regime`` (None: the task's default regime, see
-        :func:`~marl_lookahead.algos.presets.presets`; HalfCheetah 2x3: grl2's 800 x 10 model rollouts and
+        :func:`~marl_lookahead.algos.presets.presets`; HalfCheetah 2x3: grl2's 400 x 10 model rollouts and
         5 lookahead epochs; ``regime="harl"`` and the other MA-MuJoCo tasks: the class defaults; one
         iteration of warm-up and a tiny model on the toy games; class defaults for envs without a
         preset), then ``overrides``."""

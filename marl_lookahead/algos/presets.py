@@ -21,11 +21,13 @@ def presets(env_id: str, algo: str = "happo", regime: str | None = None) -> dict
 
     :param regime: a named set of overrides from the preset file's ``regimes``, applied to plain and
         lookahead runs alike (:func:`preset_regimes` lists a task's). MA-MuJoCo has ``"harl"`` (HARL's
-        tuned values for the task, no overrides) and ``"grl2"`` (the authors' settings: 5 epochs x 40
-        minibatches, clip 0.2, 800 x 10 model rollouts, 5 lookahead epochs). None: the task's default
-        regime (:func:`default_regime`): ``"grl2"`` on HalfCheetah 2x3, where it measured far better than
-        HARL's values for HAPPO (benchmarks/RESULTS.md, "Lookahead study"), ``"harl"`` on the other
-        MA-MuJoCo tasks (not measured yet); the toy and discrete tasks have no regimes.
+        tuned values for the task, no overrides) and ``"grl2"`` (the lookahead authors' settings: 5
+        epochs x 40 minibatches, clip 0.2, 5 lookahead epochs; 400 x 10 model rollouts where they have
+        800 x 10, to stay within 2x a plain iteration). None: the task's default regime
+        (:func:`default_regime`): ``"grl2"`` on HalfCheetah 2x3, where it measured far better than HARL's
+        values for HAPPO and is the one setting where lookahead-HAPPO beat HAPPO (benchmarks/RESULTS.md,
+        "Lookahead study"), ``"harl"`` on the other MA-MuJoCo tasks (not measured yet); the toy and
+        discrete tasks have no regimes.
 
     >>> cfg = presets("mamujoco/HalfCheetah-2x3-v0", algo="happo")  # grl2; regime="harl" for HARL's
     >>> models = agent_models("mamujoco/HalfCheetah-2x3-v0", **cfg["ppo"])

@@ -61,10 +61,14 @@ tasks:
 # ('paper': the task's default). harl: HARL's tuned values as above, no overrides (the lookahead then has
 # LookaheadConfig's class defaults). grl2: the authors' MA-MuJoCo settings (xlnwel/grl2-jax
 # configs/ma_mujoco.yaml as read): 5 epochs x 40 minibatches (batch_size 100 of the 4000-step iteration),
-# clip 0.2 for actors and critic, 800 x 10 model rollouts, 5 lookahead epochs.
+# clip 0.2 for actors and critic, 5 lookahead epochs, with one change: 400 x 10 model rollouts (as many
+# twin rows as the real batch) instead of their 800 x 10, so that the lookahead's psi pass costs what the
+# real one does and a lookahead iteration stays within 2x a plain one (HalfCheetah 2x3, 1M steps x 3 seeds:
+# 400 x 10 5165 +- 152 at 1.92x in-run, 800 x 10 4996 +- 425 at 2.53x, plain HAPPO 4126 +- 329;
+# benchmarks/RESULTS.md "Lookahead study").
 regimes:
   harl: {}
   grl2:
     ppo: {n_epochs: 5, batch_size: 100, clip_range: 0.2}
     trainer: {critic_kwargs: {n_epochs: 5, batch_size: 100, clip_range_vf: 0.2}}
-    lookahead: {model_rollouts: 800, model_horizon: 10, lookahead_epochs: 5}
+    lookahead: {model_rollouts: 400, model_horizon: 10, lookahead_epochs: 5}
