@@ -203,6 +203,7 @@ def run_one(
         progress = dict(arm=arm_name, arm_spec=arm, env=env, seed=seed, commits=[commit])
         progress.update(curve=[], iterations=[])
         resumed = "fresh"
+    trainer.nan_checkpoint = str(folder / "nan_checkpoint")  # a NaN stop keeps its last good state here
 
     class Recorder(BaseCallback):
         def _on_step(self) -> bool:
