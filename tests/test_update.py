@@ -347,3 +347,21 @@ def test_ippo_without_critic_training_leaves_value_heads_alone():
     rng = np.random.default_rng(0)
     _, stats = update_in_place(models, None, make_batch(models), UpdateConfig("ippo"), rng, train_critic=False)
     assert th.equal(before["weight"], models["agent_1"].policy.value_net.weight) and stats.critic == {}
+
+
+def test_actions_the_start_policy_almost_never_takes_give_a_finite_update():
+    """mu samples some actions ~100 std away from pi^k (log start_i - log mu_i ~ -1e4): w_i underflows
+    to 0 and, once pi_i has moved, r_i = pi_i / start_i overflows; w_i r_i must stay finite (0)."""
+    models = make_models(n_agents=2, n_epochs=4, batch_size=8, ent_coef=1.0)  # the entropy term widens pi_i
+    batch = make_batch(models)
+    part = batch.agents["agent_0"]
+    part.actions[:, :2] += 100.0  # mu's own log-probs of these actions are kept (mu is centred there)
+    obs, actions, _ = flat(part, models["agent_0"])
+    start_logp = log_prob(models["agent_0"], obs, actions).reshape(T, N_ENVS)
+    assert (start_logp[:, :2] < -1000).all() and (start_logp[:, 2:] > -10).all()
+    config = UpdateConfig("happo", fixed_order=True)
+    _, stats = update_in_place(models, make_critic(), batch, config, np.random.default_rng(0))
+    new_logp = log_prob(models["agent_0"], obs, actions).reshape(T, N_ENVS)
+    assert (new_logp - start_logp)[:, :2].max() > 88  # r_i = exp(.) is inf in float32 on those rows
+    assert np.isfinite(stats.agents["agent_0"]["policy_loss"]) and stats.agents["agent_0"]["weight_mean"] < 1
+    assert all(th.isfinite(p).all() for model in models.values() for p in model.policy.parameters())

@@ -13,6 +13,11 @@ with A the V-trace advantage of pi^k (GAE when mu = start), computed once for th
 ratio rho = prod_i start_i / mu_i. Together ``w_i r_i = pi_i / mu_i``: each agent's own action is
 reweighted from mu to pi_i while its teammates' actions stay mu's, the paper's J(pi, mu) (eq. 11).
 ``clip_around="behaviour"`` instead uses r_i = pi_i / mu_i and w_i = 1.
+r_i is capped at exp(MAX_LOG_RATIO) (pi_i / start_i = e^50, far outside any trust region): otherwise, on an
+action mu samples that start_i almost never would (log start_i - log mu_i < -104, e.g. -1400), w_i
+underflows to 0, r_i overflows to inf and w_i r_i A is NaN (and so is exp's gradient in the clipped term).
+The cap changes nothing where A > 0 (the clipped term is taken) and, where A < 0, only drops the gradient
+of rows beyond the cap.
 The centralized critic (MAPPO / HAPPO) is then fitted on the V-trace targets; IPPO trains each agent's own
 SB3 value head on its local observations. On envs with action masks every probability above (pi_i,
 start_i and, at sampling time, mu_i) is the masked one, under the mask stored with the step
@@ -38,6 +43,7 @@ from marl_lookahead.algos.rollout import RolloutBatch, flatten
 from marl_lookahead.algos.utils import check_fraction, check_positive, minibatches
 
 ALGOS = ("ippo", "mappo", "happo")
+MAX_LOG_RATIO = 50.0  # cap of log r_i before exp, see the module docstring
 CLIP_AROUND = ("start", "behaviour")
 
 
@@ -381,7 +387,7 @@ def _train_actor(agent: str, model: Agent, samples: AgentSamples, rng: np.random
             else:
                 values, logp, entropy = evaluate_actions(model, rows.obs, rows.actions, rows.mask)
             log_ratio = logp - rows.ref_logp
-            ratio = th.exp(log_ratio)
+            ratio = th.exp(log_ratio.clamp(max=MAX_LOG_RATIO))  # w_i r_i = 0 * inf would be NaN
             adv = rows.advantages
             surrogate = th.min(ratio * adv, th.clamp(ratio, 1 - eps, 1 + eps) * adv)
             policy_loss = -(rows.factor * rows.weight * surrogate).mean()
