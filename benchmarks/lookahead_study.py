@@ -79,8 +79,8 @@ ARMS: dict[str, dict] = {
     "ensemble-4-e5-auto": {"lookahead": True, "regime": "harl", "config": {
         "lookahead_ensemble": 4, "lookahead_epochs": 5, "lookahead_scale": "auto",
     }},
-    # the authors' whole MA-MuJoCo setting (xlnwel/grl2-jax): their regime, one HAPPO order per iteration with
-    # the first agent at pi^k, and a lookahead copy of the critic
+    # the authors' MA-MuJoCo setting (xlnwel/grl2-jax) beyond the regime: one HAPPO order per iteration with
+    # the first agent at pi^k, and a lookahead copy of the critic (on grl2's own 400 x 10 twin steps)
     "grl2-authors": {"lookahead": True, "regime": "grl2", "config": {
         "shared_order": True, "first_agent": "start", "lookahead_critic": "copy",
     }},
