@@ -87,12 +87,22 @@ ARMS: dict[str, dict] = {
     # grl2 within the 2x cost bound: 400 x 10 twin steps (as many rows as the real batch) instead of 800 x 10,
     # so the lookahead psi pass costs what the real one does (lookahead-grl2 ran at 2.5x in-run)
     "lookahead-grl2-400": {"lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400}},
+    # grl2-authors within the 2x bound: the critic copy fine-tunes for one epoch instead of the critic's 5
+    "grl2-authors-critic-1": {"lookahead": True, "regime": "grl2", "config": {
+        "shared_order": True, "first_agent": "start", "lookahead_critic": "copy", "lookahead_critic_epochs": 1,
+    }},
+    # the control of the default (lookahead-grl2-400): mu = pi^k - (pi~ - pi^k), a step of pi~'s size the
+    # other way. Where pi~ forecasts nothing (step_cosine ~0), this separates "a perturbed behaviour and
+    # the off-policy correction" from "a forecast of the teammates": if it does as well, the gain is the former
+    "grl2-reflected": {"lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400, "lookahead_scale": -1.0}},
 }  # fmt: skip
 COLUMNS = (
     "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain",
     "kl_gain_floor", "step_cosine", "step_cosine_floor", "time_per_step_ratio",
 )  # fmt: skip
-DIAGNOSTICS = ("kl_gain", "kl_gain_floor", "step_cosine", "step_cosine_floor", "scale", "scale_star")
+DIAGNOSTICS = (
+    "kl_gain", "kl_gain_lookahead", "kl_gain_floor", "step_cosine", "step_cosine_floor", "scale", "scale_star",
+)  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------- code snapshot
@@ -372,11 +382,14 @@ def run_key(run: dict) -> dict:
 
 
 def markdown(rows: list[dict], runs: list[dict]) -> str:
-    """The study table for RESULTS.md, with each arm's median measured alpha* (``scale_star``) and the
+    """The study table for RESULTS.md, with each arm's median measured alpha* (``scale_star``), its mean
+    ``kl_gain_lookahead`` (pi~'s own gain over every agent, the one comparable with the floor; n/a for
+    runs from before it was logged) and the
     in-run overhead: the median over lookahead iterations of the iteration's wall time (diagnostics left
     out) over its real rollout and real update, the part a plain iteration also has (side by side
     within each iteration, so robust to the machine's load; the median drops the first, full model fit)."""
     stars: dict[tuple, list[float]] = {}
+    own_gain: dict[tuple, list[float]] = {}
     overhead: dict[tuple, list[float]] = {}
     for r in runs:
         key = (r["env"], r["budget"], r["arm"])
@@ -384,6 +397,7 @@ def markdown(rows: list[dict], runs: list[dict]) -> str:
         stars.setdefault(key, []).extend(
             it["scale_star"] for it in active if not math.isnan(it.get("scale_star", math.nan))
         )
+        own_gain.setdefault(key, []).extend(it["kl_gain_lookahead"] for it in active if "kl_gain_lookahead" in it)
         overhead.setdefault(key, []).extend(
             sum(v for k, v in it.items() if k.startswith("time_") and k != "time_diagnostics")
             / (it["time_real_rollout"] + it["time_real_update"])
@@ -397,18 +411,20 @@ def markdown(rows: list[dict], runs: list[dict]) -> str:
         return "n/a" if math.isnan(x) else f"{x:+.2e}"
 
     lines = [
-        "| env | steps | arm | seeds | final return | AUC | kl_gain | kl_gain_floor | step_cosine "
+        "| env | steps | arm | seeds | final return | AUC | kl_gain | kl_gain of pi~ | kl_gain_floor | step_cosine "
         "| step_cosine_floor | alpha* (median) | time/step vs plain | in-run overhead |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     order = {name: i for i, name in enumerate(ARMS)}
     for r in sorted(rows, key=lambda r: (r["env"], r["steps"], order.get(r["arm"], len(order)))):
         key = (r["env"], r["steps"], r["arm"])
         star = float(np.median(stars[key])) if stars.get(key) else math.nan
+        own = float(np.mean(own_gain[key])) if own_gain.get(key) else math.nan
         lines.append(
             f"| {r['env'].split('/')[-1]} | {r['steps']} | {r['arm']} | {r['seeds']} | "
             f"{num(r['final_mean'])} +- {num(r['final_se'])} | "
-            f"{num(r['auc_mean'])} +- {num(r['auc_se'])} | {sci(r['kl_gain'])} | {sci(r['kl_gain_floor'])} | "
+            f"{num(r['auc_mean'])} +- {num(r['auc_se'])} | {sci(r['kl_gain'])} | {sci(own)} | "
+            f"{sci(r['kl_gain_floor'])} | "
             f"{num(r['step_cosine'], 3)} | {num(r['step_cosine_floor'], 3)} | {num(star, 2)} | "
             f"{num(r['time_per_step_ratio'], 2)}x | "
             f"{num(float(np.median(overhead[key])), 2) + 'x' if overhead.get(key) else 'n/a'} |"

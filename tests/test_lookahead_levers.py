@@ -19,6 +19,7 @@ from marl_lookahead.algos.diagnostics import (
     floor_logs,
     inner,
     split_by_env,
+    step_logs,
     step_rows,
     steps,
 )
@@ -181,6 +182,17 @@ def test_auto_scale_is_the_clipped_bias_corrected_ema_of_alpha_star():
     la.observe_scale(math.nan)  # ignored
     assert la.scale_state["count"] == 2
     assert LookaheadConfig(lookahead_scale=0.3).lookahead_scale == 0.3
+    assert LookaheadConfig(lookahead_scale=-1.0).lookahead_scale == -1.0  # the reflected control
+
+
+def test_negative_scale_reflects_the_lookahead_step_through_pi_k():
+    env = "toy/TwoVariable-v0"
+    start, ahead = (agent_models(env, seed=s, policy_kwargs=dict(net_arch=[4])) for s in (0, 1))
+    mu = interpolate_policies(start, ahead, -1.0)
+    for agent, model in mu.items():
+        begin, end = start[agent].policy.state_dict(), ahead[agent].policy.state_dict()
+        for key, value in model.policy.state_dict().items():
+            assert th.allclose(value, 2 * begin[key] - end[key], atol=1e-6), key
 
 
 def test_auto_scale_is_used_for_the_next_behaviour_and_resumes(tmp_path, monkeypatch):
@@ -227,6 +239,26 @@ def test_lookahead_critic_copy_is_fitted_on_twin_data_and_the_real_critic_untouc
         assert any(not th.equal(before[k], after[k]) for k in before)  # the copy trained
         assert all(th.equal(before[k], real_state[k]) for k in before)  # starting from the real critic
     assert all(c["critic"] is real_critic for c in calls if not c["lookahead"])
+
+
+@pytest.mark.parametrize("epochs", [None, 1])
+def test_lookahead_critic_epochs_set_the_copys_fit_only(monkeypatch, epochs):
+    fits = []
+    original_fit = lookahead_module.CentralCritic.fit
+
+    def fit(self, *args, **kwargs):
+        fits.append((self, self.config["n_epochs"]))
+        return original_fit(self, *args, **kwargs)
+
+    monkeypatch.setattr(lookahead_module.CentralCritic, "fit", fit)
+    with chain_trainer("happo", lookahead_critic="copy", lookahead_critic_epochs=epochs) as trainer:
+        trainer.learn(24)
+        real = trainer.critic
+    real_epochs = {n for c, n in fits if c is real}
+    copy_epochs = {n for c, n in fits if c is not real}
+    assert real_epochs == {real.config["n_epochs"]} and copy_epochs  # the real critic keeps its own
+    assert copy_epochs == {real.config["n_epochs"] if epochs is None else epochs}
+    assert epochs is None or epochs != real.config["n_epochs"]  # the case tells the two apart
 
 
 def test_lookahead_critic_copy_is_refused_for_ippo():
@@ -325,6 +357,27 @@ def test_shared_distributions_run_each_distinct_model_once():
                 assert lookahead_module.mean_kl(alone[agent], shared[agent]) == 0.0
 
 
+def test_kl_gain_lookahead_is_pi_tildes_own_gain_over_every_agent():
+    start = {a: th.distributions.Normal(th.zeros(3, 1), th.ones(3, 1)) for a in ("a", "b")}
+    new = {a: th.distributions.Normal(th.full((3, 1), 0.5), th.ones(3, 1)) for a in ("a", "b")}
+    perfect = step_logs(start, new, new)  # pi~ = pi^{k+1}: the gain is all of KL(new || start) = 0.125
+    assert perfect["kl_gain_lookahead"] == pytest.approx(0.125)
+    assert step_logs(start, new, start)["kl_gain_lookahead"] == 0.0  # pi~ = pi^k predicts nothing
+
+
+def test_kl_gain_lookahead_differs_from_kl_gain_where_the_first_agent_acts_with_pi_k():
+    with chain_trainer("happo", shared_order=True, first_agent="start") as trainer:
+        trainer.learn(32)
+        logs = trainer.lookahead_logs
+    per_agent = [logs[f"{a}/kl_gain"] for a in trainer.models]
+    assert 0.0 in per_agent and logs["kl_gain"] == pytest.approx(np.mean(per_agent))
+    assert np.isfinite(logs["kl_gain_lookahead"]) and logs["kl_gain_lookahead"] != logs["kl_gain"]
+    with chain_trainer("happo") as trainer:  # mu = pi~ for every agent: the two are the same number
+        trainer.learn(32)
+        logs = trainer.lookahead_logs
+    assert logs["kl_gain_lookahead"] == pytest.approx(logs["kl_gain"], rel=1e-5, abs=1e-9)
+
+
 def test_plain_happo_with_diagnostics_logs_the_floor_and_trains_exactly_as_plain():
     env = "toy/TwoVariable-v0"
     runs = {}
@@ -343,7 +396,8 @@ def test_lookahead_logs_the_steps_scale_and_floor(tmp_path):
     with chain_trainer("happo", diagnostic_every=2) as trainer:
         trainer.learn(24)  # iterations 0 (plain: empty buffer), 1, 2 (floor)
         logs = trainer.lookahead_logs
-    for key in ("step_cosine", "scale_star", "scale", "kl_gain", "kl_gain_floor", "step_cosine_floor"):
+    keys = ("step_cosine", "scale_star", "scale", "kl_gain", "kl_gain_lookahead", "kl_gain_floor", "step_cosine_floor")
+    for key in keys:
         assert np.isfinite(logs[key]), key
 
 
@@ -358,7 +412,11 @@ def test_diagnostics_need_two_env_copies():
 def test_bad_lever_settings_are_named():
     bad = {
         "lookahead_scale=0 is not allowed": dict(lookahead_scale=0),
-        "lookahead_scale='best' is not allowed; use a number > 0 or 'auto'": dict(lookahead_scale="best"),
+        "lookahead_scale='best' is not allowed; use a nonzero number or 'auto'": dict(lookahead_scale="best"),
+        "lookahead_scale=nan is not allowed": dict(lookahead_scale=math.nan),
+        "lookahead_scale=True is not allowed": dict(lookahead_scale=True),
+        "lookahead_critic_epochs=0 is not allowed": dict(lookahead_critic="copy", lookahead_critic_epochs=0),
+        "lookahead_critic_epochs=1 is not allowed with lookahead_critic='real'": dict(lookahead_critic_epochs=1),
         "lookahead_ensemble=0 is not allowed": dict(lookahead_ensemble=0),
         "lookahead_rollouts=-1 is not allowed": dict(lookahead_rollouts=-1),
         "lookahead_epochs=1.5 is not allowed": dict(lookahead_epochs=1.5),

@@ -153,7 +153,14 @@ def step_logs(
     lookahead: Mapping[str, th.distributions.Distribution],
 ) -> dict[str, float]:
     """``step_cosine`` of the real step (pi^k -> ``new``) with the lookahead step (pi^k ->
-    ``lookahead``, pi~ before any scaling) and ``scale_star`` = alpha*, from the
-    :func:`~marl_lookahead.algos.lookahead.action_distributions` of the three on the real batch."""
+    ``lookahead``, pi~ before any scaling), ``scale_star`` = alpha*, and ``kl_gain_lookahead``: the
+    :func:`kl_gain` of pi~ itself as a predictor of ``new``, over every agent. Unlike ``kl_gain`` (of the
+    behaviour mu, after ``lookahead_scale`` and ``first_agent``: an agent acting with pi^k has gain 0
+    there) this is what ``kl_gain_floor`` measures for a half-batch step, so the two compare directly.
+    All from the :func:`~marl_lookahead.algos.lookahead.action_distributions` of the three on the real batch."""
     real, ahead = steps(start, new), steps(start, lookahead)
-    return {"step_cosine": cosine(real, ahead), "scale_star": best_scale(real, ahead)}
+    return {
+        "step_cosine": cosine(real, ahead),
+        "scale_star": best_scale(real, ahead),
+        "kl_gain_lookahead": kl_gain(new, start, lookahead),
+    }

@@ -95,11 +95,13 @@ class LookaheadConfig:
     :param lookahead_clip_range: constant PPO clip of the lookahead update (None: the agent's).
     :param lookahead_ensemble: K >= 1 lookahead policies, each from pi^k on its own twin batch, averaged
         in parameter space (every policy parameter, log_std included) into pi~.
-    :param lookahead_scale: alpha > 0: the behaviour is mu = pi^k + alpha (pi~ - pi^k) in parameter
-        space (1: mu = pi~, the paper); ``"auto"``: alpha is the bias-corrected EMA (weight
-        ``scale_ema`` on the past) of the measured alpha* = <Delta, Delta~> / |Delta~|^2 (Delta the real
-        step, Delta~ the lookahead step, in pi^k's local KL metric), each measurement clipped to [0, 1];
-        1 until the first measurement. Logged as ``lookahead/scale`` (alpha* as ``scale_star``).
+    :param lookahead_scale: alpha: the behaviour is mu = pi^k + alpha (pi~ - pi^k) in parameter
+        space (1: mu = pi~, the paper; a negative alpha is a control experiment: alpha = -1 is a step
+        of pi~'s size, to first order in the KL metric, in the opposite direction); ``"auto"``: alpha
+        is the bias-corrected EMA (weight ``scale_ema`` on the past) of the measured
+        alpha* = <Delta, Delta~> / |Delta~|^2 (Delta the real step, Delta~ the lookahead step, in pi^k's
+        local KL metric), each measurement clipped to [0, 1]; 1 until the first measurement. Logged as
+        ``lookahead/scale`` (alpha* as ``scale_star``).
     :param scale_ema: the EMA's weight on the past for ``lookahead_scale="auto"``, in [0, 1).
     :param shared_order: HAPPO only: one agent order per iteration, drawn before the lookahead and used
         by both psi passes (the paper's Algorithm 2); False: each pass draws its own (the paper's
@@ -110,13 +112,16 @@ class LookaheadConfig:
     :param lookahead_critic: ``"real"``: pi~'s update reads the real critic; ``"copy"``: a throw-away
         copy of the critic is first fitted on the twin batch's targets and pi~'s update reads it
         (MAPPO / HAPPO; the real critic is never changed by the lookahead).
+    :param lookahead_critic_epochs: epochs of the critic copy's fit (None: the critic's ``n_epochs``;
+        the copy starts from the real critic, so one epoch is a fine-tune on the twin's targets).
     :param diagnostic_every: every this many iterations log the noise floor (``lookahead/
         kl_gain_floor``, ``step_cosine_floor``: two throw-away copies of the real update on the two
         halves of the real batch, split by env copy; see :mod:`~marl_lookahead.algos.diagnostics`);
         0 (default, as they cost about one extra actor update): never. They use their own RNG, so
         training is unchanged; they need ``n_envs >= 2``. With ``lookahead_steps=0`` training is plain
-        and only these diagnostics run. ``step_cosine`` and ``scale_star`` (alpha*) are cheap and logged
-        in every lookahead iteration.
+        and only these diagnostics run. ``step_cosine``, ``scale_star`` (alpha*) and
+        ``kl_gain_lookahead`` (pi~'s own gain over every agent, the one to read against
+        ``kl_gain_floor``) are cheap and logged in every lookahead iteration.
     """
 
     lookahead_steps: int = 1
@@ -149,6 +154,7 @@ class LookaheadConfig:
     shared_order: bool = False
     first_agent: str = "lookahead"
     lookahead_critic: str = "real"
+    lookahead_critic_epochs: int | None = None
     diagnostic_every: int = 0
 
     def __post_init__(self) -> None:
@@ -172,13 +178,27 @@ class LookaheadConfig:
         for name in ("lookahead_rollouts", "lookahead_learning_rate", "lookahead_clip_range"):
             if getattr(self, name) is not None:
                 check_positive(name, getattr(self, name))
-        if self.lookahead_epochs is not None:
-            check_positive("lookahead_epochs", self.lookahead_epochs, integer=True)
+        for name in ("lookahead_epochs", "lookahead_critic_epochs"):
+            if getattr(self, name) is not None:
+                check_positive(name, getattr(self, name), integer=True)
+        if self.lookahead_critic_epochs is not None and self.lookahead_critic != "copy":
+            raise ValueError(
+                f"lookahead_critic_epochs={self.lookahead_critic_epochs!r} is not allowed with "
+                f"lookahead_critic={self.lookahead_critic!r}: only a critic copy is fitted; set lookahead_critic='copy'"
+            )
         check_positive("lookahead_ensemble", self.lookahead_ensemble, integer=True)
         if isinstance(self.lookahead_scale, str) and self.lookahead_scale != "auto":
-            raise ValueError(f"lookahead_scale={self.lookahead_scale!r} is not allowed; use a number > 0 or 'auto'")
-        if self.lookahead_scale != "auto":
-            check_positive("lookahead_scale", self.lookahead_scale)
+            raise ValueError(f"lookahead_scale={self.lookahead_scale!r} is not allowed; use a nonzero number or 'auto'")
+        if self.lookahead_scale != "auto" and (
+            isinstance(self.lookahead_scale, bool)
+            or not isinstance(self.lookahead_scale, (int, float, np.integer, np.floating))
+            or not math.isfinite(self.lookahead_scale)
+            or self.lookahead_scale == 0
+        ):
+            raise ValueError(
+                f"lookahead_scale={self.lookahead_scale!r} is not allowed; use a finite nonzero number "
+                "(> 0 along pi~'s step, < 0 the reflected control) or 'auto'"
+            )
         if (
             isinstance(self.scale_ema, bool)
             or not isinstance(self.scale_ema, (int, float))
@@ -209,7 +229,7 @@ class LookaheadConfig:
         faithful = dict(
             lookahead_rollouts=None, lookahead_epochs=None, lookahead_learning_rate=None,
             lookahead_clip_range=None, lookahead_ensemble=1, lookahead_scale=1.0, shared_order=False,
-            first_agent="lookahead", lookahead_critic="real",
+            first_agent="lookahead", lookahead_critic="real", lookahead_critic_epochs=None,
         )  # fmt: skip
         base = cls.for_env(env_id, regime=regime) if env_id is not None else cls()
         return dataclasses.replace(base, **{**faithful, **overrides})
@@ -306,6 +326,8 @@ class Lookahead:
                 reader = critic
                 if cfg.lookahead_critic == "copy":
                     reader = copy.deepcopy(critic)
+                    if cfg.lookahead_critic_epochs is not None:
+                        reader.config["n_epochs"] = cfg.lookahead_critic_epochs
                     logs["lookahead_critic_loss"] = fit_critic(start, reader, batch, config, rng)["loss"]
                 clones = self._clones(start, batch.size)
                 member, member_stats = update_in_place(
