@@ -286,6 +286,40 @@ def test_lookahead_hyperparameters_apply_to_the_lookahead_pass_only(monkeypatch)
         assert call["hyper"] == real_hyper and real_hyper["agent_0"][:2] == (2, 8)
 
 
+# ------------------------------------------------------------------------------ twin refits
+LEARNED_TINY = dict(
+    model="learned", first_fit_epochs=2, fit_steps=2, fit_batch_size=8, fit_holdout=4,
+    model_kwargs={"members": 2, "elites": 1, "hidden": [8]},
+)  # fmt: skip
+
+
+@pytest.mark.parametrize("every, expected", [(1, [1, 2, 3, 4, 5, 6, 7]), (3, [1, 3, 6])])
+def test_fit_every_refits_the_twin_in_every_nth_iteration_and_resumes(monkeypatch, tmp_path, every, expected):
+    twin_module = importlib.import_module("marl_lookahead.algos.twin")
+    fits, original = [], twin_module.LearnedTwin.fit
+
+    def fit(self):
+        fits.append(current[0].iteration)
+        return original(self)
+
+    monkeypatch.setattr(twin_module.LearnedTwin, "fit", fit)
+    current = [None]
+    with chain_trainer("happo", fit_every=every, **LEARNED_TINY) as trainer:
+        current[0] = trainer
+        trainer.learn(8 * 4)  # iterations 0 (plain: empty buffer) .. 3
+        path = trainer.save(tmp_path / "ckpt")
+        trainer.learn(8 * 4)  # 4 .. 7
+        refit = trainer.lookahead_logs["model_refit"]
+        expected_state = state_of(trainer)
+    assert fits == expected  # the first fit (iteration 1) always runs
+    assert refit == (1.0 if 7 % every == 0 else 0.0)
+    with Trainer.load(path, verbose=0) as resumed:
+        current[0] = resumed
+        resumed.learn(8 * 4)
+        assert_same_state(state_of(resumed), expected_state)
+    assert fits[len(expected) :] == [i for i in expected if i >= 4]
+
+
 # ------------------------------------------------------------------------------ diagnostics
 def test_step_metric_alpha_star_and_cosine_on_hand_built_gaussian_steps():
     start = th.distributions.Normal(th.zeros(4, 1), 2 * th.ones(4, 1))
@@ -428,6 +462,7 @@ def test_bad_lever_settings_are_named():
         "shared_order=1 is not allowed": dict(shared_order=1),
         "lookahead_critic='model' is not allowed": dict(lookahead_critic="model"),
         "diagnostic_every=-1 is not allowed": dict(diagnostic_every=-1),
+        "fit_every=0 is not allowed": dict(fit_every=0),
     }
     for message, overrides in bad.items():
         with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):

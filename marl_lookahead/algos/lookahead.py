@@ -37,8 +37,8 @@ FIRST_AGENT = ("lookahead", "start")
 LOOKAHEAD_CRITIC = ("real", "copy")
 SCALE_FILE = "lookahead_scale.json"
 _SIZES = (
-    "model_rollouts", "model_horizon", "start_window", "buffer_size", "fit_steps", "fit_batch_size",
-    "fit_holdout",
+    "model_rollouts", "model_horizon", "start_window", "buffer_size", "fit_steps", "fit_every",
+    "fit_batch_size", "fit_holdout",
 )  # fmt: skip
 
 
@@ -63,6 +63,9 @@ class LookaheadConfig:
     :param start_window: model trajectories start from states of the newest this many real transitions.
     :param buffer_size: replay buffer capacity, in real transitions.
     :param fit_steps: gradient steps of the incremental model fit in each lookahead iteration.
+    :param fit_every: the incremental fit runs in the lookahead iterations whose index (the trainer's
+        ``iteration``, 0-based) is a multiple of this; the others roll out the model as it is (the
+        first fit always runs). 1: every iteration (the paper); 2 halves the refit's cost (issue 17).
     :param first_fit_epochs: the first fit, when warm-up ends, runs until early stopping, at most this
         many epochs (None: no cap).
     :param fit_batch_size: model minibatch size.
@@ -132,6 +135,7 @@ class LookaheadConfig:
     start_window: int = 1_000
     buffer_size: int = 50_000
     fit_steps: int = 40
+    fit_every: int = 1
     first_fit_epochs: int | None = 50
     fit_batch_size: int = 256
     fit_holdout: int = 1_000
@@ -300,6 +304,13 @@ class Lookahead:
     def ready(self, num_timesteps: int) -> bool:
         """Whether warm-up is over: ``warmup_steps`` real steps done and the twin has data."""
         return num_timesteps >= max(1, self.config.warmup_steps) and self.twin.has_data()
+
+    def fit_twin(self, iteration: int) -> Logs:
+        """Algorithm 1, line 4: refit the twin on the buffer, unless ``fit_every`` skips ``iteration``
+        (never the first fit). Logs ``model_refit`` (1 or 0) and the fit's own values."""
+        if iteration % self.config.fit_every and self.twin.is_fitted:
+            return {"model_refit": 0.0}
+        return {**self.twin.fit(), "model_refit": 1.0}
 
     def lookahead_policies(
         self,

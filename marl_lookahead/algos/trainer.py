@@ -354,7 +354,7 @@ class Trainer:
         (pi^k + alpha (pi~ - pi^k), the shared order's first agent at pi^k)."""
         look = self.lookahead
         with timed(stats.times, "model_fit"):
-            stats.lookahead.update(look.twin.fit())
+            stats.lookahead.update(look.fit_twin(self.iteration))
         policies = self.models
         for _ in range(self.lookahead_config.lookahead_steps):
             policies, update_stats, logs = look.lookahead_policies(

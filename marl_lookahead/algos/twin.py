@@ -45,6 +45,10 @@ class Twin(Protocol):
     def fit(self) -> Logs:
         """Update the model on the real data seen so far (Algorithm 1, line 4)."""
 
+    @property
+    def is_fitted(self) -> bool:
+        """Whether it has had its first fit (a twin with nothing to fit always has)."""
+
     def rollout(self, policies: Mapping[str, Agent], rng: np.random.Generator) -> tuple[RolloutBatch, Logs]:
         """``(n_rollouts, horizon)`` steps of ``policies`` from the newest real states."""
 
@@ -105,6 +109,10 @@ class LearnedTwin:
 
     def has_data(self) -> bool:
         return len(self.buffer) >= 2
+
+    @property
+    def is_fitted(self) -> bool:
+        return self.dynamics.is_fitted
 
     def fit(self) -> Logs:
         """Fit the ensemble on the buffer: until early stopping the first time, then ``fit_steps``
@@ -230,6 +238,10 @@ class OracleTwin:
 
     def has_data(self) -> bool:
         return True
+
+    @property
+    def is_fitted(self) -> bool:
+        return True  # the real physics: nothing to fit
 
     def fit(self) -> Logs:
         return {}
