@@ -95,6 +95,8 @@ ARMS: dict[str, dict] = {
     # other way. Where pi~ forecasts nothing (step_cosine ~0), this separates "a perturbed behaviour and
     # the off-policy correction" from "a forecast of the teammates": if it does as well, the gain is the former
     "grl2-reflected": {"lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400, "lookahead_scale": -1.0}},
+    # the default with the twin refitted every other iteration (issue 17 item 4: half the refit's cost)
+    "lookahead-grl2-400-fit2": {"lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400, "fit_every": 2}},
 }  # fmt: skip
 COLUMNS = (
     "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain",
