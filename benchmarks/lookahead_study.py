@@ -409,6 +409,9 @@ def markdown(rows: list[dict], runs: list[dict]) -> str:
     def num(x: float, digits: int = 0) -> str:
         return "n/a" if math.isnan(x) else f"{x:.{digits}f}"
 
+    def times(x: float) -> str:
+        return "n/a" if math.isnan(x) else f"{x:.2f}x"
+
     def sci(x: float) -> str:
         return "n/a" if math.isnan(x) else f"{x:+.2e}"
 
@@ -428,8 +431,8 @@ def markdown(rows: list[dict], runs: list[dict]) -> str:
             f"{num(r['auc_mean'])} +- {num(r['auc_se'])} | {sci(r['kl_gain'])} | {sci(own)} | "
             f"{sci(r['kl_gain_floor'])} | "
             f"{num(r['step_cosine'], 3)} | {num(r['step_cosine_floor'], 3)} | {num(star, 2)} | "
-            f"{num(r['time_per_step_ratio'], 2)}x | "
-            f"{num(float(np.median(overhead[key])), 2) + 'x' if overhead.get(key) else 'n/a'} |"
+            f"{times(r['time_per_step_ratio'])} | "
+            f"{times(float(np.median(overhead[key])) if overhead.get(key) else math.nan)} |"
         )
     return "\n".join(lines)
 
