@@ -479,7 +479,11 @@ def main() -> None:
         help='JSON {"name": {"lookahead": true, "regime": null, "config": {...}}}, added to the arms',
     )  # fmt: skip
     parser.add_argument("--steps", type=int, default=300_000)
-    parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds first-seed .. N-1")
+    parser.add_argument(
+        "--first-seed", type=int, default=0,
+        help="skip the seeds below this (more seeds for arms whose first runs live elsewhere: use another --out)",
+    )  # fmt: skip
     parser.add_argument("--eval-every", type=int, default=None, help="default: steps / 20")
     parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--diagnostic-every", type=int, default=4, help="iterations between noise floors")
@@ -511,7 +515,7 @@ def main() -> None:
     jobs = [
         (name, ARMS[name], args.env, seed, args.steps, eval_every, args.eval_episodes, args.diagnostic_every,
          str(out), commit, str(code))
-        for seed in range(args.seeds) for name in available
+        for seed in range(args.first_seed, args.seeds) for name in available
         if not (run_dir(out, args.env, args.steps, name, seed) / "result.json").is_file()
     ]  # fmt: skip
     print(f"{len(jobs)} runs to do: " + ", ".join(f"{j[0]}/{j[3]}" for j in jobs), flush=True)
