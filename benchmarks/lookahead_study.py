@@ -97,6 +97,16 @@ ARMS: dict[str, dict] = {
     "grl2-reflected": {"lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400, "lookahead_scale": -1.0}},
     # the default with the twin refitted every other iteration (issue 17 item 4: half the refit's cost)
     "lookahead-grl2-400-fit2": {"lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400, "fit_every": 2}},
+    # the twin-free control (seventh session): mu = pi^k + (pi^k - pi^{k-1}), the last real step repeated, no
+    # twin and no second psi pass (~1x cost). If the gain is "a behaviour one step away + the corrected
+    # update", this keeps it without the twin; its step_cosine is the real steps' own autocorrelation
+    "grl2-last-step": {"lookahead": True, "regime": "grl2", "config": {
+        "forecast": "last_step", "lookahead_epochs": None,
+    }},
+    # the same with alpha = -1: mu = pi^{k-1}, the previous policy (a lagged behaviour, also twin-free)
+    "grl2-previous": {"lookahead": True, "regime": "grl2", "config": {
+        "forecast": "last_step", "lookahead_epochs": None, "lookahead_scale": -1.0,
+    }},
 }  # fmt: skip
 COLUMNS = (
     "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain",

@@ -1,6 +1,7 @@
 """The lookahead's denoising levers and noise-floor diagnostics (issue 14): shared HAPPO order, first
 agent at pi^k, K-averaging and the scale alpha, the lookahead critic copy, alpha*, the floor, the
-lookahead hyperparameters, validation, ``LookaheadConfig.paper()`` and the grl2 regime."""
+lookahead hyperparameters, the twin-free ``forecast="last_step"`` control, validation,
+``LookaheadConfig.paper()`` and the grl2 regime."""
 
 import copy
 import importlib
@@ -320,6 +321,58 @@ def test_fit_every_refits_the_twin_in_every_nth_iteration_and_resumes(monkeypatc
     assert fits[len(expected) :] == [i for i in expected if i >= 4]
 
 
+# ------------------------------------------------------------------------------ twin-free control
+def extrapolated(previous, current):
+    """An SB3 policy at current + (current - previous) (copies of SB3 policies)."""
+    policy = copy.deepcopy(current)
+    begin, end = previous.state_dict(), current.state_dict()
+    policy.load_state_dict({k: 2 * end[k] - begin[k] if end[k].is_floating_point() else end[k] for k in end})
+    return policy
+
+
+@pytest.mark.parametrize("algo", ["happo", "mappo"])
+def test_last_step_forecast_acts_with_pi_k_plus_the_last_real_step_and_builds_no_twin(monkeypatch, algo):
+    calls = record(monkeypatch)
+    with chain_trainer(algo, forecast="last_step", model="learned") as trainer:
+        assert trainer.lookahead.twin is None
+        trainer.learn(8 * 5)  # iterations 0-4
+        actives = trainer.lookahead_logs["active"]
+    assert all(not call["lookahead"] for call in calls) and len(calls) == 5  # no psi pass on model data
+    assert actives == 1.0
+    for k, call in enumerate(calls):
+        for agent in call["start"]:
+            if k < 2:  # the step pi^k - pi^{k-1} needs two real updates behind: plain
+                mu = call["start"][agent]
+            else:
+                mu = extrapolated(calls[k - 1]["start"][agent], call["start"][agent])
+                assert not np.allclose(  # a real step, not pi^k itself
+                    behaviour_log_prob(mu, call["batch"], agent),
+                    behaviour_log_prob(call["start"][agent], call["batch"], agent),
+                )  # fmt: skip
+            np.testing.assert_allclose(
+                real_batch_log_prob(call["batch"], agent), behaviour_log_prob(mu, call["batch"], agent), atol=1e-5
+            )  # fmt: skip
+
+
+def test_last_step_forecast_takes_the_scale_and_resumes_bit_for_bit(tmp_path, monkeypatch):
+    calls = record(monkeypatch)
+    with chain_trainer("happo", forecast="last_step", model="learned", lookahead_scale=-1.0) as trainer:
+        trainer.learn(8 * 3)
+        path = trainer.save(tmp_path / "ckpt")
+        trainer.learn(8 * 2)
+        expected = state_of(trainer)
+    last = calls[-1]  # alpha = -1: mu = pi^k - (pi^k - pi^{k-1}) = pi^{k-1}, the previous policy
+    for agent in last["start"]:
+        np.testing.assert_allclose(
+            real_batch_log_prob(last["batch"], agent),
+            behaviour_log_prob(calls[-2]["start"][agent], last["batch"], agent), atol=1e-5,
+        )  # fmt: skip
+    with Trainer.load(path, verbose=0) as resumed:
+        assert resumed.lookahead.last_step.has_data()
+        resumed.learn(8 * 2)
+        assert_same_state(state_of(resumed), expected)
+
+
 # ------------------------------------------------------------------------------ diagnostics
 def test_step_metric_alpha_star_and_cosine_on_hand_built_gaussian_steps():
     start = th.distributions.Normal(th.zeros(4, 1), 2 * th.ones(4, 1))
@@ -463,6 +516,14 @@ def test_bad_lever_settings_are_named():
         "lookahead_critic='model' is not allowed": dict(lookahead_critic="model"),
         "diagnostic_every=-1 is not allowed": dict(diagnostic_every=-1),
         "fit_every=0 is not allowed": dict(fit_every=0),
+        "forecast='model' is not allowed; use one of ('twin', 'last_step')": dict(forecast="model"),
+        "lookahead_steps=2 is not allowed with forecast='last_step'": dict(forecast="last_step", lookahead_steps=2),
+        "lookahead_epochs=5 is not allowed with forecast='last_step': it sets pi~'s psi pass on twin data, which "
+        "last_step does not run; set lookahead_epochs=None": dict(forecast="last_step", lookahead_epochs=5),
+        "model='oracle' is not allowed with forecast='last_step'": dict(forecast="last_step", model="oracle"),
+        "lookahead_ensemble=2 is not allowed with forecast='last_step'": dict(
+            forecast="last_step", lookahead_ensemble=2
+        ),
     }
     for message, overrides in bad.items():
         with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):

@@ -4,7 +4,8 @@ A lookahead iteration calls the update operator psi twice (``Trainer._lookahead_
 ``Trainer._real_phase``): ``pi~ = psi(pi^k, pi^k)`` on twin data, on a throw-away copy of the actors
 with the real critic only read, then ``pi^{k+1} = psi(pi~, pi^k)`` on real data sampled by
 ``mu = pi~``. This module holds :class:`LookaheadConfig`, :class:`Lookahead` (pi~ from the twin's
-data, the levers that denoise it, mu) and the ``lookahead/`` measurements such as the paper's
+data, the levers that denoise it, mu), :class:`LastStep` (the twin-free control pi~ = pi^k + (pi^k -
+pi^{k-1}), ``forecast="last_step"``) and the ``lookahead/`` measurements such as the paper's
 ``KL(pi^{k+1} || pi^k) - KL(pi^{k+1} || pi~)``; the twin itself (learned or oracle) is
 :mod:`~marl_lookahead.algos.twin`.
 """
@@ -33,9 +34,16 @@ from marl_lookahead.algos.update import CLIP_AROUND, UpdateConfig, UpdateStats, 
 from marl_lookahead.algos.utils import check_positive, timed
 
 MODELS = ("learned", "oracle")
+FORECASTS = ("twin", "last_step")
 FIRST_AGENT = ("lookahead", "start")
 LOOKAHEAD_CRITIC = ("real", "copy")
-SCALE_FILE = "lookahead_scale.json"
+SCALE_FILE, LAST_STEP_FILE = "lookahead_scale.json", "last_step.pt"
+# the levers of pi~'s psi pass on twin data: refused with forecast="last_step", which runs none
+_TWIN_PASS_LEVERS = {
+    "lookahead_rollouts": None, "lookahead_epochs": None, "lookahead_learning_rate": None,
+    "lookahead_clip_range": None, "lookahead_ensemble": 1, "lookahead_critic": "real",
+    "lookahead_critic_epochs": None, "model": "learned",
+}  # fmt: skip
 _SIZES = (
     "model_rollouts", "model_horizon", "start_window", "buffer_size", "fit_steps", "fit_every",
     "fit_batch_size", "fit_holdout",
@@ -53,6 +61,14 @@ class LookaheadConfig:
 
     :param lookahead_steps: L, rounds of psi in the twin, each from the newest pi~ (paper C.2);
         0 turns the lookahead off (the trainer is then plain MAPPO / HAPPO).
+    :param forecast: where pi~ comes from. ``"twin"``: pi~ = psi(pi^k, pi^k) on the twin's data (the
+        paper). ``"last_step"`` (beyond the paper, a twin-free control): pi~ = pi^k + (pi^k - pi^{k-1})
+        in parameter space, the last real step repeated: no twin is built, fitted or rolled out and
+        there is no second psi pass, so a lookahead iteration costs about a plain one; it needs
+        ``lookahead_steps=1`` and refuses the twin pass's levers (``lookahead_rollouts``,
+        ``_epochs``, ``_learning_rate``, ``_clip_range``, ``_ensemble``, ``_critic``, ``_critic_epochs``,
+        ``model``) at anything but their class defaults; the twin's sizes are unused. The first
+        lookahead iteration is the first after warm-up with two real updates behind it.
     :param model: ``"learned"`` (the dynamics-ensemble twin fitted on the replay buffer) or
         ``"oracle"`` (copies of the real env started from the current real states; their steps are
         not counted: an upper bound on what a perfect model gives).
@@ -128,6 +144,7 @@ class LookaheadConfig:
     """
 
     lookahead_steps: int = 1
+    forecast: str = "twin"
     model: str = "learned"
     warmup_steps: int = 50_000
     model_rollouts: int = 256
@@ -163,7 +180,7 @@ class LookaheadConfig:
 
     def __post_init__(self) -> None:
         choices = (
-            ("model", MODELS), ("clip_around", CLIP_AROUND), ("advantage", ADVANTAGE_MODES),
+            ("forecast", FORECASTS), ("model", MODELS), ("clip_around", CLIP_AROUND), ("advantage", ADVANTAGE_MODES),
             ("first_agent", FIRST_AGENT), ("lookahead_critic", LOOKAHEAD_CRITIC),
         )  # fmt: skip
         for name, allowed in choices:
@@ -216,11 +233,27 @@ class LookaheadConfig:
                 "first_agent='start' is not allowed with shared_order=False: the first agent of the order is "
                 "only known before the real rollout when one order serves both passes; set shared_order=True"
             )
+        if self.forecast == "last_step":
+            self._check_last_step()
         if not isinstance(self.model_kwargs, Mapping):
             raise TypeError(
                 f"model_kwargs={self.model_kwargs!r} is not allowed; use a dict of DynamicsEnsemble.for_env arguments"
             )
         self.off_policy_config(UpdateConfig())  # checks is_clip, factor_clip, rho_bar and c_bar
+
+    def _check_last_step(self) -> None:
+        """``forecast="last_step"`` runs no psi pass on twin data: refuse the settings of one."""
+        if self.lookahead_steps > 1:
+            raise ValueError(
+                f"lookahead_steps={self.lookahead_steps} is not allowed with forecast='last_step': it repeats "
+                "the last real step once; use lookahead_steps=1 (or 0: off)"
+            )
+        for name, default in _TWIN_PASS_LEVERS.items():
+            if getattr(self, name) != default:
+                raise ValueError(
+                    f"{name}={getattr(self, name)!r} is not allowed with forecast='last_step': it sets pi~'s "
+                    f"psi pass on twin data, which last_step does not run; set {name}={default!r}"
+                )
 
     @classmethod
     def paper(cls, env_id: str | None = None, *, regime: str | None = None, **overrides: Any) -> LookaheadConfig:
@@ -231,7 +264,7 @@ class LookaheadConfig:
         for every agent, an order per psi pass, the real critic; then ``overrides``. The twin's sizes
         (rollouts, horizon, warm-up, model) stay the regime's."""
         faithful = dict(
-            lookahead_rollouts=None, lookahead_epochs=None, lookahead_learning_rate=None,
+            forecast="twin", lookahead_rollouts=None, lookahead_epochs=None, lookahead_learning_rate=None,
             lookahead_clip_range=None, lookahead_ensemble=1, lookahead_scale=1.0, shared_order=False,
             first_agent="lookahead", lookahead_critic="real", lookahead_critic_epochs=None,
         )  # fmt: skip
@@ -262,9 +295,9 @@ class LookaheadConfig:
 
 class Lookahead:
     """pi~ and mu for one trainer: the twin (:class:`~marl_lookahead.algos.twin.LearnedTwin` or
-    :class:`~marl_lookahead.algos.twin.OracleTwin`), pi~ = psi(pi^k, pi^k) on its data and the
-    behaviour mu = pi^k + alpha (pi~ - pi^k). Methods that measure something return their
-    ``lookahead/`` values.
+    :class:`~marl_lookahead.algos.twin.OracleTwin`), pi~ = psi(pi^k, pi^k) on its data (or, with
+    ``forecast="last_step"``, no twin and pi~ from :class:`LastStep`) and the behaviour
+    mu = pi^k + alpha (pi~ - pi^k). Methods that measure something return their ``lookahead/`` values.
 
     :param config: the settings.
     :param env_id: the trainer's env (the twin's template, or what the oracle copies).
@@ -293,24 +326,40 @@ class Lookahead:
         self.real_batch_size = real_batch_size
         self.scale_state = {"ema": 0.0, "count": 0}  # lookahead_scale="auto": EMA of the measured alpha*
         base_seed = 0 if seed is None else seed
-        self.twin: Twin
-        if config.model == "oracle":
+        self.twin: Twin | None = None  # None with forecast="last_step"
+        self.last_step: LastStep | None = None  # forecast="last_step" only
+        if config.forecast == "last_step":
+            self.last_step = LastStep()
+        elif config.model == "oracle":
             if real is None:
                 raise ValueError("model='oracle' needs the real collector (real=) to copy its envs' states")
             self.twin = OracleTwin(env_id, env_kwargs, base_seed, self.n_rollouts, config.model_horizon, real)
         else:
             self.twin = LearnedTwin(env_id, env_kwargs, base_seed, self.n_rollouts, config)
 
+    @property
+    def _memory(self) -> Twin | LastStep:
+        """What takes in the real batches: the twin, or the last real step's memory."""
+        return self.last_step if self.twin is None else self.twin
+
     def ready(self, num_timesteps: int) -> bool:
-        """Whether warm-up is over: ``warmup_steps`` real steps done and the twin has data."""
-        return num_timesteps >= max(1, self.config.warmup_steps) and self.twin.has_data()
+        """Whether warm-up is over: ``warmup_steps`` real steps done and the twin has data (with
+        ``forecast="last_step"``: two real updates are behind)."""
+        return num_timesteps >= max(1, self.config.warmup_steps) and self._memory.has_data()
 
     def fit_twin(self, iteration: int) -> Logs:
         """Algorithm 1, line 4: refit the twin on the buffer, unless ``fit_every`` skips ``iteration``
-        (never the first fit). Logs ``model_refit`` (1 or 0) and the fit's own values."""
+        (never the first fit; no twin, no fit). Logs ``model_refit`` (1 or 0) and the fit's own values."""
+        if self.twin is None:
+            return {}
         if iteration % self.config.fit_every and self.twin.is_fitted:
             return {"model_refit": 0.0}
         return {**self.twin.fit(), "model_refit": 1.0}
+
+    def add(self, batch: RolloutBatch, models: Mapping[str, Agent]) -> Logs:
+        """Algorithm 1, line 7: the twin takes in the real batch (with ``forecast="last_step"`` the
+        memory records ``models``, the policies after the real update)."""
+        return self._memory.add(batch, models)
 
     def lookahead_policies(
         self,
@@ -320,13 +369,16 @@ class Lookahead:
         config: UpdateConfig,
         order: Sequence[str] | None,
         times: dict[str, float],
-    ) -> tuple[dict[str, Agent], UpdateStats, Logs]:
+    ) -> tuple[dict[str, Agent], UpdateStats | None, Logs]:
         """One round of pi~ = psi(start, start) on twin data, on throw-away copies of ``start``
         (``lookahead_epochs``, ``_learning_rate``, ``_clip_range`` and the minibatch size set on the
         copies); with ``lookahead_ensemble=K`` K copies, each on its own twin batch, averaged in
         parameter space; with ``lookahead_critic="copy"`` each reads a critic copy first fitted on
         its batch. ``order``: HAPPO's shared order (None: psi draws one). Returns ``(pi~, the first
-        member's stats, the last member's rollout logs)``; adds the phases' wall times to ``times``."""
+        member's stats, the last member's rollout logs)``; adds the phases' wall times to ``times``.
+        With ``forecast="last_step"``: ``(copies of start at pi^k + (pi^k - pi^{k-1}), None, {})``."""
+        if self.last_step is not None:
+            return self.last_step.extrapolate(start), None, {}
         cfg = self.config
         members, stats, logs = [], None, {}
         for _ in range(cfg.lookahead_ensemble):
@@ -394,35 +446,95 @@ class Lookahead:
 
     # ------------------------------------------------------------------ checkpoints
     def write(self, folder: Path) -> None:
-        """Write the "auto" scale's EMA (JSON) and the twin's files into a checkpoint folder."""
+        """Write the "auto" scale's EMA (JSON) and the twin's files (or the last step's) into a
+        checkpoint folder."""
         (folder / SCALE_FILE).write_text(json.dumps(self.scale_state))
-        self.twin.write(folder)
+        self._memory.write(folder)
 
     def read(self, folder: Path) -> None:
         """Restore :meth:`write`'s files into this (freshly built) lookahead (a checkpoint from before
         the "auto" scale existed has no scale file: the EMA starts afresh)."""
         if (folder / SCALE_FILE).is_file():
             self.scale_state = json.loads((folder / SCALE_FILE).read_text())
-        self.twin.read(folder)
+        self._memory.read(folder)
 
     def state_dict(self) -> dict[str, Any]:
         """In-memory copy of the parts an iteration changes before its real update (the twin's model
-        and RNG, the "auto" scale's EMA)."""
-        return {"scale": dict(self.scale_state), "twin": self.twin.state_dict()}
+        and RNG, or the last step's policies; the "auto" scale's EMA)."""
+        return {"scale": dict(self.scale_state), "twin": self._memory.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore a :meth:`state_dict`."""
         self.scale_state = dict(state["scale"])
-        self.twin.load_state_dict(state["twin"])
+        self._memory.load_state_dict(state["twin"])
 
     def close(self) -> None:
         """Close the twin's envs (the oracle's copies)."""
-        self.twin.close()
+        if self.twin is not None:
+            self.twin.close()
 
 
-def update_logs(lookahead_stats: UpdateStats, real_stats: UpdateStats) -> Logs:
-    """How far pi~ moved from pi^k in the twin, the joint ratio and the behaviour weights."""
-    logs = {f"{agent}/lookahead_kl": values["approx_kl"] for agent, values in lookahead_stats.agents.items()}
+PolicyStates = dict[str, dict[str, th.Tensor]]  # {agent: policy state_dict}
+
+
+class LastStep:
+    """``forecast="last_step"``: the policies after the last two real updates, pi^{k-1} and pi^k, so
+    that pi~ = pi^k + (pi^k - pi^{k-1}) (the last real step repeated, in parameter space) needs no twin.
+    It takes the twin's place in the trainer's calls (``has_data``, ``add``, the state methods)."""
+
+    def __init__(self) -> None:
+        self.previous: PolicyStates | None = None  # pi^{k-1}
+        self.last: PolicyStates | None = None  # pi^k
+
+    def has_data(self) -> bool:
+        """Whether two real updates are recorded (the step pi^k - pi^{k-1} exists)."""
+        return self.previous is not None
+
+    def add(self, batch: RolloutBatch, models: Mapping[str, Agent]) -> Logs:
+        """Record ``models`` (the policies right after a real update; ``batch`` is not needed)."""
+        self.previous = self.last
+        self.last = {agent: _cloned_state(model) for agent, model in models.items()}
+        return {}
+
+    @th.no_grad()
+    def extrapolate(self, start: Mapping[str, Agent]) -> dict[str, Agent]:
+        """Copies of ``start`` (pi^k) whose policy parameters are ``pi^k + (pi^k - pi^{k-1})``."""
+        out = clone_models(start)
+        for agent, model in out.items():
+            model.policy.load_state_dict(_lerp(self.previous[agent], start[agent].policy.state_dict(), 2.0))
+        return out
+
+    def state_dict(self) -> dict[str, PolicyStates | None]:
+        return {"previous": self.previous, "last": self.last}
+
+    def load_state_dict(self, state: dict[str, PolicyStates | None]) -> None:
+        self.previous, self.last = state["previous"], state["last"]
+
+    def write(self, folder: Path) -> None:
+        th.save(self.state_dict(), folder / LAST_STEP_FILE)
+
+    def read(self, folder: Path) -> None:
+        self.load_state_dict(th.load(folder / LAST_STEP_FILE, weights_only=True))
+
+
+def _cloned_state(model: Agent) -> dict[str, th.Tensor]:
+    """A copy of ``model``'s policy state_dict (the live one changes in place with every update)."""
+    return {key: value.detach().clone() for key, value in model.policy.state_dict().items()}
+
+
+def _lerp(begin: Mapping[str, th.Tensor], end: Mapping[str, th.Tensor], alpha: float) -> dict[str, th.Tensor]:
+    """``begin + alpha (end - begin)`` for every floating tensor of two state_dicts (others: ``end``'s)."""
+    return {
+        key: begin[key] + alpha * (end[key] - begin[key]) if end[key].is_floating_point() else end[key] for key in end
+    }
+
+
+def update_logs(lookahead_stats: UpdateStats | None, real_stats: UpdateStats) -> Logs:
+    """How far pi~ moved from pi^k in the twin (None: no twin pass, ``forecast="last_step"``), the
+    joint ratio and the behaviour weights."""
+    logs = {}
+    if lookahead_stats is not None:
+        logs = {f"{agent}/lookahead_kl": values["approx_kl"] for agent, values in lookahead_stats.agents.items()}
     logs.update({f"rho_{key}": value for key, value in real_stats.rho.items()})
     for agent, values in real_stats.agents.items():
         logs[f"{agent}/weight_mean"] = values["weight_mean"]
@@ -474,11 +586,9 @@ def interpolate_policies(start: Mapping[str, Agent], lookahead: Mapping[str, Age
     """Copies of ``lookahead`` whose policy parameters are ``start + alpha (lookahead - start)``."""
     out = clone_models(lookahead)
     for agent, model in out.items():
-        begin, end = start[agent].policy.state_dict(), lookahead[agent].policy.state_dict()
-        model.policy.load_state_dict({
-            key: begin[key] + alpha * (end[key] - begin[key]) if end[key].is_floating_point() else end[key]
-            for key in end
-        })  # fmt: skip
+        model.policy.load_state_dict(
+            _lerp(start[agent].policy.state_dict(), lookahead[agent].policy.state_dict(), alpha)
+        )
     return out
 
 

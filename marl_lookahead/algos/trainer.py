@@ -80,11 +80,12 @@ class IterationStats:
 
 
 class LookaheadStep(NamedTuple):
-    """What the lookahead phase hands the real phase: mu, pi~ (before scaling) and pi~'s update stats."""
+    """What the lookahead phase hands the real phase: mu, pi~ (before scaling) and pi~'s update stats
+    (None with ``forecast="last_step"``: no psi pass)."""
 
     behaviour: dict[str, Agent]
     policies: dict[str, Agent]
-    update: UpdateStats
+    update: UpdateStats | None
 
 
 class Trainer:
@@ -391,7 +392,7 @@ class Trainer:
         with timed(stats.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
             self.models, stats.update = update_in_place(self.models, self.critic, batch, config, self.rng, order=order)
         if self.lookahead is not None:
-            stats.lookahead.update(self.lookahead.twin.add(batch, self.models))
+            stats.lookahead.update(self.lookahead.add(batch, self.models))
         if lookahead is not None:
             stats.lookahead.update(update_logs(lookahead.update, stats.update))
             # one forward pass per distinct model: mu is pi~ itself for every agent at alpha = 1
