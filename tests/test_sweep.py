@@ -115,21 +115,26 @@ def test_sigkilled_driver_resumes_without_rerunning_finished_trials(ray_address,
     spec_file.write_text(yaml.safe_dump(tiny_spec(tmp_path, "killed", algos=["mappo"])))  # 2 of the 4 trials
     env = {**os.environ, "RAY_ADDRESS": ray_address}
     command = [sys.executable, "-m", "marl_lookahead", "sweep"]
-    driver = subprocess.Popen(
-        [*command, str(spec_file)], env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
-    )
+    driver_log = tmp_path / "driver.log"
+    with open(driver_log, "wb") as log:
+        driver = subprocess.Popen([*command, str(spec_file)], env=env, cwd=tmp_path, stdout=log, stderr=log)
     folder, finished = tmp_path / "killed", []
-    deadline = time.monotonic() + 240
+    # only an upper bound (the loop ends at the first finished trial): generous for a loaded 2-core machine
+    deadline = time.monotonic() + 900
     while not finished and time.monotonic() < deadline and driver.poll() is None:
         finished = [p.parent.parent for p in folder.glob("runs/*/*/seed-*/final/manifest.json")]
         time.sleep(0.1)
+    exited = driver.poll()
     driver.send_signal(signal.SIGKILL)
     driver.wait()
-    assert finished, "no trial finished before the deadline"
+    assert finished, (
+        f"no trial finished before the driver was killed (driver exit code before the kill: {exited}); "
+        f"its output:\n{driver_log.read_text()[-2000:]}"
+    )
     before = {p: (p / "final" / "manifest.json").stat().st_mtime_ns for p in finished}
     before_csv = {p: (p / "progress.csv").read_bytes() for p in finished}
     result = subprocess.run(
-        [*command, "--resume", str(folder)], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=300
+        [*command, "--resume", str(folder)], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=900
     )
     assert result.returncode == 0, result.stderr[-2000:]
     for path in finished:  # not run again
