@@ -107,6 +107,9 @@ ARMS: dict[str, dict] = {
     "grl2-previous": {"lookahead": True, "regime": "grl2", "config": {
         "forecast": "last_step", "lookahead_epochs": None, "lookahead_scale": -1.0,
     }},
+    # plain HAPPO with a smaller step (actors' clip 0.2 -> 0.1): does a more conservative on-policy update give
+    # what the off-policy corrected update from a perturbed behaviour gives?
+    "happo-grl2-clip-0.1": {"lookahead": False, "regime": "grl2", "config": {}, "ppo": {"clip_range": 0.1}},
 }  # fmt: skip
 COLUMNS = (
     "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain",
@@ -177,6 +180,7 @@ def build_trainer(arm: dict, env: str, seed: int, diagnostic_every: int):
     if regime == "harl" and not hasattr(importlib.import_module("marl_lookahead.algos.presets"), "preset_regimes"):
         regime = None  # a snapshot before 932d710: HARL's values were every task's own preset, unnamed
     cfg = presets(env, "happo", regime=regime)
+    cfg["ppo"].update(arm.get("ppo", {}))  # an arm may also override the agents' PPO settings
     lookahead = {**cfg["lookahead"], **arm["config"], "diagnostic_every": diagnostic_every}
     if not arm["lookahead"]:
         lookahead.update(PLAIN)
@@ -486,7 +490,7 @@ def main() -> None:
     parser.add_argument("--arms", default=None, help=f"comma-separated (default: all), from {list(ARMS)}")
     parser.add_argument(
         "--extra-arms", type=json.loads, default={},
-        help='JSON {"name": {"lookahead": true, "regime": null, "config": {...}}}, added to the arms',
+        help='JSON {"name": {"lookahead": true, "regime": null, "config": {...}, "ppo": {...}}}, added to the arms',
     )  # fmt: skip
     parser.add_argument("--steps", type=int, default=300_000)
     parser.add_argument("--seeds", type=int, default=3, help="seeds first-seed .. N-1")
