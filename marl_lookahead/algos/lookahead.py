@@ -38,12 +38,11 @@ FORECASTS = ("twin", "last_step")
 FIRST_AGENT = ("lookahead", "start")
 LOOKAHEAD_CRITIC = ("real", "copy")
 SCALE_FILE, LAST_STEP_FILE = "lookahead_scale.json", "last_step.pt"
-# the levers of pi~'s psi pass on twin data: refused with forecast="last_step", which runs none
-_TWIN_PASS_LEVERS = {
-    "lookahead_rollouts": None, "lookahead_epochs": None, "lookahead_learning_rate": None,
-    "lookahead_clip_range": None, "lookahead_ensemble": 1, "lookahead_critic": "real",
-    "lookahead_critic_epochs": None, "model": "learned",
-}  # fmt: skip
+# the settings of pi~'s psi pass on twin data: with forecast="last_step", which runs none, only their class defaults
+_TWIN_PASS_LEVERS = (
+    "lookahead_rollouts", "lookahead_epochs", "lookahead_learning_rate", "lookahead_clip_range",
+    "lookahead_ensemble", "lookahead_critic", "lookahead_critic_epochs", "model",
+)  # fmt: skip
 _SIZES = (
     "model_rollouts", "model_horizon", "start_window", "buffer_size", "fit_steps", "fit_every",
     "fit_batch_size", "fit_holdout",
@@ -248,7 +247,9 @@ class LookaheadConfig:
                 f"lookahead_steps={self.lookahead_steps} is not allowed with forecast='last_step': it repeats "
                 "the last real step once; use lookahead_steps=1 (or 0: off)"
             )
-        for name, default in _TWIN_PASS_LEVERS.items():
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        for name in _TWIN_PASS_LEVERS:
+            default = defaults[name]
             if getattr(self, name) != default:
                 raise ValueError(
                     f"{name}={getattr(self, name)!r} is not allowed with forecast='last_step': it sets pi~'s "
