@@ -107,7 +107,7 @@ def _train_config(args: argparse.Namespace) -> dict:
     if args.config:
         config = {**config, **runs.load_file(args.config)}
     config["env"] = args.env
-    for key, value in (("algo", args.algo), ("steps", args.steps), ("n_envs", args.n_envs)):
+    for key, value in (("algo", args.algo), ("steps", args.steps), ("n_envs", args.n_envs), ("threads", args.threads)):
         if value is not None:
             config[key] = value
     if args.lookahead:  # with a preset, the lookahead settings of the same regime, written out
@@ -129,10 +129,15 @@ def cmd_train(args: argparse.Namespace) -> int:
         return 0
     if not args.out:
         raise UserError("train needs --out runs/NAME (or --resume runs/NAME/seed-S)")
+    if args.threads is not None and args.threads < 1:
+        raise UserError(f"--threads must be a positive integer, got {args.threads}")
     base = _train_config(args)
+    base.setdefault("threads", 1)
     jobs = [({**base, "seed": seed}, f"{args.out}/seed-{seed}") for seed in _seeds(args)]
-    if args.workers > 1 and len(jobs) > 1:
-        return _train_in_workers(jobs, args.workers)
+    parallel = args.workers > 1 and len(jobs) > 1
+    _set_threads(base["threads"], args.workers if parallel else 1)
+    if parallel:
+        return _train_in_workers(jobs, args.workers, base["threads"])
     for k, (cfg, out) in enumerate(jobs):
         try:
             _print_result(runs.train_run(cfg, out, progress_bar=not args.no_progress))
@@ -143,12 +148,24 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _train_in_workers(jobs: list[tuple[dict, str]], workers: int) -> int:
+def _set_threads(threads: int | None, processes: int) -> None:
+    """This process's torch intra-op threads (the CLI's own process: not a library user's) and one line
+    saying what each training process uses."""
+    import torch
+
+    if threads is not None:
+        torch.set_num_threads(threads)
+    chosen = f"{threads}" if threads is not None else f"torch's default ({torch.get_num_threads()})"
+    where = f"each of {processes} worker processes" if processes > 1 else "this process"
+    print(f"torch intra-op threads: {chosen} in {where} (--threads to change)", file=sys.stderr)
+
+
+def _train_in_workers(jobs: list[tuple[dict, str]], workers: int, threads: int | None) -> int:
     """Seeds in the sweep engine's process pool; a stop signal here is passed on to them as SIGTERM."""
     from marl_lookahead import runs
     from marl_lookahead.sweep import process_pool
 
-    with process_pool(workers) as pool:
+    with process_pool(workers, threads) as pool:
         futures = [pool.submit(runs.train_run, cfg, out, progress_bar=False, echo=print) for cfg, out in jobs]
         status = 0
         for future in futures:
@@ -260,6 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume", metavar="RUN_DIR", help="continue runs/NAME/seed-S from its newest checkpoint that verifies"
     )
     train.add_argument("--workers", type=int, default=1, help="seeds trained in parallel processes")
+    train.add_argument(
+        "--threads", type=int, help="torch intra-op threads per training process (default 1: right for small nets)"
+    )
     train.add_argument("--no-progress", action="store_true", help="SB3 stdout tables instead of a progress bar")
     train.set_defaults(func=cmd_train)
 

@@ -61,7 +61,7 @@ SPEC_KEYS = {
     "eval": "{every: env steps between evaluations, episodes: per evaluation}",
     "checkpoint_every": "env steps between checkpoints (default: eval.every, else steps / 10)",
     "keep_checkpoints": "newest periodic checkpoints kept per trial (default 3)",
-    "resources": "{cpu: CPUs per trial, gpu: GPUs per trial} (default {cpu: 1, gpu: 0})",
+    "resources": "{cpu: CPUs per trial (also its torch threads), gpu: GPUs per trial} (default {cpu: 1, gpu: 0})",
     "max_failures": "restarts of a failed trial from its newest checkpoint (default 2)",
     "backend": "'ray' (default) or 'local'",
     "address": "Ray cluster address ('auto', 'ray://host:10001', ...); default RAY_ADDRESS, else embedded",
@@ -257,6 +257,7 @@ def trials(spec: Mapping[str, Any]) -> list[Trial]:
             checkpoint_every=spec["checkpoint_every"],
             keep_checkpoints=spec["keep_checkpoints"],
         )
+        config.setdefault("threads", max(1, int(spec["resources"]["cpu"])))  # torch threads: the trial's CPUs
         label = ",".join([kind, *(f"{k}={v}" for k, v in zip(keys, combo))])
         try:
             if lookahead:  # with a preset, the lookahead settings of the same regime, written out
@@ -389,8 +390,8 @@ def _run_local(spec: dict[str, Any], todo: list[Trial], resume: bool, echo: Call
 
 @contextmanager
 def process_pool(workers: int, threads: int | None = None) -> Iterator[ProcessPoolExecutor]:
-    """A pool of ``workers`` spawned processes with ``threads`` torch threads each (default: this
-    machine's CPUs shared out, at least 1); SIGINT/SIGTERM here is passed on to them as SIGTERM (a
+    """A pool of ``workers`` spawned processes with ``threads`` torch intra-op threads each (None: 1, the
+    Trainer's default for nets of this size); SIGINT/SIGTERM here is passed on to them as SIGTERM (a
     training run there then checkpoints and stops). Used by the local backend, ``train --workers`` and
     ``benchmarks/learning.py``."""
 
@@ -398,7 +399,7 @@ def process_pool(workers: int, threads: int | None = None) -> Iterator[ProcessPo
         for child in multiprocessing.active_children():
             os.kill(child.pid, signal.SIGTERM)
 
-    threads = threads or max(1, (os.cpu_count() or 1) // workers)
+    threads = threads or 1
     with (
         ProcessPoolExecutor(
             workers, mp_context=multiprocessing.get_context("spawn"), initializer=_set_threads, initargs=(threads,)

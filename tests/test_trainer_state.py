@@ -44,7 +44,7 @@ def test_agent_samples_minibatches_cover_every_row_once():
     n = 10
     rows = th.arange(n, dtype=th.float32)
     samples = AgentSamples(rows[:, None], rows, rows, rows, rows, rows, mask=None, value_targets=rows + 100)
-    batches = list(samples.minibatches(4, np.random.default_rng(0)))
+    batches = list(samples.minibatches(4, th.as_tensor(np.random.default_rng(0).permutation(n))))
     assert [len(b) for b in batches] == [4, 4, 2]
     seen = th.cat([b.advantages for b in batches])
     assert sorted(seen.tolist()) == list(range(n))

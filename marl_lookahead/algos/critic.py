@@ -10,7 +10,7 @@ import torch as th
 from stable_baselines3.common.utils import explained_variance
 from torch import nn
 
-from marl_lookahead.algos.utils import check_positive, minibatches
+from marl_lookahead.algos.utils import EpochShuffles, check_positive
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}  # also the presets' activation_fn
 
@@ -65,7 +65,7 @@ class CentralCritic(nn.Module):
     :param clip_range_vf: if set, clipped value loss: the prediction may move at most this far (in
         normalized units) from the pre-update prediction, PPO style (max of clipped and unclipped loss).
     :param huber_delta: if set, Huber loss with this delta; else squared error ``0.5 x^2``.
-    :param adam_eps: Adam epsilon.
+    :param adam_eps: Adam epsilon (the optimizer is ``torch.optim.Adam`` in its fused form).
     """
 
     def __init__(
@@ -121,7 +121,7 @@ class CentralCritic(nn.Module):
         self.net = nn.Sequential(*layers)
         self.value_norm = ValueNorm() if value_norm else None
         self.to(device)
-        self.optimizer = th.optim.Adam(self.net.parameters(), lr=learning_rate, eps=adam_eps)
+        self.optimizer = th.optim.Adam(self.net.parameters(), lr=learning_rate, eps=adam_eps, fused=True)
 
     @property
     def device(self) -> th.device:
@@ -141,10 +141,16 @@ class CentralCritic(nn.Module):
         return v.double().cpu().numpy().reshape(x.shape[:-1])
 
     def fit(
-        self, states: np.ndarray, targets: np.ndarray, rng: np.random.Generator, values: np.ndarray | None = None
+        self,
+        states: np.ndarray,
+        targets: np.ndarray,
+        rng: np.random.Generator | EpochShuffles,
+        values: np.ndarray | None = None,
     ) -> dict[str, float]:
         """Regress V(states) on ``targets`` for ``n_epochs``; ``states (N, S)``, ``targets (N,)``.
 
+        :param rng: draws each epoch's row order; an :class:`EpochShuffles` shares the orders that the
+            actors of the same update drew (or draws them first).
         :param values: ``(N,)`` this critic's current :meth:`predict` of ``states``, when the caller
             has it (the update computed it for the advantages): saves one forward pass; None: computed.
         :return: ``{"loss", "explained_variance"}`` (the latter of the pre-update prediction).
@@ -162,23 +168,29 @@ class CentralCritic(nn.Module):
                 self.value_norm.update(y)
                 old = self.value_norm.normalize(old_values)  # in the updated statistics' units
                 y = self.value_norm.normalize(y)
-        losses = []
-        for _ in range(cfg["n_epochs"]):
-            for idx in minibatches(len(y), cfg["batch_size"], rng):
-                pred = self(x[idx])
-                loss = self._loss(pred - y[idx])
+        shuffles = rng if isinstance(rng, EpochShuffles) else EpochShuffles(rng)
+        parameters, batch_size = list(self.net.parameters()), cfg["batch_size"]
+        total, steps = th.zeros((), device=self.device), 0  # the loss summed over minibatches, on the device
+        for epoch in range(cfg["n_epochs"]):
+            order = shuffles.order(len(y), epoch, self.device)
+            xs, ys, olds = x[order], y[order], old[order]  # one gather per epoch; minibatches are views
+            for start in range(0, len(y), batch_size):
+                rows = slice(start, start + batch_size)
+                pred = self(xs[rows])
+                loss = self._loss(pred - ys[rows])
                 if cfg["clip_range_vf"] is not None:
                     eps = cfg["clip_range_vf"]
-                    clipped = old[idx] + (pred - old[idx]).clamp(-eps, eps)
-                    loss = th.maximum(loss, self._loss(clipped - y[idx]))
+                    clipped = olds[rows] + (pred - olds[rows]).clamp(-eps, eps)
+                    loss = th.maximum(loss, self._loss(clipped - ys[rows]))
                 loss = loss.mean()
                 self.optimizer.zero_grad()
                 loss.backward()
-                nn.utils.clip_grad_norm_(self.net.parameters(), cfg["max_grad_norm"])
+                nn.utils.clip_grad_norm_(parameters, cfg["max_grad_norm"])
                 self.optimizer.step()
-                losses.append(loss.item())
+                total += loss.detach()
+                steps += 1
         ev = explained_variance(old_values.cpu().numpy(), np.asarray(targets, dtype=np.float32))
-        return {"loss": float(np.mean(losses)), "explained_variance": float(ev)}
+        return {"loss": float(total / steps), "explained_variance": float(ev)}
 
     def _loss(self, error: th.Tensor) -> th.Tensor:
         delta = self.config["huber_delta"]

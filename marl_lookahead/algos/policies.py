@@ -10,6 +10,7 @@ and their per-agent hyperparameters; the centralized critic lives outside them.
 from __future__ import annotations
 
 import copy
+import math
 import warnings
 from collections.abc import Mapping
 from typing import Any, Protocol
@@ -21,13 +22,17 @@ from gymnasium import spaces
 from sb3_contrib import MaskablePPO
 from sb3_contrib.common.maskable.policies import MaskableActorCriticPolicy
 from stable_baselines3 import PPO
+from stable_baselines3.common.distributions import DiagGaussianDistribution
 from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.preprocessing import preprocess_obs
 
 from marl_lookahead.envs.checks import infos_have_action_masks
 
 SUPPORTED_ACTION_SPACES = (spaces.Box, spaces.Discrete)
 SHARED_HYPERPARAMETERS = ("gamma", "gae_lambda", "n_steps")
 Agent = PPO | MaskablePPO  # one agent's model: MaskablePPO on envs with action masks, else PPO
+LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
+FUSED_ADAM = {"eps": 1e-5, "fused": True}  # SB3's Adam for PPO (eps 1e-5), one fused kernel per step
 
 
 class SpaceSource(Protocol):
@@ -71,7 +76,9 @@ def agent_models(
     :param masked: build MaskablePPO models; None (default): exactly when the env gives action masks
         (:func:`env_has_action_masks`).
     :param ppo_kwargs: any ``PPO`` / ``MaskablePPO`` argument (``learning_rate``, ``n_epochs``,
-        ``policy_kwargs``, ...), the same for every agent.
+        ``policy_kwargs``, ...), the same for every agent. Unless ``policy_kwargs`` names an
+        ``optimizer_class`` or ``optimizer_kwargs``, the policies use SB3's Adam in its fused form
+        (``optimizer_kwargs=FUSED_ADAM``: the same update up to float rounding, one kernel per step).
     :return: ``{agent: PPO}`` (``{agent: MaskablePPO}`` when masked).
     """
     for name in ("env", "policy"):
@@ -86,6 +93,9 @@ def agent_models(
     check_env_spaces(source, masked)
     model_class = MaskablePPO if masked else PPO
     n_steps = ppo_kwargs.get("n_steps", 2048)
+    policy_kwargs = dict(ppo_kwargs.get("policy_kwargs") or {})
+    if not {"optimizer_class", "optimizer_kwargs"} & set(policy_kwargs):
+        ppo_kwargs = {**ppo_kwargs, "policy_kwargs": {**policy_kwargs, "optimizer_kwargs": dict(FUSED_ADAM)}}
     models = {}
     for i, agent in enumerate(source.possible_agents):
         stub = _SpaceStub(source.observation_space(agent), source.action_space(agent))
@@ -265,6 +275,30 @@ def action_distribution(model: Agent, obs: th.Tensor, mask: th.Tensor | None = N
     if mask is None:
         return model.policy.get_distribution(obs)
     return model.policy.get_distribution(obs, action_masks=mask)
+
+
+def log_prob_and_entropy(
+    model: Agent, obs: th.Tensor, actions: th.Tensor, mask: th.Tensor | None = None
+) -> tuple[th.Tensor, th.Tensor]:
+    """Log-probabilities ``(N,)`` of ``actions`` under the agent's policy on ``obs`` (masked by ``mask`` as
+    in :func:`action_distribution`) and the mean entropy (a scalar; minus the mean log-probability where
+    the distribution has no closed-form entropy), differentiable in the policy's parameters.
+
+    SB3's stock Gaussian policy (``PPO("MlpPolicy")`` on Box actions) is evaluated on its own modules
+    without building SB3's distribution objects, with the same arithmetic (mean m = action_net(actor
+    MLP(features)), sigma = exp(log_std)):
+    ``log pi(a|o) = sum_d -(a_d - m_d)^2 / (2 sigma_d^2) - log sigma_d - log sqrt(2 pi)`` and
+    ``H = sum_d 1/2 + log sqrt(2 pi) + log sigma_d`` (the same for every row).
+    """
+    policy = model.policy
+    if mask is None and type(policy) is ActorCriticPolicy and type(policy.action_dist) is DiagGaussianDistribution:
+        features = policy.pi_features_extractor(preprocess_obs(obs, policy.observation_space, policy.normalize_images))
+        mean, log_std = policy.action_net(policy.mlp_extractor.forward_actor(features)), policy.log_std
+        log_prob = (-((actions - mean) ** 2) / (2 * th.exp(log_std) ** 2) - log_std - LOG_SQRT_2PI).sum(-1)
+        return log_prob, (0.5 + LOG_SQRT_2PI + log_std).sum()
+    dist = action_distribution(model, obs, mask)
+    log_prob, entropy = dist.log_prob(actions), dist.entropy()
+    return log_prob, entropy.mean() if entropy is not None else -log_prob.mean()
 
 
 def draw_actions(model: Agent, dist: Any, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:

@@ -43,7 +43,7 @@ CONFIG_FILE, RNG_FILE, CRITIC_FILE = "trainer.json", "rng.pt", "critic.pt"
 COLLECTOR_FILE, ENV_STATES_FILE = "collector.npz", "env_states.json"
 LOADABLE_OVERRIDES = (
     "vec_backend", "log_dir", "log_formats", "verbose", "nan_checkpoint", "step_timeout", "on_non_finite",
-    "envs_per_actor", "on_worker_failure",
+    "envs_per_actor", "on_worker_failure", "threads",
 )  # fmt: skip
 
 

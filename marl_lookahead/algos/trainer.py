@@ -47,7 +47,7 @@ from marl_lookahead.algos.policies import (
 )
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
 from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update_in_place, update_order
-from marl_lookahead.algos.utils import check_positive, timed
+from marl_lookahead.algos.utils import check_positive, timed, torch_threads
 from marl_lookahead.envs.contract import VectorEnv
 from marl_lookahead.envs.errors import NonFiniteEnvError
 from marl_lookahead.envs.vector import MAKE_VEC_BACKENDS, make_vec
@@ -146,6 +146,12 @@ class Trainer:
         group of agents whose actor networks have the same shapes (:class:`BatchedActors`; the agents'
         SB3 policies stay the source of truth, re-stacked every rollout). Off by default: it equals the
         per-agent path only up to float32 rounding (``baddbmm`` vs ``addmm``), not bit for bit.
+    :param threads: torch intra-op threads while the trainer works (:meth:`learn`, :meth:`evaluate`);
+        the process's own count is restored when they return, so a library user's setting is never
+        changed. 1 (default) suits nets of this size (a second thread does not pay for 100-row
+        minibatches of 128-wide MLPs, and several training processes then do not fight over the cores);
+        None leaves the process's setting alone (set it with ``torch.set_num_threads``). Logged as
+        ``time/threads``.
     """
 
     def __init__(
@@ -175,6 +181,7 @@ class Trainer:
         nan_checkpoint: str | None = None,
         device: str = "cpu",
         batched_actors: bool = False,
+        threads: int | None = 1,
     ) -> None:
         if not isinstance(env, str):
             raise TypeError(f"env must be a registered env id (str), got {type(env).__name__}")
@@ -186,6 +193,9 @@ class Trainer:
         check_positive("stats_window_size", stats_window_size, integer=True)
         if n_steps is not None:
             check_positive("n_steps", n_steps, integer=True)
+        if threads is not None:
+            check_positive("threads", threads, integer=True)
+        self.threads = threads
         self.lookahead_config = _lookahead_config(lookahead, env)
         self.env_id, self.algo, self.n_envs, self.seed = env, algo, int(n_envs), seed
         self.env_kwargs = dict(env_kwargs or {})
@@ -299,6 +309,10 @@ class Trainer:
         """
         check_positive("total_timesteps", total_timesteps, integer=True)
         check_positive("log_interval", log_interval, integer=True)
+        with torch_threads(self.threads):
+            return self._learn(int(total_timesteps), callback, progress_bar, log_interval)
+
+    def _learn(self, total_timesteps: int, callback: Any, progress_bar: bool, log_interval: int) -> Trainer:
         end = self.num_timesteps + int(total_timesteps)
         start_steps, start_time = self.num_timesteps, time.perf_counter()
         callback = self._init_callback(callback)
@@ -456,6 +470,7 @@ class Trainer:
         if self.on_non_finite == "reset":  # env copies reset in this rollout for NaN/inf numbers
             log("rollout/non_finite_resets", int((~batch.valid).sum()))
         log("time/fps", int((self.num_timesteps - start_steps) / elapsed))
+        log("time/threads", th.get_num_threads(), exclude="tensorboard")
         log("time/iterations", self.iteration, exclude="tensorboard")
         log("time/time_elapsed", int(elapsed), exclude="tensorboard")
         log("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
@@ -483,15 +498,16 @@ class Trainer:
         """
         check_positive("n_episodes", n_episodes, integer=True)
         seed = self.seed if seed is None else seed
-        return evaluate_policies(
-            self.models,
-            self.env_id,
-            n_episodes,
-            deterministic,
-            seed,
-            batched_actors=self.batched_actors,
-            **self.env_kwargs,
-        )
+        with torch_threads(self.threads):
+            return evaluate_policies(
+                self.models,
+                self.env_id,
+                n_episodes,
+                deterministic,
+                seed,
+                batched_actors=self.batched_actors,
+                **self.env_kwargs,
+            )
 
     # ------------------------------------------------------------------ checkpoints
     def _config(self) -> dict[str, Any]:
@@ -520,6 +536,7 @@ class Trainer:
             stats_window_size=self.stats_window_size,
             nan_checkpoint=self.nan_checkpoint,
             batched_actors=self.batched_actors,
+            threads=self.threads,
         )
 
     def save(self, path: str | os.PathLike, keep: int | None = None) -> Path:
@@ -548,7 +565,8 @@ class Trainer:
         cannot resume mid-episode: they are reset (with a warning) and their episodes restart.
 
         :param overrides: any of ``vec_backend``, ``log_dir``, ``log_formats``, ``verbose``,
-            ``nan_checkpoint``, ``step_timeout``, ``on_non_finite``, ``envs_per_actor``, ``on_worker_failure``.
+            ``nan_checkpoint``, ``step_timeout``, ``on_non_finite``, ``envs_per_actor``, ``on_worker_failure``,
+            ``threads``.
         :raises CheckpointError: the checkpoint is partial or corrupt (its manifest does not verify).
         """
         return state.load_trainer(cls, path, device, overrides)

@@ -19,7 +19,13 @@ underflows to 0, r_i overflows to inf and w_i r_i A is NaN (and so is exp's grad
 The cap changes nothing where A > 0 (the clipped term is taken) and, where A < 0, only drops the gradient
 of rows beyond the cap.
 The centralized critic (MAPPO / HAPPO) is then fitted on the V-trace targets; IPPO trains each agent's own
-SB3 value head on its local observations. On envs with action masks every probability above (pi_i,
+SB3 value head on its local observations.
+With an agent's ``normalize_advantage``, A is normalized once over the whole batch (its valid rows),
+HARL's and MAPPO's practice, not per minibatch as SB3's ``PPO.train`` does: a deliberate choice, so that
+every minibatch of every agent weighs the same advantage of a row the same (per-minibatch statistics
+of 100 rows are noisy and would rescale the trust-region step from minibatch to minibatch).
+Epoch e of every network of one psi call (each actor, the critic) visits the rows in the same shuffled
+order (:class:`EpochShuffles`). On envs with action masks every probability above (pi_i,
 start_i and, at sampling time, mu_i) is the masked one, under the mask stored with the step
 (``AgentBatch.action_mask``).
 """
@@ -37,14 +43,15 @@ from sb3_contrib import MaskablePPO
 from stable_baselines3.common.utils import explained_variance, update_learning_rate
 
 from marl_lookahead.algos.critic import CentralCritic
-from marl_lookahead.algos.policies import Agent, action_distribution, evaluate_actions
+from marl_lookahead.algos.policies import Agent, evaluate_actions, log_prob_and_entropy
 from marl_lookahead.algos.returns import ADVANTAGE_MODES, vtrace
 from marl_lookahead.algos.rollout import RolloutBatch, flatten
-from marl_lookahead.algos.utils import check_fraction, check_positive, minibatches
+from marl_lookahead.algos.utils import EpochShuffles, check_fraction, check_positive
 
 ALGOS = ("ippo", "mappo", "happo")
 MAX_LOG_RATIO = 50.0  # cap of log r_i before exp, see the module docstring
 CLIP_AROUND = ("start", "behaviour")
+ACTOR_STATS = ("loss", "policy_loss", "entropy", "clip_fraction", "value_loss")  # summed over minibatches
 
 
 class NonFiniteError(FloatingPointError):
@@ -130,12 +137,13 @@ def update_in_place(
 
     mu enters only through ``batch.agents[i].log_prob``. Each agent's SB3 hyperparameters are honoured
     (``learning_rate`` and ``clip_range`` schedules at the model's ``_current_progress_remaining``,
-    ``ent_coef``, ``n_epochs``, ``batch_size``, ``max_grad_norm``, ``normalize_advantage``, ``target_kl``;
-    for IPPO also ``vf_coef`` and ``clip_range_vf``). Steps with ``batch.valid`` False get advantage 0
+    ``ent_coef``, ``n_epochs``, ``batch_size``, ``max_grad_norm``, ``target_kl``; for IPPO also
+    ``vf_coef`` and ``clip_range_vf``); ``normalize_advantage`` normalizes over the batch, not per
+    minibatch (see the module docstring). Steps with ``batch.valid`` False get advantage 0
     and are left out of the actor and critic losses, advantage normalization and explained variance.
 
     :param critic: the centralized critic (MAPPO / HAPPO); None for IPPO.
-    :param rng: draws the HAPPO order and the minibatches.
+    :param rng: draws the HAPPO order and each epoch's row order (shared by the actors and the critic).
     :param train_critic: fit the critic (IPPO: the value heads) on the V-trace targets.
     :param order: HAPPO's update order (a permutation of the agents), e.g. one drawn once per iteration
         and shared by the lookahead and the real pass; None: ``config.fixed_order`` or a fresh random
@@ -159,6 +167,7 @@ def update_in_place(
     if order is None:
         order = update_order(agents, config, rng)
     stats.order = list(order)
+    shuffles = EpochShuffles(rng)
     factor = th.ones(batch.size, dtype=th.float64)  # M: prod over agents updated so far of new_j / mu_j
     for agent in order:
         model = start_policies[agent]
@@ -180,7 +189,7 @@ def update_in_place(
             samples = replace(
                 samples, value_targets=rows(_flat(targets, model)), old_values=rows(_flat(values[agent], model))
             )
-        stats.agents[agent] = _train_actor(agent, model, samples, rng)
+        stats.agents[agent] = _train_actor(agent, model, samples, shuffles)
         new_logp = _log_prob(model, obs, actions, mask)
         d = (new_logp - start_logp[agent]).double()
         stats.agents[agent].update(
@@ -194,7 +203,7 @@ def update_in_place(
             factor = factor * th.exp(new_logp - logp_mu).double().cpu()
 
     if train_critic:
-        stats.critic = _fit_values(critic, batch, values, estimates, stats, config, rng)
+        stats.critic = _fit_values(critic, batch, values, estimates, stats, config, shuffles)
     return dict(start_policies), stats
 
 
@@ -220,7 +229,7 @@ def fit_critic(
     _check_inputs(start_policies, critic, batch, config, None)
     log_rho = _batch_log_probs(start_policies, batch)[3]
     values, estimates = _value_estimates(start_policies, critic, batch, log_rho, config)
-    return _fit_values(critic, batch, values, estimates, UpdateStats(), config, rng)
+    return _fit_values(critic, batch, values, estimates, UpdateStats(), config, EpochShuffles(rng))
 
 
 def _batch_log_probs(start_policies: Mapping[str, Agent], batch: RolloutBatch) -> tuple[dict, dict, dict, np.ndarray]:
@@ -308,7 +317,7 @@ def _fit_values(
     estimates: dict[str, tuple[np.ndarray, np.ndarray]],
     stats: UpdateStats,
     config: UpdateConfig,
-    rng: np.random.Generator,
+    shuffles: EpochShuffles,
 ) -> dict[str, float]:
     """Fit the centralized critic on the V-trace targets of the valid steps (IPPO: report what the
     value heads did)."""
@@ -321,7 +330,7 @@ def _fit_values(
         return {"loss": float(loss), "explained_variance": float(explained_variance(predicted, targets))}
     targets = next(iter(estimates.values()))[0]
     v = next(iter(values.values()))  # V(s_t) before the fit, computed for the advantages
-    result = critic.fit(flatten(batch.state)[valid], flatten(targets)[valid], rng, values=flatten(v)[valid])
+    result = critic.fit(flatten(batch.state)[valid], flatten(targets)[valid], shuffles, values=flatten(v)[valid])
     _check_finite("critic", critic.parameters(), "parameters")
     return result
 
@@ -355,19 +364,26 @@ class AgentSamples:
     def __len__(self) -> int:
         return len(self.advantages)
 
-    def minibatches(self, batch_size: int, rng: np.random.Generator) -> Iterator[AgentSamples]:
-        """Shuffled minibatches of ``batch_size`` rows covering every row once (the last may be smaller)."""
-        columns = [f.name for f in fields(self)]
-        for idx in minibatches(len(self), batch_size, rng):
-            idx = th.as_tensor(idx, device=self.advantages.device)
-            yield AgentSamples(**{
-                name: None if getattr(self, name) is None else getattr(self, name)[idx] for name in columns
-            })  # fmt: skip
+    def minibatches(self, batch_size: int, order: th.Tensor) -> Iterator[AgentSamples]:
+        """The rows in ``order`` (a permutation of ``range(len(self))``) as consecutive minibatches of
+        ``batch_size`` (the last may be smaller): one gather per column, then views of it."""
+        shuffled = self._map(lambda column: column[order])
+        for start in range(0, len(self), batch_size):
+            rows = slice(start, start + batch_size)
+            yield shuffled._map(lambda column, rows=rows: column[rows])
+
+    def _map(self, fn: Any) -> AgentSamples:
+        columns = {f.name: getattr(self, f.name) for f in fields(self)}
+        return AgentSamples(**{name: None if column is None else fn(column) for name, column in columns.items()})
 
 
-def _train_actor(agent: str, model: Agent, samples: AgentSamples, rng: np.random.Generator) -> dict[str, float]:
+def _train_actor(agent: str, model: Agent, samples: AgentSamples, shuffles: EpochShuffles) -> dict[str, float]:
     """Minibatch epochs of one agent's clipped surrogate (plus its value head when ``samples`` has
-    value targets, IPPO); with masks, the distributions are masked by each step's stored action mask."""
+    value targets, IPPO); with masks, the distributions are masked by each step's stored action mask.
+
+    The minibatch statistics are summed on the device and read once, after the last epoch; a non-finite
+    loss stops the update at the end of its epoch. Only ``target_kl`` reads a number per minibatch (SB3's
+    early stop, checked before the step)."""
     policy = model.policy
     policy.set_training_mode(True)
     progress = model._current_progress_remaining
@@ -375,24 +391,25 @@ def _train_actor(agent: str, model: Agent, samples: AgentSamples, rng: np.random
     eps = model.clip_range(progress)
     eps_vf = model.clip_range_vf(progress) if model.clip_range_vf is not None else None
     advantages = samples.advantages
-    if model.normalize_advantage and len(advantages) > 1:
+    if model.normalize_advantage and len(advantages) > 1:  # over the batch, see the module docstring
         samples = replace(samples, advantages=(advantages - advantages.mean()) / (advantages.std() + 1e-8))
-    policy_losses, value_losses, entropies, clip_fractions = [], [], [], []
-    stop = False
-    for _ in range(model.n_epochs):
-        for rows in samples.minibatches(model.batch_size, rng):
+    parameters = list(policy.parameters())
+    totals = th.zeros(len(ACTOR_STATS), device=advantages.device)  # ACTOR_STATS summed over minibatches
+    value_loss = th.zeros((), device=advantages.device)
+    steps, stop = 0, False
+    for epoch in range(model.n_epochs):
+        for rows in samples.minibatches(model.batch_size, shuffles.order(len(samples), epoch, advantages.device)):
             if rows.value_targets is None:
-                dist = action_distribution(model, rows.obs, rows.mask)
-                logp, entropy = dist.log_prob(rows.actions), dist.entropy()
+                logp, entropy = log_prob_and_entropy(model, rows.obs, rows.actions, rows.mask)
             else:
                 values, logp, entropy = evaluate_actions(model, rows.obs, rows.actions, rows.mask)
+                entropy = entropy.mean() if entropy is not None else -logp.mean()
             log_ratio = logp - rows.ref_logp
             ratio = th.exp(log_ratio.clamp(max=MAX_LOG_RATIO))  # w_i r_i = 0 * inf would be NaN
             adv = rows.advantages
             surrogate = th.min(ratio * adv, th.clamp(ratio, 1 - eps, 1 + eps) * adv)
             policy_loss = -(rows.factor * rows.weight * surrogate).mean()
-            entropy_mean = entropy.mean() if entropy is not None else -logp.mean()
-            loss = policy_loss - model.ent_coef * entropy_mean
+            loss = policy_loss - model.ent_coef * entropy
             if rows.value_targets is not None:
                 target, old = rows.value_targets, rows.old_values
                 values = values.flatten()
@@ -400,12 +417,10 @@ def _train_actor(agent: str, model: Agent, samples: AgentSamples, rng: np.random
                     values = old + th.clamp(values - old, -eps_vf, eps_vf)
                 value_loss = th.nn.functional.mse_loss(target, values)
                 loss = loss + model.vf_coef * value_loss
-                value_losses.append(value_loss.item())
-            if not th.isfinite(loss):
-                raise NonFiniteError(f"{agent}: the actor loss is {loss.item()}", agent)
-            policy_losses.append(policy_loss.item())
-            entropies.append(entropy_mean.item())
-            clip_fractions.append(((ratio - 1).abs() > eps).float().mean().item())
+            with th.no_grad():
+                clip_fraction = ((ratio - 1).abs() > eps).float().mean()
+                totals += th.stack((loss, policy_loss, entropy, clip_fraction, value_loss))
+            steps += 1
             if model.target_kl is not None:  # SB3's early stop, checked before the step
                 with th.no_grad():
                     stop = ((ratio - 1) - log_ratio).mean().item() > 1.5 * model.target_kl
@@ -413,21 +428,19 @@ def _train_actor(agent: str, model: Agent, samples: AgentSamples, rng: np.random
                     break
             policy.optimizer.zero_grad()
             loss.backward()
-            th.nn.utils.clip_grad_norm_(policy.parameters(), model.max_grad_norm)
+            th.nn.utils.clip_grad_norm_(parameters, model.max_grad_norm)
             policy.optimizer.step()
+        if not th.isfinite(totals[0]):
+            raise NonFiniteError(f"{agent}: the actor loss is {totals[0].item()} (summed over epoch {epoch})", agent)
         if stop:
             break
-    _check_finite(agent, policy.parameters(), "policy parameters")
+    _check_finite(agent, parameters, "policy parameters")
     policy.set_training_mode(False)
-    stats = {
-        "policy_loss": float(np.mean(policy_losses)),
-        "entropy": float(np.mean(entropies)),
-        "clip_fraction": float(np.mean(clip_fractions)),
-        "learning_rate": float(model.lr_schedule(progress)),
-        "clip_range": float(eps),
-    }
-    if value_losses:
-        stats["value_loss"] = float(np.mean(value_losses))
+    means = dict(zip(ACTOR_STATS, (totals / steps).tolist()))
+    stats = {name: means[name] for name in ("policy_loss", "entropy", "clip_fraction")}
+    stats.update(learning_rate=float(model.lr_schedule(progress)), clip_range=float(eps))
+    if samples.value_targets is not None:
+        stats["value_loss"] = means["value_loss"]
     return stats
 
 
@@ -450,7 +463,7 @@ def _agent_tensors(
 
 @th.no_grad()
 def _log_prob(model: Agent, obs: th.Tensor, actions: th.Tensor, mask: th.Tensor | None) -> th.Tensor:
-    return action_distribution(model, obs, mask).log_prob(actions)
+    return log_prob_and_entropy(model, obs, actions, mask)[0]
 
 
 @th.no_grad()

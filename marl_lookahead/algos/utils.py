@@ -1,5 +1,5 @@
-"""Small helpers shared by the algos modules: argument checks, minibatching, phase timers and a JSON
-encoding of nested env snapshots."""
+"""Small helpers shared by the algos modules: argument checks, minibatching, phase timers, torch's
+thread count and a JSON encoding of nested env snapshots."""
 
 from __future__ import annotations
 
@@ -9,10 +9,11 @@ from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
+import torch as th
 
 from marl_lookahead.validation import check_positive
 
-__all__ = ["check_positive", "check_fraction", "minibatches", "timed", "to_json", "from_json"]
+__all__ = ["check_positive", "check_fraction", "EpochShuffles", "timed", "torch_threads", "to_json", "from_json"]
 
 
 def check_fraction(name: str, value: float) -> None:
@@ -21,11 +22,22 @@ def check_fraction(name: str, value: float) -> None:
         raise ValueError(f"{name}={value!r} is not allowed; it must be a number in [0, 1]")
 
 
-def minibatches(n: int, batch_size: int, rng: np.random.Generator) -> Iterator[np.ndarray]:
-    """Shuffled index chunks of ``batch_size`` covering ``range(n)`` once (the last may be smaller)."""
-    order = rng.permutation(n)
-    for start in range(0, n, batch_size):
-        yield order[start : start + batch_size]
+class EpochShuffles:
+    """The row order of each minibatch epoch, drawn from ``rng`` on first use and then shared: every
+    network trained on the same ``n`` rows in one update (each agent's actor, the critic) visits them
+    in the same order in its epoch ``e``, whatever its batch size; one draw of ``rng.permutation(n)``
+    per epoch instead of one per network."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self._orders: dict[int, list[th.Tensor]] = {}
+
+    def order(self, n: int, epoch: int, device: th.device | str = "cpu") -> th.Tensor:
+        """A permutation of ``range(n)`` (int64 on ``device``) for epoch ``epoch`` (0, 1, ...)."""
+        orders = self._orders.setdefault(n, [])
+        while len(orders) <= epoch:
+            orders.append(th.as_tensor(self.rng.permutation(n)))
+        return orders[epoch].to(device)
 
 
 @contextmanager
@@ -36,6 +48,20 @@ def timed(times: dict[str, float], key: str) -> Iterator[None]:
         yield
     finally:
         times[key] = times.get(key, 0.0) + time.perf_counter() - start
+
+
+@contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """Run the ``with`` block with ``threads`` torch intra-op threads and restore the previous count
+    afterwards (None: leave the process's setting alone)."""
+    before = th.get_num_threads()
+    if threads is not None and threads != before:
+        th.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        if th.get_num_threads() != before:
+            th.set_num_threads(before)
 
 
 def to_json(value: Any) -> Any:

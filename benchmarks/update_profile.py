@@ -1,0 +1,110 @@
+"""Where one update's time goes, per phase, against SB3 PPO's ``train()`` on a batch of the same size.
+
+One process, one torch thread. The Trainer collects one real batch with the task's preset (default:
+HalfCheetah 2x3, grl2: 20 envs x 200 steps, 5 epochs x 40 minibatches of 100); then, alternating with
+SB3 PPO's ``train()`` on a rollout buffer of the same size, shapes and settings (HalfCheetah-v5), each
+repeat runs ``update_in_place`` on fresh copies of the agents and the critic and splits its wall time
+into the actors' minibatch epochs, the critic's fit and the rest (log-probs of pi^k, V(s), V-trace, the
+post-update pass). Each side's median over ``--repeats`` is printed with its ratio to SB3's ``train()``,
+so the ratios hold under other load on the machine.
+
+    python benchmarks/update_profile.py                       # the working tree
+    python benchmarks/update_profile.py /tmp/snapshot         # a `git archive` snapshot of another commit
+    python benchmarks/update_profile.py --env mamujoco/Walker2d-2x3-v0 --sb3-env Walker2d-v5 --algo mappo
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from typing import Any
+
+
+def timing(times: dict[str, float], key: str, fn: Callable) -> Callable:
+    """``fn`` that adds its wall time to ``times[key]``."""
+
+    def timed(*args: Any, **kwargs: Any) -> Any:
+        start = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            times[key] = times.get(key, 0.0) + time.perf_counter() - start
+
+    return timed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("code_dir", nargs="?", help="import marl_lookahead from here (default: installed)")
+    parser.add_argument("--env", default="mamujoco/HalfCheetah-2x3-v0")
+    parser.add_argument("--sb3-env", default="HalfCheetah-v5")
+    parser.add_argument("--algo", default="happo", choices=("happo", "mappo"))
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+    if args.code_dir:
+        sys.path.insert(0, args.code_dir)
+    import numpy as np
+    import torch as th
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import Logger
+
+    th.set_num_threads(1)
+    import marl_lookahead
+    from marl_lookahead.algos import Trainer, agent_models, clone_models, presets, update
+    from marl_lookahead.algos import critic as critic_module
+
+    print("code:", marl_lookahead.__file__, file=sys.stderr)
+    cfg = presets(args.env, args.algo)
+    trainer = Trainer(args.env, agent_models(args.env, seed=0, **cfg["ppo"]), seed=0, verbose=0, **cfg["trainer"])
+    trainer._set_progress(10**6)
+    batch, _, _ = trainer.collector.collect(trainer.models, trainer.n_steps)
+    times: dict[str, float] = {}
+    for name in ("_train_actor", "train_actor"):  # the actors' minibatch epochs, under either name
+        if hasattr(update, name):
+            setattr(update, name, timing(times, "actors", getattr(update, name)))
+    critic_module.CentralCritic.fit = timing(times, "critic fit", critic_module.CentralCritic.fit)
+
+    n_envs = cfg["trainer"]["n_envs"]
+    ppo = PPO("MlpPolicy", make_vec_env(args.sb3_env, n_envs=n_envs, seed=0), seed=0, device="cpu", **cfg["ppo"])
+    ppo.set_logger(Logger(None, []))
+    ppo._current_progress_remaining = 1.0
+    buffer, rng = ppo.rollout_buffer, np.random.default_rng(0)
+    for name in ("observations", "actions", "advantages", "returns", "values"):
+        array = getattr(buffer, name)
+        array[:] = rng.normal(size=array.shape).astype(array.dtype)
+    buffer.log_probs[:] = -5.0 + rng.normal(size=buffer.log_probs.shape)
+    buffer.full, buffer.pos = True, buffer.buffer_size
+
+    rows: dict[str, list[float]] = {"sb3 train()": [], "ours total": []}
+    for repeat in range(args.repeats + 1):  # the first round warms up, not counted
+        start = time.perf_counter()
+        ppo.train()
+        sb3 = time.perf_counter() - start
+        models, critic = clone_models(trainer.models), copy.deepcopy(trainer.critic)
+        times.clear()
+        start = time.perf_counter()
+        update.update_in_place(models, critic, batch, trainer.on_policy_config, np.random.default_rng(repeat))
+        total = time.perf_counter() - start
+        if repeat == 0:
+            continue
+        rows["sb3 train()"].append(sb3)
+        rows["ours total"].append(total)
+        for key in ("actors", "critic fit"):
+            rows.setdefault(key, []).append(times.get(key, 0.0))
+        rows.setdefault("rest", []).append(total - sum(times.values()))
+    median = {key: statistics.median(values) for key, values in rows.items()}
+    print(f"{args.env} {args.algo} vs SB3 PPO on {args.sb3_env}, median of {args.repeats}, one thread")
+    print(f"{'phase':14s} {'ms':>8s} {'vs sb3':>7s}")
+    for key, value in median.items():
+        print(f"{key:14s} {value * 1e3:8.1f} {value / median['sb3 train()']:7.2f}")
+    trainer.close()
+    ppo.env.close()
+
+
+if __name__ == "__main__":
+    main()
