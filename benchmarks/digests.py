@@ -8,7 +8,11 @@ before and after a change and compare the lines:
     .venv/bin/python benchmarks/digests.py                 # the working tree
     .venv/bin/python benchmarks/digests.py /tmp/snapshot   # a `git archive` snapshot of another commit
     .venv/bin/python benchmarks/digests.py --cases happo,oracle
+    .venv/bin/python benchmarks/digests.py --check          # against benchmarks/results/digests.txt
+    .venv/bin/python benchmarks/digests.py --write          # regenerate that file (results changed on purpose)
 
+``benchmarks/results/digests.txt`` holds the digests of the current code; a change that must not alter
+results passes ``--check`` (exit status 1 and the differing lines otherwise).
 Single-threaded torch, so the numbers do not depend on the machine's load.
 """
 
@@ -21,6 +25,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+EXPECTED = Path(__file__).resolve().parent / "results" / "digests.txt"
 CASES = ("ippo", "mappo", "happo", "learned", "levers", "oracle", "resume", "masked")
 ENV = "mamujoco/HalfCheetah-2x3-v0"
 MASKED_ENV = "toy/MaskedLanes-v0"
@@ -132,6 +137,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("code_dir", nargs="?", help="import marl_lookahead from here (default: installed)")
     parser.add_argument("--cases", default=",".join(CASES), help=f"comma-separated, from {CASES}")
+    what = parser.add_mutually_exclusive_group()
+    what.add_argument("--check", action="store_true", help=f"compare with {EXPECTED.name}; exit 1 if any differ")
+    what.add_argument("--write", action="store_true", help=f"write the lines to {EXPECTED.name}")
     args = parser.parse_args()
     if args.code_dir:
         sys.path.insert(0, args.code_dir)
@@ -141,11 +149,23 @@ def main() -> None:
     import marl_lookahead
 
     print("code:", marl_lookahead.__file__, file=sys.stderr)
+    lines = []
     for case in args.cases.split(","):
         if case not in CASES:
             raise SystemExit(f"--cases: {case!r} is not one of {CASES}")
         for name, value in run(case).items():
-            print(f"{case:8s} {name:15s} {value}", flush=True)
+            lines.append(f"{case:8s} {name:15s} {value}")
+            print(lines[-1], flush=True)
+    if args.write:
+        EXPECTED.write_text("".join(line + "\n" for line in lines))
+    if args.check:
+        expected = {tuple(line.split()[:2]): line for line in EXPECTED.read_text().splitlines() if line.strip()}
+        differ = [line for line in lines if expected.get(tuple(line.split()[:2])) != line]
+        for line in differ:
+            print(f"differs: {line}  (expected: {expected.get(tuple(line.split()[:2]), 'no such line')})")
+        if differ:
+            raise SystemExit(1)
+        print(f"all {len(lines)} lines equal {EXPECTED}")
 
 
 if __name__ == "__main__":

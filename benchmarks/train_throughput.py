@@ -6,8 +6,9 @@ agents' epochs and minibatch size (the Trainer's default). Runs alternate (HAPPO
 ...) so machine noise hits both; each side's best run (the least disturbed by other load) is reported,
 with the split between rollout and update time of that run. Sides: ``happo`` (default vector env:
 native for MA-MuJoCo), ``ppo`` (SB3), ``--mappo`` adds ``mappo``, ``--batched`` adds ``happo-batched``
-(``batched_actors=True``), ``--sync`` adds ``happo-sync`` (``vec_backend="sync"``). Targets (issue 17):
-HAPPO >= 1.0x SB3 PPO, MAPPO >= 1.1x.
+(``batched_actors=True``), ``--sync`` adds ``happo-sync`` (``vec_backend="sync"``), ``--ppo-fused`` adds
+``ppo-fused`` (SB3 PPO with the fused Adam our default models use; plain ``ppo`` is SB3's default Adam).
+Targets: HAPPO >= 1.0x SB3 PPO, MAPPO >= 1.1x. The grl2 settings are ``--epochs 5 --minibatches 40``.
 
 ``--scaling`` instead measures how cost grows (HAPPO, HAPPO with batched actors and SB3 PPO, each
 env's steps/s): against ``n_envs`` in ``--scaling-envs`` (HalfCheetah 2x3 vs HalfCheetah-v5) and
@@ -110,15 +111,17 @@ def make_trainer(
     n_envs = n_envs or args.n_envs
     models = agent_models(env, seed=0, **shared_kwargs(args, n_envs))
     return Trainer(
-        env, models, algo, n_envs=n_envs, seed=0, critic_kwargs=CRITIC, verbose=0, lookahead=lookahead, **options
-    )
+        env, models, algo, n_envs=n_envs, seed=0, critic_kwargs=CRITIC, verbose=0, lookahead=lookahead,
+        threads=args.threads, **options,
+    )  # fmt: skip
 
 
-def make_ppo(sb3_env: str, args: argparse.Namespace, n_envs: int | None = None) -> PPO:
+def make_ppo(sb3_env: str, args: argparse.Namespace, n_envs: int | None = None, fused: bool = False) -> PPO:
     n_envs = n_envs or args.n_envs
-    return PPO(
-        "MlpPolicy", make_vec_env(sb3_env, n_envs=n_envs, seed=0), seed=0, device="cpu", **shared_kwargs(args, n_envs)
-    )
+    kwargs = shared_kwargs(args, n_envs)
+    if fused:
+        kwargs["policy_kwargs"]["optimizer_kwargs"] = {"eps": 1e-5, "fused": True}
+    return PPO("MlpPolicy", make_vec_env(sb3_env, n_envs=n_envs, seed=0), seed=0, device="cpu", **kwargs)
 
 
 def learner(side: Trainer | PPO) -> Callable[[int, PhaseTimer], object]:
@@ -216,6 +219,7 @@ def main() -> None:
     parser.add_argument("--mappo", action="store_true", help="add a MAPPO side")
     parser.add_argument("--batched", action="store_true", help="add HAPPO with batched_actors=True")
     parser.add_argument("--sync", action="store_true", help="add HAPPO on the sync vector env")
+    parser.add_argument("--ppo-fused", action="store_true", help="add SB3 PPO with fused Adam")
     parser.add_argument("--lookahead", action="store_true", help="add a lookahead-HAPPO side")
     parser.add_argument("--lookahead-kwargs", type=json.loads, default={}, help="JSON for LookaheadConfig")
     parser.add_argument("--lookahead-warmup", type=int, default=None, help="default: one iteration")
@@ -240,6 +244,9 @@ def main() -> None:
     if args.sync:
         others.append(("happo-sync", make_trainer(args.env, args, vec_backend="sync")))
     sides.update({name: learner(side) for name, side in others})
+    if args.ppo_fused:
+        ppo_fused = make_ppo(args.sb3_env, args, fused=True)
+        sides["ppo-fused"] = learner(ppo_fused)
     untimed = {}
     if args.lookahead:
         warmup = math.ceil((args.lookahead_warmup or batch) / batch)  # iterations

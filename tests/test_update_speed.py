@@ -116,6 +116,15 @@ def test_trainer_sets_its_threads_while_it_works_and_restores_the_users(threads,
         th.set_num_threads(before)
 
 
+def test_a_saved_trainer_keeps_its_threads_and_load_can_change_them(tmp_path):
+    with hetero_trainer("happo", threads=2) as trainer:
+        trainer.save(tmp_path / "checkpoint")
+    from marl_lookahead.algos import Trainer
+
+    with Trainer.load(tmp_path / "checkpoint") as kept, Trainer.load(tmp_path / "checkpoint", threads=1) as changed:
+        assert kept.threads == 2 and changed.threads == 1
+
+
 def test_trainer_rejects_a_bad_thread_count():
     with pytest.raises(ValueError, match="threads=0"):
         hetero_trainer("happo", threads=0)
