@@ -29,7 +29,7 @@ import time
 import numpy as np
 
 import marl_lookahead as ml
-from marl_lookahead.sweep import init_ray
+from marl_lookahead.optional import init_ray
 
 GRF_TABLE = {"scenarios": 3, "methods": 5, "seeds": 5, "steps": 10_000_000}
 

@@ -13,9 +13,11 @@ The command line turns either into one line on stderr and exit status 2.
 from __future__ import annotations
 
 import importlib
+import os
 from functools import cache
 from importlib import metadata
 from types import ModuleType
+from typing import Any
 
 from packaging.requirements import Requirement
 from packaging.utils import canonicalize_name
@@ -116,3 +118,16 @@ def import_module(
         raise IncompatiblePackageError(
             package, feature, version, specifier, f"{type(error).__name__}: {error}"
         ) from error
+
+
+def init_ray(address: str | None = None, num_cpus: int | None = None) -> Any:
+    """``ray``, initialized: the running one, else the cluster at ``address`` (or ``RAY_ADDRESS``),
+    else an embedded single-node Ray with ``num_cpus`` CPUs and no dashboard."""
+    ray = import_module("ray", "ray", "Ray (sweeps, the 'ray' vector backend)", "`pip install 'marl-lookahead[ray]'`")
+    if not ray.is_initialized():
+        address = address or os.environ.get("RAY_ADDRESS")
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+    return ray

@@ -44,6 +44,7 @@ import numpy as np
 import yaml
 
 from marl_lookahead import runs
+from marl_lookahead.optional import init_ray
 
 SPEC_FILE, SUMMARY, CURVES, TUNE_DIR, TRIAL_LOG = "spec.yaml", "summary.csv", "curves.png", "tune", "trial.log"
 BACKENDS = ("ray", "local")
@@ -452,22 +453,6 @@ def _run_ray(spec: dict[str, Any], todo: list[Trial], resume: bool, echo: Callab
 def _trial_name(trial: Any) -> str:
     """``<env>_<label>_seed-S`` (the run dir's last three parts), instead of Tune's name of the config."""
     return "_".join(Path(trial.config["trial"]["run_dir"]).parts[-3:])
-
-
-def init_ray(address: str | None = None, num_cpus: int | None = None) -> Any:
-    """``ray``, initialized: the running one, else the cluster at ``address`` (or ``RAY_ADDRESS``),
-    else an embedded single-node Ray with ``num_cpus`` CPUs and no dashboard."""
-    try:
-        import ray
-    except ImportError:
-        raise ImportError("the Ray backend needs Ray: pip install 'marl-lookahead[ray]'") from None
-    if not ray.is_initialized():
-        address = address or os.environ.get("RAY_ADDRESS")
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
-    return ray
 
 
 def _tune_trial(params: dict[str, Any]) -> None:

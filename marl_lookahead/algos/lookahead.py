@@ -80,7 +80,7 @@ class LookaheadConfig:
     :param fit_steps: gradient steps of the incremental model fit in each lookahead iteration.
     :param fit_every: the incremental fit runs in the lookahead iterations whose index (the trainer's
         ``iteration``, 0-based) is a multiple of this; the others roll out the model as it is (the
-        first fit always runs). 1: every iteration (the paper); 2 halves the refit's cost (issue 17).
+        first fit always runs). 1: every iteration (the paper); 2 halves the refit's cost.
     :param first_fit_epochs: the first fit, when warm-up ends, runs until early stopping, at most this
         many epochs (None: no cap).
     :param fit_batch_size: model minibatch size.
@@ -101,7 +101,7 @@ class LookaheadConfig:
     :param c_bar: V-trace truncation of the joint ratio in the trace.
     :param advantage: ``"action"`` or ``"lambda"``, see :func:`~marl_lookahead.algos.returns.vtrace`.
 
-    Levers that denoise pi~ (beyond the paper, issue 14; each class default is the paper's setting, which
+    Levers that denoise pi~ (beyond the paper; each class default is the paper's setting, which
     :meth:`paper` pins whatever a preset sets, e.g. grl2's ``lookahead_epochs=5``):
 
     :param lookahead_rollouts: twin data per lookahead round as a multiple of the real batch
@@ -259,7 +259,7 @@ class LookaheadConfig:
     @classmethod
     def paper(cls, env_id: str | None = None, *, regime: str | None = None, **overrides: Any) -> LookaheadConfig:
         """The paper's faithful lookahead (Algorithms 1-2): :meth:`for_env` (``env_id``'s preset under
-        ``regime``, None: its default; class defaults without ``env_id``) with every lever of issue 14 off:
+        ``regime``, None: its default; class defaults without ``env_id``) with every lever off:
         one pi~ on ``model_rollouts`` twin trajectories with the real update's epochs, learning rate and
         clip (``lookahead_epochs`` None, so grl2's 5 lookahead epochs become its 5 real epochs), mu = pi~
         for every agent, an order per psi pass, the real critic; then ``overrides``. The twin's sizes

@@ -1,4 +1,4 @@
-# Discrete cooperative benchmarks (issue 8), after HARL's tuned configs (PKU-MARL/HARL tuned_configs) for
+# Discrete cooperative benchmarks, after HARL's tuned configs (PKU-MARL/HARL tuned_configs) for
 # MPE simple_spread, GRF academy_3_vs_1_with_keeper and SMAC, scaled down in env count for 2 CPU cores.
 # `ppo` goes to agent_models (MaskablePPO on masked envs such as SMAX), `trainer` to Trainer.
 defaults:

@@ -26,7 +26,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space, concatenate, create_empty_array, iterate
 
-from marl_lookahead.envs.vector import EnvTimeoutError, EnvWorkerError
+from marl_lookahead.envs.errors import EnvTimeoutError, EnvWorkerError
 
 ON_WORKER_FAILURE = ("restart", "raise")
 START_TIMEOUT = 300.0  # seconds an actor may take to start or restart (a process, imports, env builds)
@@ -114,7 +114,7 @@ class RayVectorEnv(VectorEnv):
         address: str | None = None,
         start_method: str = "forkserver",
     ) -> None:
-        from marl_lookahead.sweep import init_ray
+        from marl_lookahead.optional import init_ray
 
         ray = init_ray(address)
         self.num_envs = len(env_fns)
