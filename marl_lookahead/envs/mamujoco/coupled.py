@@ -18,6 +18,7 @@ from gymnasium.spaces import Box
 from gymnasium.utils import EzPickle
 
 from marl_lookahead.envs.mamujoco.many_segment import ASSETS
+from marl_lookahead.envs.mamujoco.model_xml import render_ready
 from marl_lookahead.envs.mamujoco.quantities import ModelIndex, Quantity, QuantityReader
 from marl_lookahead.envs.mamujoco.xml_cache import cached_xml
 
@@ -98,7 +99,7 @@ class CoupledHalfCheetahEnv(MujocoEnv, EzPickle):
         self._reset_noise_scale = reset_noise_scale
         MujocoEnv.__init__(
             self,
-            cached_xml("coupled_half_cheetah", coupled_xml()),
+            cached_xml("coupled_half_cheetah", coupled_xml(), build=render_ready),
             frame_skip,
             observation_space=None,
             default_camera_config=default_camera_config or {"distance": 4.0},

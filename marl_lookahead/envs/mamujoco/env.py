@@ -345,15 +345,19 @@ parallel_env = MaMuJoCoEnv
 
 @contextlib.contextmanager
 def _mujoco_warnings_as_python_warnings() -> Iterator[None]:
-    """While compiling a model, send MuJoCo's warnings (e.g. mujoco 4's ``settotalmass`` deprecation in
-    Gymnasium's XML files) to Python's ``warnings`` (shown once per message) instead of stderr and a
-    ``MUJOCO_LOG.TXT`` in the working directory; the previous handler is restored afterwards."""
+    """While compiling a model, collect MuJoCo's warnings (e.g. a deprecated compiler attribute) and
+    send them to Python's ``warnings`` (shown once per message) after the block, instead of stderr and a
+    ``MUJOCO_LOG.TXT`` in the working directory; the previous handler is restored. They are raised after
+    MuJoCo's C code returns, so ``-W error`` turns them into an exception rather than an abort."""
+    messages: list[str] = []
     previous = mujoco.get_mju_user_warning()
-    mujoco.set_mju_user_warning(lambda message: warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=2))
+    mujoco.set_mju_user_warning(messages.append)
     try:
         yield
     finally:
         mujoco.set_mju_user_warning(previous)
+    for message in messages:
+        warnings.warn(f"MuJoCo: {message}", RuntimeWarning, stacklevel=3)
 
 
 # mjData fields computed by the forward pass that rewards and observations read between steps.

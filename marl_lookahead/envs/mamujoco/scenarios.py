@@ -30,7 +30,7 @@ from typing import Any
 import gymnasium
 from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
-from marl_lookahead.envs.mamujoco import health, layouts, many_segment
+from marl_lookahead.envs.mamujoco import health, layouts, many_segment, model_xml
 from marl_lookahead.envs.mamujoco.coupled import CHEETAH_JOINTS, TENDON_DOF_JOINTS, CoupledHalfCheetahEnv
 from marl_lookahead.envs.mamujoco.graph import Custom, Node
 from marl_lookahead.envs.mamujoco.quantities import ModelIndex, Quantity
@@ -139,6 +139,13 @@ def _gymnasium(env_id: str, **fixed: Any) -> EnvFactory:
     return make
 
 
+def _half_cheetah(render_mode: str | None = None, **kwargs: Any) -> tuple[MujocoEnv, int]:
+    """Gymnasium's HalfCheetah-v5 on its own model rewritten by :func:`model_xml.render_ready` (no
+    deprecated ``settotalmass``, a floor under the whole episode; the same physics)."""
+    kwargs.setdefault("xml_file", model_xml.half_cheetah_xml_path())
+    return _gymnasium("HalfCheetah-v5")(render_mode=render_mode, **kwargs)
+
+
 def _coupled(render_mode: str | None = None, **kwargs: Any) -> tuple[MujocoEnv, int]:
     return CoupledHalfCheetahEnv(render_mode=render_mode, **kwargs), DEFAULT_MAX_EPISODE_STEPS
 
@@ -164,7 +171,7 @@ HALF_CHEETAH = Scenario(
         "6x1": _singletons(_CHEETAH_LEG_JOINTS),
         "3x2": (("bshin", "bfoot"), ("bthigh", "ffoot"), ("fthigh", "fshin")),
     },
-    make_env=_gymnasium("HalfCheetah-v5"),
+    make_env=_half_cheetah,
 )
 
 _ANT_BODIES = {  # mamujoco_v1's bodies per joint (the ankle bodies have no names)

@@ -9,7 +9,10 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
+
+import mujoco
 
 CACHE_ENV_VAR = "MARL_LOOKAHEAD_CACHE"
 
@@ -32,16 +35,20 @@ def cache_dir() -> Path:
     raise OSError(f"no writable cache directory for generated MuJoCo models (set ${CACHE_ENV_VAR})")
 
 
-def cached_xml(stem: str, text: str) -> str:
-    """Path of a file holding ``text`` (named ``{stem}-{hash}.xml``), writing it if needed."""
-    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+def cached_xml(stem: str, text: str, build: Callable[[str], str] | None = None) -> str:
+    """Path of a file holding ``text``, or ``build(text)`` (named ``{stem}-{hash}.xml``), writing it if
+    needed; ``build`` runs only then. The hash covers ``text`` and, with ``build``, the MuJoCo version
+    (a build may compile the text)."""
+    key = text if build is None else f"{text}\nmujoco {mujoco.__version__}"
+    digest = hashlib.sha256(key.encode()).hexdigest()[:16]
     folder = cache_dir()
     path = folder / f"{stem}-{digest}.xml"
     if not path.exists():
+        content = text if build is None else build(text)
         handle, temporary = tempfile.mkstemp(dir=folder, prefix=f".{stem}-", suffix=".tmp")
         try:
             with os.fdopen(handle, "w") as file:
-                file.write(text)
+                file.write(content)
             os.replace(temporary, path)
         except BaseException:
             if os.path.exists(temporary):
