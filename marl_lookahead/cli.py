@@ -243,11 +243,11 @@ def build_parser() -> argparse.ArgumentParser:
     envs = sub.add_parser("envs", help="list registered env ids")
     envs.add_argument("--namespace", help="only ids under this namespace, e.g. mamujoco or toy")
     envs.set_defaults(func=cmd_envs)
-    from marl_lookahead.algos.update import ALGOS
+    from marl_lookahead.sweep import BACKENDS, BASE_ALGOS  # light: --help imports neither torch nor SB3
 
     train = sub.add_parser("train", help="train agents on an env (one dir per seed)")
     train.add_argument("env", nargs="?", help="registered env id, e.g. mamujoco/HalfCheetah-2x3-v0")
-    train.add_argument("--algo", choices=ALGOS, help="default: happo with --preset, else the Trainer's")
+    train.add_argument("--algo", choices=BASE_ALGOS, help="default: happo with --preset, else the Trainer's")
     train.add_argument("--lookahead", action="store_true", help="the paper's lookahead double-update")
     train.add_argument("--steps", type=int, help="env steps in total (default 100000)")
     train.add_argument("--seed", type=int, help="seed of the run (default: the config's seed, else 0)")
@@ -270,8 +270,6 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--workers", type=int, default=1, help="seeds trained in parallel processes")
     train.add_argument("--no-progress", action="store_true", help="SB3 stdout tables instead of a progress bar")
     train.set_defaults(func=cmd_train)
-
-    from marl_lookahead.sweep import BACKENDS
 
     sweep = sub.add_parser("sweep", help="run a sweep spec (see marl_lookahead/sweep.py for its keys)")
     sweep.add_argument("spec", nargs="?", help="YAML sweep spec")
