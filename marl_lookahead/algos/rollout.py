@@ -164,10 +164,10 @@ class RolloutCollector:
         self.episode_length = np.array(arrays["episode_length"])
 
     def collect(
-        self, behaviour: Mapping[str, Agent], n_steps: int
+        self, behaviour: Mapping[str, Agent], n_steps: int, on_step: Callable[[int], None] | None = None
     ) -> tuple[RolloutBatch, list[tuple[float, int]], list[float]]:
         """Run ``n_steps`` steps of every env with the behaviour policies mu (under the envs' action
-        masks, where they give them).
+        masks, where they give them); ``on_step(n_envs)`` runs after each vector step (a progress bar).
 
         :return: the batch, the ``(return, length)`` of every episode that ended in it and the success
             flags (0.0 / 1.0) of those of them whose env reported one (``info["episode_success"]``).
@@ -208,6 +208,8 @@ class RolloutCollector:
                         successes.append(float(success[i]))
                 self.episode_return[i], self.episode_length[i] = 0.0, 0
             self.obs, self.state, self.masks = obs, info["state"], info.get("action_masks")
+            if on_step is not None:
+                on_step(len(reward))
 
         def stack(key: str, agent: str | None = None) -> np.ndarray:
             return np.stack([step[key] if agent is None else step[key][agent] for step in steps])

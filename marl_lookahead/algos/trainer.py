@@ -24,7 +24,6 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.logger import HumanOutputFormat, Logger, make_output_format
-from tqdm.auto import tqdm
 
 from marl_lookahead.algos import state
 from marl_lookahead.algos.critic import CentralCritic
@@ -45,6 +44,7 @@ from marl_lookahead.algos.policies import (
     env_has_action_masks,
     shared_hyperparameters,
 )
+from marl_lookahead.algos.progress import NO_PROGRESS, TrainingProgress
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
 from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update_in_place, update_order
 from marl_lookahead.algos.utils import check_positive, timed
@@ -237,6 +237,7 @@ class Trainer:
             raise
         self.last_iteration = IterationStats()  # what the last iteration did (empty before the first)
         self.num_timesteps, self.iteration = 0, 0
+        self._progress: TrainingProgress = NO_PROGRESS  # learn's progress bar while it runs
         self.episodes: deque[tuple[float, int]] = deque(maxlen=stats_window_size)
         self.successes: deque[float] = deque(maxlen=stats_window_size)  # of episodes that report one
         self.nan_checkpoint = nan_checkpoint
@@ -294,7 +295,8 @@ class Trainer:
 
         :param callback: an SB3 ``BaseCallback`` (or list, or ``fn(locals, globals) -> bool``); its
             ``on_step`` runs once per iteration, after the update; returning False stops training.
-        :param progress_bar: show a bar with steps/s and the latest mean episode return.
+        :param progress_bar: show a bar that moves with every vector step, with steps/s, the latest mean
+            episode return and, in iterations longer than a few seconds, the phase (rollout, update, ...).
         :param log_interval: dump the logger every this many iterations.
         """
         check_positive("total_timesteps", total_timesteps, integer=True)
@@ -303,7 +305,7 @@ class Trainer:
         start_steps, start_time = self.num_timesteps, time.perf_counter()
         callback = self._init_callback(callback)
         callback.on_training_start(locals(), globals())
-        bar = tqdm(total=int(total_timesteps), unit="steps", disable=not progress_bar)
+        self._progress = bar = TrainingProgress(int(total_timesteps), enabled=progress_bar)
         try:
             while self.num_timesteps < end:
                 self._set_progress(end)
@@ -317,14 +319,13 @@ class Trainer:
                 self._record(stats, start_steps, start_time)
                 if self.iteration % log_interval == 0:
                     self.logger.dump(step=self.num_timesteps)
-                bar.update(stats.batch.size)
-                if self.episodes:
-                    bar.set_postfix(ep_rew_mean=f"{self._ep_rew_mean():.3g}")
+                bar.end_iteration(self.num_timesteps - start_steps, self._ep_rew_mean() if self.episodes else None)
                 callback.update_locals(locals())
                 if not callback.on_step():
                     break
         finally:
             bar.close()
+            self._progress = NO_PROGRESS
         callback.on_training_end()
         for model in self.models.values():
             model.num_timesteps = self.num_timesteps
@@ -354,14 +355,15 @@ class Trainer:
         only how pi~ is made (K members, their data and hyperparameters, a critic copy) and mu
         (pi^k + alpha (pi~ - pi^k), the shared order's first agent at pi^k)."""
         look = self.lookahead
-        with timed(stats.times, "model_fit"):
+        with self._progress.phase("model fit"), timed(stats.times, "model_fit"):
             stats.lookahead.update(look.fit_twin(self.iteration))
         policies = self.models
-        for _ in range(self.lookahead_config.lookahead_steps):
-            policies, update_stats, logs = look.lookahead_policies(
-                policies, self.critic, self.rng, self.on_policy_config, order, stats.times
-            )
-            stats.lookahead.update(logs)
+        with self._progress.phase("lookahead"):
+            for _ in range(self.lookahead_config.lookahead_steps):
+                policies, update_stats, logs = look.lookahead_policies(
+                    policies, self.critic, self.rng, self.on_policy_config, order, stats.times
+                )
+                stats.lookahead.update(logs)
         behaviour, logs = look.behaviour(self.models, policies, order)
         stats.lookahead.update(logs)
         return LookaheadStep(behaviour, policies, update_stats)
@@ -375,8 +377,8 @@ class Trainer:
         behaviour = self.models if lookahead is None else lookahead.behaviour
         config = self.on_policy_config if lookahead is None else self.off_policy_config
         callback.on_rollout_start()
-        with timed(stats.times, "real_rollout"):
-            batch, episodes, successes = self.collector.collect(behaviour, self.n_steps)
+        with self._progress.phase("rollout"), timed(stats.times, "real_rollout"):
+            batch, episodes, successes = self.collector.collect(behaviour, self.n_steps, on_step=self._progress.advance)
         stats.batch = batch
         self.num_timesteps += batch.size
         self.episodes.extend(episodes)
@@ -389,7 +391,7 @@ class Trainer:
         if floor:
             with timed(stats.times, "diagnostics"):  # throw-away updates on the two halves, own RNG
                 halves = diagnostics.floor_policies(self.models, self.critic, batch, config, order)
-        with timed(stats.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
+        with self._progress.phase("update"), timed(stats.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
             self.models, stats.update = update_in_place(self.models, self.critic, batch, config, self.rng, order=order)
         if self.lookahead is not None:
             stats.lookahead.update(self.lookahead.add(batch, self.models))
