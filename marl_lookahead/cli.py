@@ -141,7 +141,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         return _train_in_workers(jobs, args.workers)
     for k, (cfg, out) in enumerate(jobs):
         try:
-            _print_result(runs.train_run(cfg, out, progress_bar=not args.no_progress))
+            _print_result(runs.train_run(cfg, out, progress_bar=not args.no_progress), cfg["steps"])
         except runs.TrainingInterrupted:
             if jobs[k + 1 :]:
                 print(f"not started: {', '.join(out for _, out in jobs[k + 1 :])}", file=sys.stderr)
@@ -157,19 +157,25 @@ def _train_in_workers(jobs: list[tuple[dict, str]], workers: int) -> int:
     with process_pool(workers) as pool:
         futures = [pool.submit(runs.train_run, cfg, out, progress_bar=False, echo=print) for cfg, out in jobs]
         status = 0
-        for future in futures:
+        for future, (cfg, _) in zip(futures, jobs):
             try:
-                _print_result(future.result())
+                _print_result(future.result(), cfg["steps"])
             except runs.TrainingInterrupted as stopped:
                 print(f"marl-lookahead train: {stopped}", file=sys.stderr)
                 status = 128 + stopped.signum
     return status
 
 
-def _print_result(result: dict) -> None:
+def _print_result(result: dict, requested: int | None = None) -> None:
+    """One line per finished run; says so when whole iterations ran past the ``requested`` steps."""
     evaluation = result["evaluation"]
+    rounded = (
+        f" ({requested} requested, rounded up to whole iterations of n_envs x n_steps env steps)"
+        if requested is not None and result["steps"] != requested
+        else ""
+    )
     print(
-        f"{result['run_dir']}: {result['steps']} steps, evaluation return "
+        f"{result['run_dir']}: {result['steps']} steps{rounded}, evaluation return "
         f"{evaluation['mean_return']:.2f} +- {evaluation['std_return']:.2f} "
         f"over {len(evaluation['returns'])} episodes"
     )

@@ -1,4 +1,8 @@
-"""Learning curves of run directories: mean and standard error over seeds, one line per run group."""
+"""Learning curves of run directories: mean and standard error over seeds, one line per run group.
+
+The curves are SB3's ``rollout/ep_rew_mean``: the mean return of the latest training episodes (actions
+sampled from the policies), not the deterministic evaluations of ``evaluations.csv`` or ``eval``.
+"""
 
 from __future__ import annotations
 
@@ -53,6 +57,28 @@ def group_curve(run: str | Path, x: str = "steps", points: int = 100) -> dict[st
     return {"x": grid, "mean": values.mean(axis=0), "sem": sem, "n_seeds": np.array(len(values))}
 
 
+def curve_label(run: str | Path, n_seeds: int) -> str:
+    """``"NAME (3 seeds)"`` / ``"NAME (1 seed)"``."""
+    return f"{Path(run).name} ({n_seeds} seed{'' if n_seeds == 1 else 's'})"
+
+
+def plot_title(runs: Sequence[str | Path]) -> str:
+    """The envs of the runs (from their ``config.yaml``) and what the curves show."""
+    envs = sorted({env for run in runs for folder in seed_dirs(run) if (env := _config_env(folder))})
+    shown = "SB3 rollout/ep_rew_mean: training episodes' mean return (not the deterministic `eval`), +- SE over seeds"
+    return f"{', '.join(envs)}\n{shown}" if envs else shown
+
+
+def _config_env(folder: Path) -> str | None:
+    import yaml
+
+    try:
+        config = yaml.safe_load((folder / "config.yaml").read_text())
+    except (OSError, yaml.YAMLError):
+        return None
+    return config.get("env") if isinstance(config, dict) else None
+
+
 def plot_runs(runs: Sequence[str | Path], out: str | Path, x: str = "steps") -> Path:
     """Draw each run group's mean return +- standard error into ``out`` (PNG) and write
     ``out`` with suffix ``.csv``: one row per group with its final mean, sem and seed count."""
@@ -67,12 +93,13 @@ def plot_runs(runs: Sequence[str | Path], out: str | Path, x: str = "steps") -> 
     rows = []
     for run in runs:
         curve = group_curve(run, x)
-        label = f"{Path(run).name} ({int(curve['n_seeds'])} seeds)"
+        label = curve_label(run, int(curve["n_seeds"]))
         axes.plot(curve["x"], curve["mean"], label=label)
         axes.fill_between(curve["x"], curve["mean"] - curve["sem"], curve["mean"] + curve["sem"], alpha=0.25)
         rows.append([str(run), int(curve["n_seeds"]), curve["x"][-1], curve["mean"][-1], curve["sem"][-1]])
     axes.set_xlabel("env steps" if x == "steps" else "wall time (s)")
-    axes.set_ylabel("mean episode return")
+    axes.set_ylabel("return of training episodes (mean, sampled actions)")
+    axes.set_title(plot_title(runs), fontsize=10)
     axes.grid(alpha=0.3)
     axes.legend()
     figure.tight_layout()

@@ -86,7 +86,8 @@ def trainer_keys() -> list[str]:
 def ppo_keys() -> list[str]:
     from stable_baselines3 import PPO
 
-    return [k for k in inspect.signature(PPO.__init__).parameters if k not in {"self", "policy", "env"}]
+    parameters = inspect.signature(PPO.__init__).parameters
+    return [k for k in parameters if k not in {"self", "policy", "env"} and not k.startswith("_")]
 
 
 def known_keys() -> list[str]:
