@@ -87,9 +87,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _seeds(args: argparse.Namespace) -> list[int]:
+def _seeds(args: argparse.Namespace, config: dict) -> list[int]:
+    """``--seeds``, else ``--seed``, else the run config's ``seed`` (default 0)."""
     if args.seeds is None:
-        return [args.seed]
+        return [args.seed if args.seed is not None else config.get("seed") or 0]
     try:
         return [int(s) for s in args.seeds.split(",") if s.strip()]
     except ValueError:
@@ -97,21 +98,26 @@ def _seeds(args: argparse.Namespace) -> list[int]:
 
 
 def _train_config(args: argparse.Namespace) -> dict:
+    """The run config: the preset, then the ``--config`` file, then the command line's ENV_ID,
+    ``--algo``, ``--steps``, ``--n-envs``, ``--lookahead`` and ``--set`` (later ones win)."""
     import marl_lookahead as ml
     from marl_lookahead import runs
 
-    ml.spec(args.env)  # unknown ids fail here with the close matches
+    file_config = runs.load_file(args.config) if args.config else {}
+    env = args.env or file_config.get("env")
+    if env is None:
+        raise UserError("give an ENV_ID (see `marl-lookahead envs`), a config with `env:`, or --resume RUN_DIR")
+    ml.spec(env)  # unknown ids fail here with the close matches
     config: dict = {}
     if args.preset is not None:
-        config.update(runs.preset_config(args.env, args.algo or "happo", args.preset))
-    if args.config:
-        config = {**config, **runs.load_file(args.config)}
-    config["env"] = args.env
+        config.update(runs.preset_config(env, args.algo or file_config.get("algo") or "happo", args.preset))
+    config = {**config, **file_config}
+    config["env"] = env
     for key, value in (("algo", args.algo), ("steps", args.steps), ("n_envs", args.n_envs)):
         if value is not None:
             config[key] = value
     if args.lookahead:  # with a preset, the lookahead settings of the same regime, written out
-        config["lookahead"] = True if args.preset is None else runs.preset_lookahead(args.env, args.preset)
+        config["lookahead"] = True if args.preset is None else runs.preset_lookahead(env, args.preset)
     config.setdefault("steps", 100_000)
     config.setdefault("checkpoint_every", 0)
     config.setdefault("keep_checkpoints", runs.DEFAULT_KEEP)
@@ -127,15 +133,15 @@ def cmd_train(args: argparse.Namespace) -> int:
         result = runs.train_run({}, args.resume, resume=True, progress_bar=not args.no_progress)
         _print_result(result)
         return 0
+    base = _train_config(args)
     if not args.out:
         raise UserError("train needs --out runs/NAME (or --resume runs/NAME/seed-S)")
-    base = _train_config(args)
-    jobs = [({**base, "seed": seed}, f"{args.out}/seed-{seed}") for seed in _seeds(args)]
+    jobs = [({**base, "seed": seed}, f"{args.out}/seed-{seed}") for seed in _seeds(args, base)]
     if args.workers > 1 and len(jobs) > 1:
         return _train_in_workers(jobs, args.workers)
     for k, (cfg, out) in enumerate(jobs):
         try:
-            _print_result(runs.train_run(cfg, out, progress_bar=not args.no_progress))
+            _print_result(runs.train_run(cfg, out, progress_bar=not args.no_progress), cfg["steps"])
         except runs.TrainingInterrupted:
             if jobs[k + 1 :]:
                 print(f"not started: {', '.join(out for _, out in jobs[k + 1 :])}", file=sys.stderr)
@@ -151,19 +157,25 @@ def _train_in_workers(jobs: list[tuple[dict, str]], workers: int) -> int:
     with process_pool(workers) as pool:
         futures = [pool.submit(runs.train_run, cfg, out, progress_bar=False, echo=print) for cfg, out in jobs]
         status = 0
-        for future in futures:
+        for future, (cfg, _) in zip(futures, jobs):
             try:
-                _print_result(future.result())
+                _print_result(future.result(), cfg["steps"])
             except runs.TrainingInterrupted as stopped:
                 print(f"marl-lookahead train: {stopped}", file=sys.stderr)
                 status = 128 + stopped.signum
     return status
 
 
-def _print_result(result: dict) -> None:
+def _print_result(result: dict, requested: int | None = None) -> None:
+    """One line per finished run; says so when whole iterations ran past the ``requested`` steps."""
     evaluation = result["evaluation"]
+    rounded = (
+        f" ({requested} requested, rounded up to whole iterations of n_envs x n_steps env steps)"
+        if requested is not None and result["steps"] != requested
+        else ""
+    )
     print(
-        f"{result['run_dir']}: {result['steps']} steps, evaluation return "
+        f"{result['run_dir']}: {result['steps']} steps{rounded}, evaluation return "
         f"{evaluation['mean_return']:.2f} +- {evaluation['std_return']:.2f} "
         f"over {len(evaluation['returns'])} episodes"
     )
@@ -237,14 +249,14 @@ def build_parser() -> argparse.ArgumentParser:
     envs = sub.add_parser("envs", help="list registered env ids")
     envs.add_argument("--namespace", help="only ids under this namespace, e.g. mamujoco or toy")
     envs.set_defaults(func=cmd_envs)
-    from marl_lookahead.algos.update import ALGOS
+    from marl_lookahead.sweep import BACKENDS, BASE_ALGOS  # light: --help imports neither torch nor SB3
 
     train = sub.add_parser("train", help="train agents on an env (one dir per seed)")
     train.add_argument("env", nargs="?", help="registered env id, e.g. mamujoco/HalfCheetah-2x3-v0")
-    train.add_argument("--algo", choices=ALGOS, help="default: happo with --preset, else the Trainer's")
+    train.add_argument("--algo", choices=BASE_ALGOS, help="default: happo with --preset, else the Trainer's")
     train.add_argument("--lookahead", action="store_true", help="the paper's lookahead double-update")
     train.add_argument("--steps", type=int, help="env steps in total (default 100000)")
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--seed", type=int, help="seed of the run (default: the config's seed, else 0)")
     train.add_argument("--seeds", help="several seeds, comma-separated (overrides --seed)")
     train.add_argument("--n-envs", type=int, dest="n_envs")
     train.add_argument(
@@ -253,7 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
         "the other MA-MuJoCo tasks), or a regime of the task ('harl', 'grl2'); with --lookahead its lookahead "
         "settings too",
     )
-    train.add_argument("--config", help="YAML run config (see marl_lookahead/runs.py for the keys)")
+    train.add_argument(
+        "--config", help="YAML run config: env, steps, seed, checkpoint_every, ppo, any Trainer argument (see runs.py)"
+    )
     train.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
     train.add_argument("--out", help="run group directory; seeds go to OUT/seed-S")
     train.add_argument(
@@ -262,8 +276,6 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--workers", type=int, default=1, help="seeds trained in parallel processes")
     train.add_argument("--no-progress", action="store_true", help="SB3 stdout tables instead of a progress bar")
     train.set_defaults(func=cmd_train)
-
-    from marl_lookahead.sweep import BACKENDS
 
     sweep = sub.add_parser("sweep", help="run a sweep spec (see marl_lookahead/sweep.py for its keys)")
     sweep.add_argument("spec", nargs="?", help="YAML sweep spec")
@@ -309,12 +321,6 @@ def _missing_package(error: ImportError) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.command == "train" and not args.resume and not args.env:
-        print(
-            "marl-lookahead train: error: give an ENV_ID (see `marl-lookahead envs`) or --resume RUN_DIR",
-            file=sys.stderr,
-        )
-        return 2
     from marl_lookahead.envs.vector import EnvTimeoutError, EnvWorkerError
     from marl_lookahead.runs import TrainingInterrupted
 
