@@ -7,7 +7,8 @@ in-memory ``state_dict`` / ``load_state_dict`` pair and, for checkpoints, ``writ
 value, :meth:`Trainer.save` and :meth:`Trainer.load` are loops over that one list
 (:func:`snapshot`, :func:`restore`, :func:`save_trainer`, :func:`load_trainer`).
 
-A checkpoint directory holds ``<agent>.zip`` per agent (plain SB3), ``critic.pt``, ``rng.pt``,
+A checkpoint directory holds ``<agent>.zip`` per agent (plain SB3) with ``agents.json`` (their settings
+as JSON, :mod:`~marl_lookahead.algos.agent_record`: loading unpickles nothing), ``critic.pt``, ``rng.pt``,
 ``trainer.json`` (config and counters), ``collector.npz`` and ``env_states.json`` (the episodes in
 progress) and, with the learned lookahead twin, ``buffer.npz``, ``dynamics.pt`` and ``twin.pt``.
 """
@@ -26,9 +27,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
-from sb3_contrib import MaskablePPO
-from stable_baselines3 import PPO
 
+from marl_lookahead.algos.agent_record import load_agents, write_agents
 from marl_lookahead.algos.update import NonFiniteError
 from marl_lookahead.algos.utils import from_json, to_json
 from marl_lookahead.checkpoint import verify_checkpoint, write_checkpoint
@@ -38,7 +38,6 @@ if TYPE_CHECKING:
     from marl_lookahead.algos.trainer import Trainer
 
 CHECKPOINT_VERSION = 1
-AGENT_CLASSES = {"PPO": PPO, "MaskablePPO": MaskablePPO}
 CONFIG_FILE, RNG_FILE, CRITIC_FILE = "trainer.json", "rng.pt", "critic.pt"
 COLLECTOR_FILE, ENV_STATES_FILE = "collector.npz", "env_states.json"
 LOADABLE_OVERRIDES = (
@@ -94,9 +93,9 @@ def _policies(trainer: Trainer) -> Part:
             trainer.models[agent].policy.optimizer.load_state_dict(optimizer)
 
     def write(folder: Path) -> None:
-        for agent, model in trainer.models.items():
+        for model in trainer.models.values():
             model.num_timesteps = trainer.num_timesteps
-            model.save(folder / f"{agent}.zip")
+        write_agents(trainer.models, folder)
 
     return Part("policies", state_dict, load_state_dict, write=write)
 
@@ -245,9 +244,11 @@ def save_trainer(trainer: Trainer, path: str | os.PathLike, keep: int | None = N
     return write_checkpoint(path, write, keep=keep)
 
 
-def load_trainer(cls: type[Trainer], path: str | os.PathLike, device: str, overrides: dict[str, Any]) -> Trainer:
-    """:meth:`Trainer.load`: a trainer built from the checkpoint's config and SB3 zips, then every
-    part's ``read``."""
+def load_trainer(
+    cls: type[Trainer], path: str | os.PathLike, device: str, overrides: dict[str, Any], trust_pickle: bool = False
+) -> Trainer:
+    """:meth:`Trainer.load`: a trainer built from the checkpoint's config and agent records
+    (:func:`~marl_lookahead.algos.agent_record.load_agents`), then every part's ``read``."""
     path = Path(path)
     bad = sorted(set(overrides) - set(LOADABLE_OVERRIDES))
     if bad:
@@ -260,11 +261,7 @@ def load_trainer(cls: type[Trainer], path: str | os.PathLike, device: str, overr
         raise ValueError(f"{path}: checkpoint version {state.get('version')} is not {CHECKPOINT_VERSION}")
     config = {**state["config"], **overrides}
     config["lookahead"] = config.get("lookahead") or False
-    classes = state.get("agent_classes", {})
-    models = {
-        agent: AGENT_CLASSES[classes.get(agent, "PPO")].load(path / f"{agent}.zip", device=device)
-        for agent in state["agents"]
-    }
+    models = load_agents(path, state["agents"], state.get("agent_classes", {}), device, trust_pickle)
     try:
         trainer = cls(config.pop("env"), models, device=device, **config)
     except (ValueError, TypeError) as error:

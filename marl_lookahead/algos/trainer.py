@@ -531,16 +531,19 @@ class Trainer:
         optimizer, value-norm statistics; not for IPPO), ``rng.pt``, ``trainer.json``, the episodes in
         progress (``collector.npz``: current observations, states and episode counters;
         ``env_states.json``: each env copy's snapshot, null when the env has no ``get_env_state``)
-        and, with the learned lookahead twin, ``buffer.npz``, ``dynamics.pt`` and ``twin.pt``. Every
-        file but the SB3 zips loads without unpickling code (JSON, npz or
-        ``torch.load(weights_only=True)``); the zips hold cloudpickle: load them from trusted sources.
+        and, with the learned lookahead twin, ``buffer.npz``, ``dynamics.pt`` and ``twin.pt``. The
+        agents' settings are also written as JSON (``agents.json``), so :meth:`load` reads every file
+        without unpickling (JSON, npz or ``torch.load(weights_only=True)``; of the SB3 zips only the
+        ``.pth`` tensors).
 
         :param keep: afterwards keep only the ``keep`` newest checkpoints next to ``path`` (by name).
         """
         return state.save_trainer(self, path, keep=keep)
 
     @classmethod
-    def load(cls, path: str | os.PathLike, device: str = "cpu", **overrides: Any) -> Trainer:
+    def load(
+        cls, path: str | os.PathLike, device: str = "cpu", *, trust_pickle: bool = False, **overrides: Any
+    ) -> Trainer:
         """Rebuild a trainer from :meth:`save` so that training continues as if never interrupted.
 
         Weights, optimizers, value norm, RNG streams, counters, the lookahead's buffer and model, and
@@ -549,9 +552,12 @@ class Trainer:
 
         :param overrides: any of ``vec_backend``, ``log_dir``, ``log_formats``, ``verbose``,
             ``nan_checkpoint``, ``step_timeout``, ``on_non_finite``, ``envs_per_actor``, ``on_worker_failure``.
+        :param trust_pickle: load a checkpoint without ``agents.json`` (written by an older version) by
+            unpickling its SB3 zips, which runs any code they hold: only for checkpoints you trust.
         :raises CheckpointError: the checkpoint is partial or corrupt (its manifest does not verify).
+        :raises UnsafeCheckpointError: it has no ``agents.json`` and ``trust_pickle`` is False.
         """
-        return state.load_trainer(cls, path, device, overrides)
+        return state.load_trainer(cls, path, device, overrides, trust_pickle)
 
     def close(self) -> None:
         """Close the envs (the oracle's copies too)."""

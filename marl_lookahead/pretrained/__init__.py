@@ -36,7 +36,7 @@ def info(name: str) -> dict[str, Any]:
 
 def load(name: str, device: str = "cpu") -> tuple[dict[str, Any], dict[str, Any]]:
     """``({agent: SB3 model}, info)`` of the shipped policy ``name``."""
-    from marl_lookahead.algos.state import AGENT_CLASSES
+    from marl_lookahead.algos.agent_record import AGENT_CLASSES
 
     meta = info(name)
     folder = resources.files(__name__) / name
