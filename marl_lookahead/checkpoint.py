@@ -79,12 +79,15 @@ def verify_checkpoint(path: str | os.PathLike) -> None:
 
 
 def prune_checkpoints(parent: str | os.PathLike, keep: int, protect: str | os.PathLike | None = None) -> list[Path]:
-    """Delete all but the ``keep`` last-by-name checkpoint dirs (those with a manifest) in ``parent``
-    (never ``protect``); returns the deleted ones."""
+    """Delete all but the ``keep`` last-by-name checkpoint dirs (those with a manifest) in ``parent``;
+    returns the deleted ones. With ``protect`` (the checkpoint just written) only those sorting before
+    it are candidates: ``protect`` and any named after it (not of this run: never written by it) stay."""
     found = sorted(
         p for p in Path(parent).iterdir() if p.is_dir() and not p.name.startswith(".") and (p / MANIFEST).is_file()
     )
-    protect = None if protect is None else Path(protect)
+    if protect is not None:
+        protect = Path(protect)
+        found = [p for p in found if p.name <= protect.name]
     doomed = [p for p in found[: max(len(found) - keep, 0)] if p != protect]
     for p in doomed:
         shutil.rmtree(p)

@@ -7,24 +7,27 @@ Subcommands:
   eval   evaluate a run's newest checkpoint, optionally recording a video
   plot   learning curves of run groups (mean and standard error over seeds)
   demo   the README's main job
-User errors (unknown ids, bad values) exit with status 2 and a one-line message, never a traceback; so
-does a missing optional package (the line names it and its install command) or an installed one whose
-version or API is not supported (the line names the installed version and the supported range).
-A failed run (an env copy that raised, hung or returned NaN/inf; a non-finite loss) exits with 1.
-SIGINT/SIGTERM during ``train`` writes a checkpoint and exits with 128 + the signal number, saying how
-to resume.
+User errors (unknown ids, bad values, filesystem errors) exit with status 2 and a one-line message, never
+a traceback; so does a missing optional package (the line names it and its install command) or an
+installed one whose version or API is not supported (the line names the installed version and the
+supported range). A failed run (an env copy that raised, hung or returned NaN/inf; a non-finite loss)
+exits with 1. SIGINT/SIGTERM during ``train`` writes a checkpoint and exits with 128 + the signal number,
+saying how to resume (:mod:`marl_lookahead.cli_errors`; ``--debug`` adds the traceback).
+
+Opening a run folder (``eval``, ``train --resume``, ``sweep --resume``) executes no code from it;
+folders of older versions need ``--trust-pickle`` (docs/security.md). The seed of ``train`` is, first
+to last: ``--seeds`` / ``--seed``, ``--set seed=``, the ``--config`` file's ``seed``, 0.
 """
 
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 
-class UserError(Exception):
+class UserError(ValueError):
     """A bad command-line argument: printed as one line, exit status 2."""
 
 
@@ -87,9 +90,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _seeds(args: argparse.Namespace) -> list[int]:
+def _seeds(args: argparse.Namespace, config: dict) -> list[int]:
+    """``--seeds``, else ``--seed``, else the config's ``seed`` (from ``--set seed=`` or the config file), else 0."""
     if args.seeds is None:
-        return [args.seed]
+        seed = args.seed if args.seed is not None else config.get("seed")
+        return [0 if seed is None else seed]
     try:
         return [int(s) for s in args.seeds.split(",") if s.strip()]
     except ValueError:
@@ -124,18 +129,20 @@ def cmd_train(args: argparse.Namespace) -> int:
     from marl_lookahead import runs
 
     if args.resume:
-        result = runs.train_run({}, args.resume, resume=True, progress_bar=not args.no_progress)
+        result = runs.train_run(
+            {}, args.resume, resume=True, trust_pickle=args.trust_pickle, progress_bar=not args.no_progress
+        )
         _print_result(result)
         return 0
     if not args.out:
         raise UserError("train needs --out runs/NAME (or --resume runs/NAME/seed-S)")
     base = _train_config(args)
-    jobs = [({**base, "seed": seed}, f"{args.out}/seed-{seed}") for seed in _seeds(args)]
+    jobs = [(runs.validate({**base, "seed": seed}), f"{args.out}/seed-{seed}") for seed in _seeds(args, base)]
     if args.workers > 1 and len(jobs) > 1:
-        return _train_in_workers(jobs, args.workers)
+        return _train_in_workers(jobs, args.workers, args.overwrite)
     for k, (cfg, out) in enumerate(jobs):
         try:
-            _print_result(runs.train_run(cfg, out, progress_bar=not args.no_progress))
+            _print_result(runs.train_run(cfg, out, overwrite=args.overwrite, progress_bar=not args.no_progress))
         except runs.TrainingInterrupted:
             if jobs[k + 1 :]:
                 print(f"not started: {', '.join(out for _, out in jobs[k + 1 :])}", file=sys.stderr)
@@ -143,13 +150,16 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _train_in_workers(jobs: list[tuple[dict, str]], workers: int) -> int:
+def _train_in_workers(jobs: list[tuple[dict, str]], workers: int, overwrite: bool = False) -> int:
     """Seeds in the sweep engine's process pool; a stop signal here is passed on to them as SIGTERM."""
     from marl_lookahead import runs
     from marl_lookahead.sweep import process_pool
 
     with process_pool(workers) as pool:
-        futures = [pool.submit(runs.train_run, cfg, out, progress_bar=False, echo=print) for cfg, out in jobs]
+        futures = [
+            pool.submit(runs.train_run, cfg, out, overwrite=overwrite, progress_bar=False, echo=print)
+            for cfg, out in jobs
+        ]
         status = 0
         for future in futures:
             try:
@@ -184,7 +194,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if getattr(args, key) is not None:
             spec[key] = getattr(args, key)
     try:
-        sweep.sweep(spec, resume=args.resume is not None)
+        sweep.sweep(spec, resume=args.resume is not None, trust_pickle=args.trust_pickle)
     except sweep.SweepError as error:
         print(f"marl-lookahead sweep: {error}", file=sys.stderr)
         return 1
@@ -198,7 +208,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if not Path(args.run_dir).exists():
         raise UserError(f"run dir {args.run_dir} does not exist")
     checkpoint = runs.latest_checkpoint(args.run_dir, echo=lambda line: print(line, file=sys.stderr))
-    with ml.Trainer.load(checkpoint, verbose=0, log_formats=()) as trainer:
+    with ml.Trainer.load(checkpoint, verbose=0, log_formats=(), trust_pickle=args.trust_pickle) as trainer:
         result = trainer.evaluate(n_episodes=args.episodes, deterministic=args.deterministic, seed=args.seed)
         print(f"{checkpoint} ({trainer.env_id}, {trainer.algo}, {trainer.num_timesteps} steps)")
         print(f"{'episode':>7}  {'return':>10}  {'length':>6}")
@@ -231,20 +241,28 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+TRUST_PICKLE_HELP = (
+    "also open run folders of older versions, by unpickling their SB3 zips (or Ray's tuner.pkl): this runs any "
+    "code they hold, so only for folders you trust (docs/security.md)"
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="marl-lookahead", description=__doc__.splitlines()[0])
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", help="print the traceback of any error")
     sub = parser.add_subparsers(dest="command", required=True)
-    envs = sub.add_parser("envs", help="list registered env ids")
+    envs = sub.add_parser("envs", parents=[common], help="list registered env ids")
     envs.add_argument("--namespace", help="only ids under this namespace, e.g. mamujoco or toy")
     envs.set_defaults(func=cmd_envs)
     from marl_lookahead.algos.update import ALGOS
 
-    train = sub.add_parser("train", help="train agents on an env (one dir per seed)")
+    train = sub.add_parser("train", parents=[common], help="train agents on an env (one dir per seed)")
     train.add_argument("env", nargs="?", help="registered env id, e.g. mamujoco/HalfCheetah-2x3-v0")
     train.add_argument("--algo", choices=ALGOS, help="default: happo with --preset, else the Trainer's")
     train.add_argument("--lookahead", action="store_true", help="the paper's lookahead double-update")
     train.add_argument("--steps", type=int, help="env steps in total (default 100000)")
-    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--seed", type=int, help="seed of the run (default: the config's seed, else 0)")
     train.add_argument("--seeds", help="several seeds, comma-separated (overrides --seed)")
     train.add_argument("--n-envs", type=int, dest="n_envs")
     train.add_argument(
@@ -259,55 +277,57 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--resume", metavar="RUN_DIR", help="continue runs/NAME/seed-S from its newest checkpoint that verifies"
     )
+    train.add_argument(
+        "--overwrite", action="store_true", help="start over in --out's seed dirs that hold a run (moves it aside)"
+    )
+    train.add_argument("--trust-pickle", action="store_true", help=TRUST_PICKLE_HELP)
     train.add_argument("--workers", type=int, default=1, help="seeds trained in parallel processes")
     train.add_argument("--no-progress", action="store_true", help="SB3 stdout tables instead of a progress bar")
     train.set_defaults(func=cmd_train)
 
     from marl_lookahead.sweep import BACKENDS
 
-    sweep = sub.add_parser("sweep", help="run a sweep spec (see marl_lookahead/sweep.py for its keys)")
+    sweep = sub.add_parser(
+        "sweep", parents=[common], help="run a sweep spec (see marl_lookahead/sweep.py for its keys)"
+    )
     sweep.add_argument("spec", nargs="?", help="YAML sweep spec")
     sweep.add_argument("--resume", metavar="SWEEP_DIR", help="finish a sweep whose driver stopped")
     sweep.add_argument("--backend", choices=BACKENDS, help="override the spec's backend")
     sweep.add_argument("--address", help="Ray cluster address ('auto' on a cluster node); default RAY_ADDRESS")
+    sweep.add_argument("--trust-pickle", action="store_true", help=TRUST_PICKLE_HELP)
     sweep.set_defaults(func=cmd_sweep)
 
-    evaluate = sub.add_parser("eval", help="evaluate a run directory or checkpoint")
+    evaluate = sub.add_parser("eval", parents=[common], help="evaluate a run directory or checkpoint")
     evaluate.add_argument("run_dir")
     evaluate.add_argument("--episodes", type=int, default=10)
     evaluate.add_argument("--deterministic", action="store_true")
     evaluate.add_argument("--seed", type=int, default=0)
     evaluate.add_argument("--video", help="also record one episode to this .mp4/.gif")
+    evaluate.add_argument("--trust-pickle", action="store_true", help=TRUST_PICKLE_HELP)
     evaluate.set_defaults(func=cmd_eval)
 
-    plot = sub.add_parser("plot", help="learning curves of run groups")
+    plot = sub.add_parser("plot", parents=[common], help="learning curves of run groups")
     plot.add_argument("runs", nargs="+", help="run groups (runs/NAME with seed-*/) or single seed dirs")
     plot.add_argument("--out", default="curves.png")
     plot.add_argument("--x", choices=("steps", "time"), default="steps")
     plot.set_defaults(func=cmd_plot)
 
-    demo = sub.add_parser("demo", help="the README's main job")
+    demo = sub.add_parser("demo", parents=[common], help="the README's main job")
     demo.add_argument("--quick", action="store_true", help="a one-minute version (used by the tests)")
     demo.add_argument("--out", default="runs/demo", help="where the plots and runs go")
     demo.set_defaults(func=cmd_demo)
     return parser
 
 
-def _missing_package(error: ImportError) -> str:
-    """One line for an ImportError: ours (optional.py) already say what to do; a bare one is told apart
-    into "not installed" (with the install command) and "installed but does not import"."""
-    from marl_lookahead import optional
-
-    package = (error.name or "").split(".")[0]
-    if isinstance(error, (optional.MissingPackageError, optional.IncompatiblePackageError)) or not package:
-        return " ".join(str(error).split()) or type(error).__name__
-    if isinstance(error, ModuleNotFoundError):
-        return f"needs {package}, which is not installed; install it with `pip install {package}`"
-    version = optional.installed_version(package) or "(version unknown)"
-    return f"{package} {version} is installed but does not import ({error}); this release may not support it"
-
-
 def main(argv: Sequence[str] | None = None) -> int:
+    from marl_lookahead.cli_errors import run_command
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), "")  # for the error line, before parsing
+    return run_command(command, lambda: _dispatch(argv), debug="--debug" in argv)
+
+
+def _dispatch(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "train" and not args.resume and not args.env:
         print(
@@ -315,23 +335,4 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    from marl_lookahead.envs.vector import EnvTimeoutError, EnvWorkerError
-    from marl_lookahead.runs import TrainingInterrupted
-
-    try:
-        return args.func(args)
-    except (UserError, ValueError, FileNotFoundError) as error:
-        print(f"marl-lookahead {args.command}: error: {error}", file=sys.stderr)
-        return 2
-    except ImportError as error:
-        print(f"marl-lookahead {args.command}: error: {_missing_package(error)}", file=sys.stderr)
-        return 2
-    except (EnvWorkerError, EnvTimeoutError, FloatingPointError) as error:  # FloatingPointError: NaN/inf
-        print(f"marl-lookahead {args.command}: error: {error}", file=sys.stderr)
-        return 1
-    except TrainingInterrupted as stopped:
-        print(f"marl-lookahead {args.command}: {stopped}", file=sys.stderr)
-        return 128 + stopped.signum
-    except KeyboardInterrupt:
-        print(f"marl-lookahead {args.command}: interrupted", file=sys.stderr)
-        return 128 + signal.SIGINT
+    return args.func(args)

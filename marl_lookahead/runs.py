@@ -30,6 +30,8 @@ from typing import Any
 import yaml
 
 from marl_lookahead.checkpoint import CheckpointError, clean_staging, verify_checkpoint
+from marl_lookahead.run_checks import MAX_SEED, MAX_STEPS, ValueCheckError, check_values
+from marl_lookahead.run_folder import check_new_run, move_aside, writer_lock
 
 RUN_KEYS = {
     "env": "registered env id",
@@ -44,8 +46,8 @@ RUN_KEYS = {
 # Allowed values of the run keys: (test, description).
 _RUN_VALUES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "env": (lambda v: isinstance(v, str), "a registered env id (str)"),
-    "steps": (lambda v: _is_int(v) and v >= 1, "a positive integer"),
-    "seed": (lambda v: v is None or _is_int(v), "an integer or null"),
+    "steps": (lambda v: _is_int(v) and 1 <= v <= MAX_STEPS, f"an integer in [1, {MAX_STEPS}]"),
+    "seed": (lambda v: v is None or _is_int(v) and 0 <= v <= MAX_SEED, f"an integer in [0, {MAX_SEED}] or null"),
     "checkpoint_every": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
     "keep_checkpoints": (lambda v: v is None or _is_int(v) and v >= 1, "a positive integer or null (keep all)"),
     "eval_every": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
@@ -94,8 +96,9 @@ def known_keys() -> list[str]:
 
 
 def validate(config: Mapping[str, Any]) -> dict[str, Any]:
-    """Check every key and the run keys' values; anything wrong raises :class:`ConfigError` (listing
-    the known keys, or the allowed values)."""
+    """Check every key, the run keys' values and the values SB3, the envs and the lookahead would
+    only fail on later (:func:`~marl_lookahead.run_checks.check_values`); anything wrong raises
+    :class:`ConfigError` (listing the known keys, or the allowed values)."""
     if not isinstance(config, Mapping):
         raise ConfigError(f"a run config must be a mapping of keys to values, got {type(config).__name__}")
     unknown = sorted(str(k) for k in config if k not in known_keys())
@@ -110,6 +113,10 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
     bad_ppo = sorted(str(k) for k in ppo if k not in ppo_keys())
     if bad_ppo:
         raise ConfigError(f"unknown ppo key(s) {bad_ppo}; known ppo keys: {', '.join(ppo_keys())}")
+    try:
+        check_values(config)
+    except ValueCheckError as error:
+        raise ConfigError(str(error)) from None
     return {**copy.deepcopy(dict(config)), "ppo": copy.deepcopy(dict(ppo))}
 
 
@@ -390,6 +397,8 @@ def train_run(
     run_dir: str | Path,
     *,
     resume: bool = False,
+    overwrite: bool = False,
+    trust_pickle: bool = False,
     progress_bar: bool | None = True,
     echo: Callable[[str], None] = print,
     on_checkpoint: OnCheckpoint | None = None,
@@ -404,22 +413,52 @@ def train_run(
     evaluation (NaN before the first); a sweep reports its trials' checkpoints through it.
     A run resumed once ``final/`` and its evaluation exist returns them without training or writing.
 
+    The run holds ``run_dir``'s writer lock throughout (:func:`~marl_lookahead.run_folder.writer_lock`).
+    A new run (``resume=False``) is refused in a folder that holds a run, unless ``overwrite``: then
+    the old run is moved aside first (:func:`~marl_lookahead.run_folder.move_aside`; ``echo`` says where).
+
     ``progress_bar``: True shows a bar, False SB3's stdout tables, None neither (the logs go to files).
+    ``trust_pickle``: resume a checkpoint written without ``agents.json`` by unpickling its SB3 zips.
 
     :raises TrainingInterrupted: after SIGINT/SIGTERM, once the checkpoint is written.
+    :raises RunExistsError: a new run in a folder with a run, without ``overwrite``.
+    :raises RunFolderBusyError: another process is writing ``run_dir``.
     """
     run_dir = Path(run_dir)
     if resume and (done := finished_result(run_dir)) is not None:
         return done
-    formats = ("stdout", "csv", "tensorboard") if progress_bar is False else ("csv", "tensorboard")
-    if resume:
-        config, trainer = _resume(run_dir, formats, echo)
-    else:
+    if not resume:
         config = validate(config)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / CONFIG).write_text(yaml.safe_dump(dict(config), sort_keys=False))
-        write_evaluations(run_dir, [])
-        trainer = _new_trainer(config, run_dir, formats)
+        if not overwrite:
+            check_new_run(run_dir)
+    if resume and not run_dir.is_dir():
+        raise ConfigError(f"cannot resume {run_dir}: it does not exist")
+    if resume and (run_dir / "trainer.json").is_file():
+        raise ConfigError(f"{run_dir} is a checkpoint, not a run dir: resume the run dir that holds it")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    formats = ("stdout", "csv", "tensorboard") if progress_bar is False else ("csv", "tensorboard")
+    with writer_lock(run_dir):
+        if resume:
+            config, trainer = _resume(run_dir, formats, echo, trust_pickle)
+        else:
+            if overwrite and (moved := move_aside(run_dir)) is not None:
+                echo(f"--overwrite: moved the old run in {run_dir} to {moved}")
+            check_new_run(run_dir)  # again, now that this process holds the lock
+            (run_dir / CONFIG).write_text(yaml.safe_dump(dict(config), sort_keys=False))
+            write_evaluations(run_dir, [])
+            trainer = _new_trainer(config, run_dir, formats)
+        return _train(trainer, config, run_dir, echo, on_checkpoint, progress_bar)
+
+
+def _train(
+    trainer: Any,
+    config: Mapping[str, Any],
+    run_dir: Path,
+    echo: Callable[[str], None],
+    on_checkpoint: OnCheckpoint | None,
+    progress_bar: bool | None,
+) -> dict[str, Any]:
+    """:func:`train_run` once the trainer is built: learn to ``steps`` with checkpoints, then ``final/``."""
     steps = int(config["steps"])
     with trainer, StopSignals() as stop:
         checkpointer = _Checkpointer(trainer, run_dir, config, stop, echo, on_checkpoint)
@@ -488,7 +527,9 @@ def _new_trainer(config: Mapping[str, Any], run_dir: Path, formats: tuple[str, .
     )
 
 
-def _resume(run_dir: Path, formats: tuple[str, ...], echo: Callable[[str], None]) -> tuple[dict[str, Any], Any]:
+def _resume(
+    run_dir: Path, formats: tuple[str, ...], echo: Callable[[str], None], trust_pickle: bool = False
+) -> tuple[dict[str, Any], Any]:
     """Config and trainer of a run dir at its newest good checkpoint (or at step 0 when it has none)."""
     import marl_lookahead as ml
 
@@ -513,7 +554,7 @@ def _resume(run_dir: Path, formats: tuple[str, ...], echo: Callable[[str], None]
         trainer = _new_trainer(config, run_dir, formats)
     else:
         echo(f"resuming from {checkpoint} at step {done}")
-        trainer = ml.Trainer.load(checkpoint, log_dir=str(run_dir), log_formats=formats)
+        trainer = ml.Trainer.load(checkpoint, log_dir=str(run_dir), log_formats=formats, trust_pickle=trust_pickle)
     restore_csv_rows(trainer, kept)
     (run_dir / KEPT_ROWS).unlink()
     return config, trainer

@@ -9,10 +9,11 @@ A trial is :func:`marl_lookahead.runs.train_run` on ``<storage>/<name>/runs/<env
 
 * ``"ray"``: every trial is a Ray Tune trial. Its checkpoints are reported to Tune as the trial's
   checkpoints, ``FailureConfig(max_failures)`` restarts a failed trial, which resumes from its newest
-  verified checkpoint, and ``resume=True`` continues a sweep whose driver died (``Tuner.restore``; a
-  trial whose run dir is finished returns at once). Ray runs embedded on this machine
-  (``ray.init(num_cpus=..., include_dashboard=False)``) unless ``address`` (or ``RAY_ADDRESS``) names
-  a cluster; a cluster needs ``storage`` on a filesystem every node mounts.
+  verified checkpoint, and ``resume=True`` continues a sweep whose driver died: a new Tune experiment
+  of the trials whose run dirs are not finished, each resumed from its own newest checkpoint (Tune's
+  pickled state in ``tune/`` is only read, by ``Tuner.restore``, with ``trust_pickle=True``). Ray runs
+  embedded on this machine (``ray.init(num_cpus=..., include_dashboard=False)``) unless ``address``
+  (or ``RAY_ADDRESS``) names a cluster; a cluster needs ``storage`` on a filesystem every node mounts.
 * ``"local"``: a pool of ``workers`` spawned processes on this machine (no Ray); a failed trial is
   retried from its checkpoint up to ``max_failures`` times, and ``resume=True`` re-runs what is not
   finished.
@@ -69,6 +70,7 @@ SPEC_KEYS = {
     "workers": "trials at once on the local backend (default: CPUs / resources.cpu)",
 }
 BASE_ALGOS = ("ippo", "mappo", "happo")
+MAX_TRIALS = 10_000  # trials of one sweep (seeds x envs x algos x grid combinations)
 EXECUTION_KEYS = ("backend", "address", "num_cpus", "workers")  # where a sweep runs, not what it computes
 
 
@@ -123,6 +125,13 @@ def check_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
     out = copy.deepcopy(dict(spec))
     out.setdefault("name", "sweep")
     out.setdefault("storage", "runs/sweeps")
+    name = out["name"]
+    _check(
+        out,
+        "name",
+        isinstance(name, str) and name not in ("", ".", "..") and not set(name) & {"/", "\\", "\0"},
+        "one path component (a non-empty string without '/', not '.' or '..')",
+    )
     for key in ("envs", "algos"):
         if isinstance(out[key], str):
             out[key] = [out[key]]
@@ -145,6 +154,8 @@ def check_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
                 f"or lookahead-<algo>+<a 'variants' key> (variants: {sorted(out['variants'])})"
             )
     seeds = out.setdefault("seeds", 1)
+    if _is_int(seeds) and seeds > MAX_TRIALS:
+        raise SweepSpecError(f"sweep spec 'seeds' {seeds} is more seeds than a sweep may have ({MAX_TRIALS} trials)")
     if _is_int(seeds) and seeds >= 1:
         out["seeds"] = list(range(seeds))
     elif not (isinstance(seeds, list) and seeds and all(_is_int(s) for s in seeds) and len(set(seeds)) == len(seeds)):
@@ -208,12 +219,9 @@ def check_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
         out["workers"] is None or _is_int(out["workers"]) and out["workers"] >= 1,
         "null or a positive integer",
     )
-    _check(
-        out,
-        "name",
-        isinstance(out["name"], str) and out["name"] and "/" not in out["name"],
-        "a non-empty string without '/'",
-    )
+    n_trials = len(out["seeds"]) * len(out["envs"]) * len(out["algos"]) * math.prod(map(len, out["grid"].values()))
+    if n_trials > MAX_TRIALS:
+        raise SweepSpecError(f"sweep spec has {n_trials} trials (seeds x envs x algos x grid), more than {MAX_TRIALS}")
     trials(out)  # every trial's run config must validate
     return out
 
@@ -277,12 +285,18 @@ def trials(spec: Mapping[str, Any]) -> list[Trial]:
 
 # ---------------------------------------------------------------------- running
 def sweep(
-    spec: Mapping[str, Any] | str | Path, *, resume: bool = False, echo: Callable[[str], None] = print
+    spec: Mapping[str, Any] | str | Path,
+    *,
+    resume: bool = False,
+    trust_pickle: bool = False,
+    echo: Callable[[str], None] = print,
 ) -> list[dict[str, Any]]:
     """Run a sweep (a spec mapping, or the path of a YAML spec); returns the summary rows.
 
     ``resume=True`` takes the spec saved in the sweep directory (pass that directory, or the spec) and
-    finishes what is not finished: completed trials are not run again.
+    finishes what is not finished from the run dirs: completed trials are not run again, the others
+    resume from their checkpoints. ``trust_pickle=True`` lets the Ray backend restore Tune's pickled
+    experiment state instead, and lets trials resume checkpoints of older versions (both unpickle).
 
     :raises SweepSpecError: the spec cannot run. :raises SweepError: trials failed for good.
     """
@@ -313,7 +327,7 @@ def sweep(
     todo = trials(spec)
     echo(f"sweep {folder}: {len(todo)} trials on the {spec['backend']} backend")
     runner = _run_ray if spec["backend"] == "ray" else _run_local
-    failed = runner(spec, todo, resume, echo)
+    failed = runner(spec, todo, resume, trust_pickle, echo)
     summary = write_summary(folder, todo)
     echo(f"wrote {folder / SUMMARY} and {folder / CURVES}")
     if failed:
@@ -339,7 +353,12 @@ def check_resources(spec: Mapping[str, Any]) -> None:
             )
 
 
-def run_trial(config: dict[str, Any], run_dir: str, on_checkpoint: runs.OnCheckpoint | None = None) -> dict[str, Any]:
+def run_trial(
+    config: dict[str, Any],
+    run_dir: str,
+    on_checkpoint: runs.OnCheckpoint | None = None,
+    trust_pickle: bool = False,
+) -> dict[str, Any]:
     """One trial: a new run in ``run_dir``, or a resumed one when it holds a config already (what the
     resume did is appended to ``<run_dir>/trial.log``)."""
     resume = (Path(run_dir) / runs.CONFIG).is_file()
@@ -348,10 +367,20 @@ def run_trial(config: dict[str, Any], run_dir: str, on_checkpoint: runs.OnCheckp
         with open(Path(run_dir) / TRIAL_LOG, "a") as handle:
             handle.write(line + "\n")
 
-    return runs.train_run(config, run_dir, resume=resume, progress_bar=None, echo=log, on_checkpoint=on_checkpoint)
+    return runs.train_run(
+        config,
+        run_dir,
+        resume=resume,
+        trust_pickle=trust_pickle,
+        progress_bar=None,
+        echo=log,
+        on_checkpoint=on_checkpoint,
+    )
 
 
-def _run_local(spec: dict[str, Any], todo: list[Trial], resume: bool, echo: Callable[[str], None]) -> dict[str, str]:
+def _run_local(
+    spec: dict[str, Any], todo: list[Trial], resume: bool, trust_pickle: bool, echo: Callable[[str], None]
+) -> dict[str, str]:
     """Trials in a process pool, each retried from its checkpoint up to ``max_failures`` times."""
     cpus = os.cpu_count() or 1
     workers = spec["workers"] or max(1, int(cpus // max(spec["resources"]["cpu"], 1)))
@@ -362,7 +391,7 @@ def _run_local(spec: dict[str, Any], todo: list[Trial], resume: bool, echo: Call
         def submit(trial: Trial) -> None:
             if runs.finished_result(trial.run_dir) is not None:
                 return
-            pending[pool.submit(run_trial, trial.config, trial.run_dir)] = trial
+            pending[pool.submit(run_trial, trial.config, trial.run_dir, trust_pickle=trust_pickle)] = trial
 
         for trial in todo:
             submit(trial)
@@ -415,7 +444,9 @@ def _set_threads(threads: int) -> None:
 
 
 # ---------------------------------------------------------------------- the Ray backend
-def _run_ray(spec: dict[str, Any], todo: list[Trial], resume: bool, echo: Callable[[str], None]) -> dict[str, str]:
+def _run_ray(
+    spec: dict[str, Any], todo: list[Trial], resume: bool, trust_pickle: bool, echo: Callable[[str], None]
+) -> dict[str, str]:
     from ray import tune
 
     folder = sweep_dir(spec)
@@ -424,10 +455,13 @@ def _run_ray(spec: dict[str, Any], todo: list[Trial], resume: bool, echo: Callab
     _announce[0] = echo
     callbacks = [_summary_callback(folder, todo)]
     path = str(folder / TUNE_DIR)
-    if resume and tune.Tuner.can_restore(path):
-        echo(f"restoring the Tune experiment in {path}")
+    if resume and trust_pickle and tune.Tuner.can_restore(path):
+        echo(f"restoring the Tune experiment in {path} (--trust-pickle: unpickles its state)")
         tuner = tune.Tuner.restore(path, trainable, resume_errored=True)
-    else:  # a fresh run (or a driver that died before Tune saved its state): trials resume from run dirs
+    else:  # a fresh experiment of the unfinished trials, each resumed from its run dir
+        todo = [t for t in todo if runs.finished_result(t.run_dir) is None] if resume else todo
+        if not todo:
+            return {}
         run_config = tune.RunConfig(
             name=TUNE_DIR,
             storage_path=str(folder),
@@ -436,7 +470,11 @@ def _run_ray(spec: dict[str, Any], todo: list[Trial], resume: bool, echo: Callab
             failure_config=tune.FailureConfig(max_failures=spec["max_failures"]),
             checkpoint_config=tune.CheckpointConfig(num_to_keep=spec["keep_checkpoints"]),
         )
-        space = {"trial": tune.grid_search([{"config": t.config, "run_dir": t.run_dir} for t in todo])}
+        space = {
+            "trial": tune.grid_search(
+                [{"config": t.config, "run_dir": t.run_dir, "trust_pickle": trust_pickle} for t in todo]
+            )
+        }
         tune_config = tune.TuneConfig(
             trial_name_creator=_trial_name, trial_dirname_creator=_trial_name, reuse_actors=True
         )  # a trial process is reused: no import per trial
@@ -483,7 +521,7 @@ def _tune_trial(params: dict[str, Any]) -> None:
     def report(path: Path, metrics: dict[str, Any]) -> None:
         tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(path)))
 
-    run_trial(trial["config"], str(run_dir), on_checkpoint=report)
+    run_trial(trial["config"], str(run_dir), on_checkpoint=report, trust_pickle=trial.get("trust_pickle", False))
 
 
 def restore_checkpoint(checkpoint: Any, run_dir: Path) -> None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import pickle
 import re
 import warnings
 from collections.abc import Callable, Sequence
@@ -31,7 +32,7 @@ import torch as th
 from marl_lookahead.algos.agent_record import load_agents, write_agents
 from marl_lookahead.algos.update import NonFiniteError
 from marl_lookahead.algos.utils import from_json, to_json
-from marl_lookahead.checkpoint import verify_checkpoint, write_checkpoint
+from marl_lookahead.checkpoint import CheckpointError, verify_checkpoint, write_checkpoint
 from marl_lookahead.envs.errors import NonFiniteEnvError
 
 if TYPE_CHECKING:
@@ -268,7 +269,17 @@ def load_trainer(
         raise ValueError(f"checkpoint {path} does not fit env {state['config']['env']!r}: {error}") from error
     for part in trainer_parts(trainer):
         if part.read is not None:
-            part.read(path)
+            try:
+                part.read(path)
+            except pickle.UnpicklingError as error:
+                first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+                trainer.close()
+                raise CheckpointError(
+                    f"checkpoint {path}: the {part.name} files hold more than tensors and plain values "
+                    f"(torch.load(weights_only=True) refused them: {first})",
+                    path,
+                    [f"{part.name}: {first}"],
+                ) from None
     return trainer
 
 

@@ -36,8 +36,11 @@ class EnvSpec:
     vector_entry_point: EntryPoint | None = None
 
     def make(self, **kwargs: Any) -> ParallelEnv:
-        factory = _resolve(self.entry_point)
-        return factory(**{**self.kwargs, **kwargs})
+        return self.factory()(**{**self.kwargs, **kwargs})
+
+    def factory(self) -> Callable[..., ParallelEnv]:
+        """The entry point, imported (``"module:attr"`` strings resolved)."""
+        return _resolve(self.entry_point)
 
     def make_vec(self, n_envs: int, **kwargs: Any) -> Any:
         """The native vector env (``ValueError`` when none is registered)."""
