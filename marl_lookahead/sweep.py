@@ -175,6 +175,7 @@ def check_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
     out.setdefault("grid", {})
     grid_ok = isinstance(out["grid"], Mapping) and all(isinstance(v, list) and v for v in out["grid"].values())
     _check(out, "grid", grid_ok, "a mapping {dotted run config key: non-empty list of values}")
+    _check(out, "eval", isinstance(out.get("eval") or {}, Mapping), "a mapping {every: ..., episodes: ...}")
     evaluation = {"every": 0, "episodes": runs.DEFAULT_EVAL_EPISODES, **(out.get("eval") or {})}
     bad_eval = sorted(set(evaluation) - {"every", "episodes"})
     _check(
@@ -190,6 +191,7 @@ def check_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
     out["eval"] = evaluation
     out.setdefault("checkpoint_every", evaluation["every"] or max(1, out["steps"] // 10))
     out.setdefault("keep_checkpoints", runs.DEFAULT_KEEP)
+    _check(out, "resources", isinstance(out.get("resources") or {}, Mapping), "a mapping {cpu: ..., gpu: ...}")
     resources = {"cpu": 1, "gpu": 0, **(out.get("resources") or {})}
     _check(
         out,

@@ -143,7 +143,7 @@ def test_eval_video(tmp_path):
         (["train", "toy/TwoVariable-v0", "--set", "novalue", "--out", "x"], "--set takes key=value"),
         (["train", "toy/TwoVariable-v0", "--config", "missing.yaml", "--out", "x"], "cannot read config file"),
         (["train", "toy/TwoVariable-v0", "--seeds", "0,a", "--out", "x"], "comma-separated integers"),
-        (["train", "--resume", "nowhere"], "holds no checkpoint"),
+        (["train", "--resume", "nowhere"], "cannot resume nowhere: it does not exist"),
         (["eval", "nowhere"], "does not exist"),
         (["plot", "nowhere"], "does not exist"),
         (["train"], "give an ENV_ID"),
