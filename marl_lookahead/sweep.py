@@ -45,6 +45,7 @@ import numpy as np
 import yaml
 
 from marl_lookahead import runs
+from marl_lookahead.run_checks import MAX_STEPS
 
 SPEC_FILE, SUMMARY, CURVES, TUNE_DIR, TRIAL_LOG = "spec.yaml", "summary.csv", "curves.png", "tune", "trial.log"
 BACKENDS = ("ray", "local")
@@ -162,7 +163,8 @@ def check_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
         raise SweepSpecError(
             f"sweep spec 'seeds' must be a positive integer or a list of distinct integers, got {seeds!r}"
         )
-    _check(out, "steps", _is_int(out["steps"]) and out["steps"] >= 1, "a positive integer")
+    steps_ok = _is_int(out["steps"]) and 1 <= out["steps"] <= MAX_STEPS
+    _check(out, "steps", steps_ok, f"an integer in [1, {MAX_STEPS}]")
     out.setdefault("preset", None)
     _check(out, "preset", out["preset"] is None or isinstance(out["preset"], str), "null, 'paper' or a regime name")
     for env in out["envs"] if out["preset"] is not None else ():

@@ -351,3 +351,13 @@ def fitted(env_name: str, steps: int = 4000, members: int = 4, elites: int = 3, 
     dyn = DynamicsEnsemble.for_env(env, members=members, elites=elites, hidden=hidden, projection_hidden=(32,), seed=0)
     report = dyn.fit(buffer, max_epochs=150)
     return env, buffer, dyn, report
+
+
+class Payload:
+    """A pickle payload: unpickling it creates the file ``marker`` (what an attacker's code would do)."""
+
+    def __init__(self, marker) -> None:
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))

@@ -108,9 +108,9 @@ def test_leftovers_of_a_killed_write_are_cleaned(tmp_path):
 def test_config_checks_run_values():
     for key, value, allowed in [
         ("keep_checkpoints", 0, "a positive integer or null"),
-        ("steps", "many", "a positive"),
+        ("steps", "many", r"an integer in \[1, 1000000000000\]"),
         ("checkpoint_every", -1, "an integer >= 0"),
-        ("seed", 1.5, "an integer or null"),
+        ("seed", 1.5, r"an integer in \[0, 4294967295\] or null"),
     ]:
         with pytest.raises(runs.ConfigError, match=rf"config key '{key}' must be {allowed}.*got {value!r}"):
             runs.validate({key: value})

@@ -27,21 +27,11 @@ from marl_lookahead.algos.lookahead import LookaheadConfig
 from marl_lookahead.checkpoint import MANIFEST
 from marl_lookahead.cli import main
 from marl_lookahead.run_folder import LOCK_FILE, OVERWRITTEN, RunFolderBusyError, writer_lock
-from stubs import toy_trainer
+from stubs import Payload, toy_trainer
 
 ENV = "toy/TwoVariable-v0"
 TINY = ["--set", "ppo.n_steps=16", "--set", "ppo.batch_size=16", "--no-progress"]
 CONFIG = dict(env=ENV, algo="happo", steps=32, seed=0, checkpoint_every=16, ppo=dict(n_steps=16, batch_size=16))
-
-
-class Payload:
-    """Unpickling it creates the file ``marker`` (what an attacker's code would do)."""
-
-    def __init__(self, marker):
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return (open, (self.marker, "w"))
 
 
 def reseal(folder):

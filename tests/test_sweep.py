@@ -1,6 +1,7 @@
 """Sweeps (marl_lookahead/sweep.py) on the session's Ray and on local processes, with tiny toy trials."""
 
 import os
+import pickle
 import re
 import signal
 import subprocess
@@ -15,6 +16,7 @@ from stable_baselines3 import PPO
 
 from marl_lookahead import runs, sweep
 from marl_lookahead.cli import main
+from stubs import Payload
 
 TINY = {"n_envs": 16, "ppo": {"n_steps": 1, "batch_size": 16, "n_epochs": 2, "policy_kwargs": {"net_arch": [16]}}}
 ENV = "toy/TwoVariable-v0"
@@ -182,3 +184,44 @@ def test_bad_specs_are_one_line_errors(ray_address, tmp_path, capsys, change, me
     err = capsys.readouterr().err
     assert err.startswith("marl-lookahead sweep: error: ") and message in err and err.count("\n") == 1
     assert not (tmp_path / "bad").exists()
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"name": ".."}, "sweep spec 'name' must be one path component"),
+        ({"name": "a/b"}, "sweep spec 'name' must be one path component"),
+        (
+            {"grid": {f"ppo.{k}": list(range(1, 301)) for k in ("n_epochs", "n_steps", "batch_size")}},
+            "has 108000000 trials",
+        ),
+        ({"seeds": 10**9}, "more seeds than a sweep may have (10000 trials)"),
+        ({"steps": 10**30}, "sweep spec 'steps' must be an integer in [1, 1000000000000]"),
+        ({"config": {"ppo": {"learning_rate": -1}}}, "ppo.learning_rate must be a positive finite number, got -1"),
+        ({"config": {"n_envs": 0}}, "config key 'n_envs' must be an integer in [1, 4096], got 0"),
+        ({"eval": 3}, "sweep spec 'eval' must be a mapping"),
+    ],
+)
+def test_specs_are_checked_before_anything_runs(tmp_path, change, message):
+    with pytest.raises(sweep.SweepSpecError, match=re.escape(message)):
+        sweep.check_spec({**tiny_spec(tmp_path, "checked"), **change})
+    assert not list(tmp_path.iterdir())
+
+
+def test_resume_rebuilds_from_the_spec_and_run_dirs_not_from_tunes_pickle(ray_address, tmp_path):
+    spec = sweep.check_spec(tiny_spec(tmp_path, "poisoned", algos=["mappo"], seeds=1))
+    folder = sweep.sweep_dir(spec)
+    folder.mkdir(parents=True)
+    (folder / sweep.SPEC_FILE).write_text(yaml.safe_dump(dict(spec), sort_keys=False))
+    (trial,) = sweep.trials(spec)
+    runs.train_run(trial.config, trial.run_dir, progress_bar=None, echo=lambda _: None)  # it finished
+    marker = tmp_path / "marker"
+    (folder / sweep.TUNE_DIR).mkdir()
+    (folder / sweep.TUNE_DIR / "tuner.pkl").write_bytes(pickle.dumps(Payload(marker)))
+    assert main(["sweep", "--resume", str(folder)]) == 0
+    assert not marker.exists() and (folder / sweep.SUMMARY).is_file()
+    try:  # with the flag, Tune's pickled state is read (the flag is what allows that)
+        main(["sweep", "--resume", str(folder), "--trust-pickle"])
+    except Exception:  # noqa: BLE001 -- what Ray makes of the payload's result does not matter
+        pass
+    assert marker.exists()
