@@ -46,6 +46,7 @@ import yaml
 
 from marl_lookahead import runs
 from marl_lookahead.optional import init_ray
+from marl_lookahead.run_checks import MAX_STEPS
 
 SPEC_FILE, SUMMARY, CURVES, TUNE_DIR, TRIAL_LOG = "spec.yaml", "summary.csv", "curves.png", "tune", "trial.log"
 BACKENDS = ("ray", "local")
@@ -163,7 +164,8 @@ def check_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
         raise SweepSpecError(
             f"sweep spec 'seeds' must be a positive integer or a list of distinct integers, got {seeds!r}"
         )
-    _check(out, "steps", _is_int(out["steps"]) and out["steps"] >= 1, "a positive integer")
+    steps_ok = _is_int(out["steps"]) and 1 <= out["steps"] <= MAX_STEPS
+    _check(out, "steps", steps_ok, f"an integer in [1, {MAX_STEPS}]")
     out.setdefault("preset", None)
     _check(out, "preset", out["preset"] is None or isinstance(out["preset"], str), "null, 'paper' or a regime name")
     for env in out["envs"] if out["preset"] is not None else ():
@@ -176,6 +178,7 @@ def check_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
     out.setdefault("grid", {})
     grid_ok = isinstance(out["grid"], Mapping) and all(isinstance(v, list) and v for v in out["grid"].values())
     _check(out, "grid", grid_ok, "a mapping {dotted run config key: non-empty list of values}")
+    _check(out, "eval", isinstance(out.get("eval") or {}, Mapping), "a mapping {every: ..., episodes: ...}")
     evaluation = {"every": 0, "episodes": runs.DEFAULT_EVAL_EPISODES, **(out.get("eval") or {})}
     bad_eval = sorted(set(evaluation) - {"every", "episodes"})
     _check(
@@ -191,6 +194,7 @@ def check_spec(spec: Mapping[str, Any]) -> dict[str, Any]:
     out["eval"] = evaluation
     out.setdefault("checkpoint_every", evaluation["every"] or max(1, out["steps"] // 10))
     out.setdefault("keep_checkpoints", runs.DEFAULT_KEEP)
+    _check(out, "resources", isinstance(out.get("resources") or {}, Mapping), "a mapping {cpu: ..., gpu: ...}")
     resources = {"cpu": 1, "gpu": 0, **(out.get("resources") or {})}
     _check(
         out,
