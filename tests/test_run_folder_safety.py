@@ -173,6 +173,18 @@ def test_twin_file_payload_is_refused(tmp_path):
     assert not marker.exists()
 
 
+def test_an_agent_with_a_custom_schedule_is_saved_but_loads_only_with_trust_pickle(tmp_path):
+    models = ml.agent_models(ENV, seed=0, n_steps=8, batch_size=8, learning_rate=lambda progress: 3e-4 * progress)
+    with ml.Trainer(ENV, models, seed=0, log_formats=()) as trainer:
+        trainer.learn(8)
+        with pytest.warns(UserWarning, match="settings have no JSON record.*learning_rate.*trust_pickle=True"):
+            path = trainer.save(tmp_path / "ckpt")
+    with pytest.raises(UnsafeCheckpointError, match="agent_0's settings have no JSON record"):
+        ml.Trainer.load(path)
+    with ml.Trainer.load(path, trust_pickle=True) as loaded:
+        assert loaded.models["agent_0"].learning_rate(0.5) == pytest.approx(1.5e-4)
+
+
 def test_rebuilt_agents_equal_what_sb3_loads(run_dir):
     trainer = ml.Trainer.load(run_dir / "final")
     with trainer:

@@ -17,6 +17,7 @@ import io
 import json
 import os
 import pickle
+import warnings
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -241,7 +242,8 @@ def _get_nested(obj: Any, dotted: str) -> Any:
 # ---------------------------------------------------------------------- a checkpoint's agents
 def write_agents(models: dict[str, BaseAlgorithm], folder: Path) -> None:
     """``<agent>.zip`` per agent (plain SB3) and :data:`AGENTS_FILE`, their records; an agent with a
-    setting JSON cannot express is listed under ``unrecordable`` (loading it needs ``trust_pickle``)."""
+    setting JSON cannot express is listed under ``unrecordable``, with a warning (loading it needs
+    ``trust_pickle``)."""
     records, unrecordable = {}, {}
     for agent, model in models.items():
         model.save(folder / f"{agent}.zip")
@@ -249,6 +251,11 @@ def write_agents(models: dict[str, BaseAlgorithm], folder: Path) -> None:
             records[agent] = agent_record(model)
         except UnrecordableError as error:
             unrecordable[agent] = str(error)
+            warnings.warn(
+                f"{agent}'s settings have no JSON record ({error}): loading this checkpoint will need "
+                "trust_pickle=True (it then unpickles the SB3 zip)",
+                stacklevel=4,
+            )
     document = {"format": RECORD_FORMAT, "agents": records, "unrecordable": unrecordable}
     (folder / AGENTS_FILE).write_text(json.dumps(document, indent=1))
 
