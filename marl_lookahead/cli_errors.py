@@ -94,7 +94,10 @@ def run_command(command: str, func: Callable[[], int], debug: bool = False) -> i
         return fail(str(stopped), 128 + stopped.signum)
     except StoppedDuringStartup as stopped:
         name = signal.Signals(stopped.signum).name
-        line = f"stopped by {name} during start-up, before the first checkpoint (nothing to resume)"
+        line = (
+            f"stopped by {name} during start-up, before the first checkpoint (nothing was trained; `train --resume` "
+            "on its run dir starts it again from step 0)"
+        )
         return fail(line, 128 + stopped.signum)
     except KeyboardInterrupt:
         return fail("interrupted", 128 + signal.SIGINT)

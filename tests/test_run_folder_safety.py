@@ -185,6 +185,18 @@ def test_an_agent_with_a_custom_schedule_is_saved_but_loads_only_with_trust_pick
         assert loaded.models["agent_0"].learning_rate(0.5) == pytest.approx(1.5e-4)
 
 
+def test_masked_agents_rebuild_as_maskable_ppo(tmp_path):
+    env = "toy/MaskedLanes-v0"
+    with ml.Trainer(env, ml.agent_models(env, seed=0, n_steps=8, batch_size=8), seed=0, log_formats=()) as trainer:
+        trainer.learn(8)
+        path = trainer.save(tmp_path / "ckpt")
+        want = {agent: model.policy.state_dict() for agent, model in trainer.models.items()}
+    with ml.Trainer.load(path) as loaded:
+        for agent, model in loaded.models.items():
+            assert type(model).__name__ == "MaskablePPO"
+            assert all(th.equal(model.policy.state_dict()[k], v) for k, v in want[agent].items())
+
+
 def test_rebuilt_agents_equal_what_sb3_loads(run_dir):
     trainer = ml.Trainer.load(run_dir / "final")
     with trainer:
