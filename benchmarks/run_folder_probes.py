@@ -8,6 +8,7 @@ unkeyed SHA-256s).
 
     .venv/bin/python benchmarks/run_folder_probes.py            # all probes (~3 min on one core)
     .venv/bin/python benchmarks/run_folder_probes.py --no-ray   # without the sweep --resume probe
+    .venv/bin/python benchmarks/run_folder_probes.py --only twin,specs
 """
 
 from __future__ import annotations
@@ -98,12 +99,12 @@ def trained(root: Path, name: str = "run", *extra: str) -> Path:
 
 def probe_payloads(base: Path) -> None:
     for label, poison in [
-        ("agent zip `data` (cloudpickle)", lambda ck, m: poison_data(ck / "agent_0.zip", m)),
+        ("agent zip data (cloudpickle)", lambda ck, m: poison_data(ck / "agent_0.zip", m)),
         (
             "agent zip `policy.optimizer.pth`",
             lambda ck, m: zip_entry(ck / "agent_0.zip", "policy.optimizer.pth", pickle.dumps(Payload(m))),
         ),
-        ("`critic.pt`", lambda ck, m: (ck / "critic.pt").write_bytes(pickle.dumps(Payload(m)))),
+        ("critic.pt", lambda ck, m: (ck / "critic.pt").write_bytes(pickle.dumps(Payload(m)))),
     ]:
         root = Path(tempfile.mkdtemp(dir=base))
         run, marker = trained(root), root / "marker"
@@ -122,9 +123,8 @@ def probe_twin(base: Path) -> None:
     result = cli(
         "train",
         "toy/TwoVariable-v0",
-        "--lookahead",
         "--set",
-        "lookahead.model=learned",
+        "lookahead={model: learned}",
         "--steps",
         "48",
         "--set",
@@ -135,13 +135,13 @@ def probe_twin(base: Path) -> None:
         cwd=root,
     )
     if result.returncode != 0:
-        row("train toy/TwoVariable-v0 --lookahead (twin)", "rc 0", observed(result))
+        row("train toy/TwoVariable-v0 --set lookahead={model: learned}", "rc 0", observed(result))
         return
     final, marker = root / "run/seed-0/final", root / "marker"
     (final / "twin.pt").write_bytes(pickle.dumps(Payload(marker)))
     reseal(final)
     row(
-        "eval run/seed-0  # payload in the twin file `twin.pt`",
+        "eval run/seed-0  # payload in the twin file twin.pt",
         "rc 2 one line, no marker",
         observed(cli("eval", "run/seed-0", cwd=root), marker),
     )
@@ -351,6 +351,7 @@ def probe_mistakes(base: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--no-ray", action="store_true", help="skip the sweep --resume probe (starts Ray)")
+    parser.add_argument("--only", help="comma-separated probe names (payloads, twin, old_format, writers, ...)")
     args = parser.parse_args()
     base = Path(tempfile.mkdtemp(prefix="run-folder-probes-"))
     print("| command | expected | observed |")
@@ -359,7 +360,8 @@ def main() -> None:
         probes = [probe_payloads, probe_twin, probe_old_format, probe_writers, probe_new_run_into_old, probe_seeds]
         probes += [probe_specs, probe_mistakes] + ([] if args.no_ray else [probe_sweep_resume])
         for probe in probes:
-            probe(base)
+            if args.only is None or probe.__name__.removeprefix("probe_") in args.only.split(","):
+                probe(base)
     finally:
         shutil.rmtree(base, ignore_errors=True)
 
