@@ -298,8 +298,12 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--x", choices=("steps", "time"), default="steps")
     plot.set_defaults(func=cmd_plot)
 
-    demo = sub.add_parser("demo", help="the README's main job")
-    demo.add_argument("--quick", action="store_true", help="a one-minute version (used by the tests)")
+    from marl_lookahead.demo import MINUTES  # light: the demo imports its stack when it runs
+
+    demo = sub.add_parser("demo", help=f"the README's main job (~{MINUTES['full']} min on 2 idle cores)")
+    demo.add_argument(
+        "--quick", action="store_true", help=f"a shorter version (~{MINUTES['quick']} min on 2 idle cores; CI runs it)"
+    )
     demo.add_argument("--out", default="runs/demo", help="where the plots and runs go")
     demo.set_defaults(func=cmd_demo)
     return parser

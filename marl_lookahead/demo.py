@@ -2,17 +2,19 @@
 
 1. The paper's Figure 3 on TwoVariable: MAPPO vs lookahead-MAPPO over several seeds, with a PNG of the
    learning curves and the optimisation paths over the reward landscape.
-2. A short MA-MuJoCo HalfCheetah 2x3 run of HAPPO and of lookahead-HAPPO (the paper preset, which is the
-   task's default regime grl2, with 2000-step iterations cut into the preset's number of minibatches),
-   as ordinary run directories (``marl-lookahead eval`` / ``plot`` work on them), evaluated every few
-   thousand steps (deterministic policies, fresh episodes).
+2. A short MA-MuJoCo HalfCheetah 2x3 run of HAPPO and of lookahead-HAPPO side by side, one process and
+   one torch thread each (the paper preset, which is the task's default regime grl2, with 2000-step
+   iterations cut into the preset's number of minibatches), as ordinary run directories
+   (``marl-lookahead eval`` / ``plot`` work on them), evaluated every few thousand steps (deterministic
+   policies, fresh episodes). The lookahead is the cheap twin-free one that measured best on this task at
+   1M steps (:data:`LOOKAHEAD`: the behaviour is the previous policy pi^{k-1}, about HAPPO's cost).
 3. The HAPPO policy this project trained for 1M steps with HARL's values (``--preset harl``; shipped in
    the package, see :mod:`marl_lookahead.pretrained`), evaluated here, and a GIF of it running beside the
    fresh short run's policy (needs headless GL; without it one line says how to get it and the rest
    still runs).
 Writes ``halfcheetah.png`` (the evaluation points of both runs and of the shipped run's training),
-``halfcheetah.gif`` and ``summary.csv``, and prints the summary table. About 4 minutes on 2 CPU cores;
-``quick`` is about one minute.
+``halfcheetah.gif`` and ``summary.csv``, and prints the summary table. See :data:`MINUTES` for how long
+it takes.
 """
 
 from __future__ import annotations
@@ -25,8 +27,13 @@ from typing import Any
 
 HALFCHEETAH = "mamujoco/HalfCheetah-2x3-v0"
 SHIPPED = "halfcheetah-2x3-happo"
-FRAME = {"width": 240, "height": 180, "camera_name": "track"}  # each GIF panel: pixels, the following camera
+FRAME = {"width": 320, "height": 240, "camera_name": "track"}  # each GIF panel: pixels, the following camera
 FRAME_EVERY = 2  # a GIF frame every 2 env steps: 10 fps is real time for HalfCheetah (dt 0.05 s)
+# forecast="last_step" with scale -1: collect with pi^{k-1} and update pi^k from it through the corrected
+# update (benchmarks/RESULTS.md, lookahead study: 5193 +- 178 vs HAPPO 4065 +- 240 at 1M steps x 4 seeds)
+LOOKAHEAD = {"forecast": "last_step", "lookahead_epochs": None, "lookahead_scale": -1.0, "warmup_steps": 4_000}
+# wall minutes on an idle 2-core machine (measured: benchmarks/RESULTS.md, "First hour"): full, quick
+MINUTES = {"full": 5, "quick": 1}
 
 
 def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, Any]:
@@ -35,6 +42,7 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
 
     from marl_lookahead import figure3, pretrained, runs
     from marl_lookahead.algos.rollout import evaluate_policies
+    from marl_lookahead.sweep import process_pool
     from marl_lookahead.video import headless_gl_problem
 
     th.set_num_threads(1)
@@ -50,8 +58,9 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
     # iterations of 2000 steps; episodes last 1000 steps, so every env finishes a few of them
     steps, n_envs, eval_every, episodes = (8_000, 2, 4_000, 2) if quick else (60_000, 10, 10_000, 5)
     print(
-        f"[2/3] {HALFCHEETAH}: HAPPO vs lookahead-HAPPO, {steps} env steps each, evaluated every "
-        f"{eval_every} steps ({episodes} deterministic episodes)"
+        f"[2/3] {HALFCHEETAH}: HAPPO (the bar) and lookahead-HAPPO (collecting with the previous policy, in a "
+        f"second process beside it), {steps} env steps each, evaluated every {eval_every} steps "
+        f"({episodes} deterministic episodes)"
     )
     base = {
         **runs.resize_rollout(runs.preset_config(HALFCHEETAH, "happo"), n_envs, 2000 // n_envs),  # grl2: 40 x 50
@@ -62,12 +71,15 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
         "eval_every": eval_every,
         "eval_episodes": episodes,
     }
-    arms = {"hc-happo": base, "hc-lookahead-happo": {**base, "lookahead": {"warmup_steps": 4_000}}}
-    rows: list[dict[str, Any]] = []
-    for name, config in arms.items():
-        tic = time.perf_counter()
-        result = runs.train_run(config, out / name / "seed-0", progress_bar=True, echo=print)
-        rows.append(_row(f"{name} ({steps // 1000}k steps)", result["evaluation"], time.perf_counter() - tic))
+    arms = {"hc-happo": base, "hc-lookahead-happo": {**base, "lookahead": LOOKAHEAD}}
+    with process_pool(1, threads=1) as pool:  # one torch thread in each process: the two arms use two cores
+        beside = pool.submit(_train_arm, arms["hc-lookahead-happo"], out / "hc-lookahead-happo" / "seed-0", False)
+        results = {"hc-happo": _train_arm(base, out / "hc-happo" / "seed-0", True)}
+        results["hc-lookahead-happo"] = beside.result()
+    rows: list[dict[str, Any]] = [
+        _row(f"{name} ({steps // 1000}k steps)", result["evaluation"], seconds)
+        for name, (result, seconds) in results.items()
+    ]
 
     models, info = pretrained.load(SHIPPED)
     print(
@@ -128,6 +140,15 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
     print(f"video: {gif}" if gif is not None else "video: none (no headless GL; see the line above)")
     print(f"next: marl-lookahead eval {out / 'hc-lookahead-happo' / 'seed-0'} --episodes 5 --video hc.gif")
     return {"figure3": fig3.ratios, "halfcheetah": rows, "gif": None if gif is None else str(gif)}
+
+
+def _train_arm(config: dict[str, Any], run_dir: Path, progress_bar: bool) -> tuple[dict[str, Any], float]:
+    """One HalfCheetah arm in ``run_dir``: ``(runs.train_run's result, wall seconds)``."""
+    from marl_lookahead import runs
+
+    tic = time.perf_counter()
+    result = runs.train_run(config, run_dir, progress_bar=True if progress_bar else None, echo=print)
+    return result, time.perf_counter() - tic
 
 
 def _row(part: str, evaluation: dict[str, Any], seconds: float) -> dict[str, Any]:

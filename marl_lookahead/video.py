@@ -124,21 +124,26 @@ def _video_path(path: str | Path) -> Path:
     return path
 
 
-def side_by_side(panels: Sequence[tuple[str, Sequence[np.ndarray]]]) -> list[np.ndarray]:
-    """Frames of several videos next to each other, each under a caption bar with its title.
+def side_by_side(panels: Sequence[tuple[str, Sequence[np.ndarray]]], font_size: int = 14) -> list[np.ndarray]:
+    """Frames of several videos next to each other, each under a caption bar with its title (in
+    matplotlib's DejaVu Sans at ``font_size`` pixels; a title too wide for its panel is wrapped).
 
     Panels must have the same frame size; the shorter ones hold their last frame.
     """
-    from PIL import Image, ImageDraw
+    from matplotlib import font_manager
+    from PIL import Image, ImageDraw, ImageFont
 
     if not panels:
         raise ValueError("side_by_side needs at least one (title, frames) panel")
+    check_positive("font_size", font_size, integer=True)
     height, width = np.asarray(panels[0][1][0]).shape[:2]
-    bar = 18
+    font = ImageFont.truetype(font_manager.findfont("DejaVu Sans"), font_size)
+    wrapped = [_wrap(title, font, width - 8) for title, _ in panels]
+    bar = (font_size + 4) * max(len(lines) for lines in wrapped) + 6
     captions = []
-    for title, _ in panels:
+    for lines in wrapped:
         image = Image.new("RGB", (width, bar), (255, 255, 255))
-        ImageDraw.Draw(image).text((4, 3), title, fill=(0, 0, 0))
+        ImageDraw.Draw(image).multiline_text((4, 3), "\n".join(lines), fill=(0, 0, 0), font=font, spacing=4)
         captions.append(np.asarray(image))
     length = max(len(frames) for _, frames in panels)
     out = []
@@ -149,3 +154,15 @@ def side_by_side(panels: Sequence[tuple[str, Sequence[np.ndarray]]]) -> list[np.
         ]
         out.append(np.concatenate(columns, axis=1))
     return out
+
+
+def _wrap(text: str, font: Any, width: int) -> list[str]:
+    """``text`` split at spaces into lines no wider than ``width`` pixels in ``font`` (a longer word
+    stays whole on its own line)."""
+    lines: list[str] = []
+    for word in text.split():
+        if lines and font.getlength(f"{lines[-1]} {word}") <= width:
+            lines[-1] = f"{lines[-1]} {word}"
+        else:
+            lines.append(word)
+    return lines or [""]

@@ -47,5 +47,6 @@ def test_demo_quick(tmp_path):
     evaluations = list(csv.DictReader((tmp_path / "runs/demo/hc-happo/seed-0/evaluations.csv").open()))
     assert [int(r["steps"]) for r in evaluations] == [4000, 8000]  # the plot's evaluation points
     with Image.open(tmp_path / "runs/demo/halfcheetah.gif") as gif:  # fresh | shipped, side by side
-        assert gif.n_frames == 21 and gif.size == (480, 198)
+        width, height = gif.size  # 320 x 240 panels under one or two caption lines
+        assert gif.n_frames == 21 and width == 640 and 240 + 24 <= height <= 240 + 42
     assert "video: runs/demo/halfcheetah.gif" in result.stdout

@@ -8,14 +8,23 @@ from marl_lookahead.video import headless_gl_problem, side_by_side, write_video
 
 
 def test_side_by_side_captions_and_holds_the_last_frame():
-    red = [np.full((20, 30, 3), (255, 0, 0), np.uint8)] * 3
-    blue = [np.full((20, 30, 3), (0, 0, 255), np.uint8)] * 2
+    red = [np.full((20, 60, 3), (255, 0, 0), np.uint8)] * 3
+    blue = [np.full((20, 60, 3), (0, 0, 255), np.uint8)] * 2
     frames = side_by_side([("left", red), ("right", blue)])
-    assert len(frames) == 3 and frames[0].shape == (18 + 20, 60, 3)
-    np.testing.assert_array_equal(frames[2][18:, 30:], blue[-1])  # the shorter panel holds its last frame
-    assert (frames[0][:18] < 128).any()  # the caption is drawn
+    bar = 14 + 4 + 6  # one line of the default 14-pixel font
+    assert len(frames) == 3 and frames[0].shape == (bar + 20, 120, 3)
+    np.testing.assert_array_equal(frames[2][bar:, 60:], blue[-1])  # the shorter panel holds its last frame
+    ink_rows = np.flatnonzero((frames[0][:bar] < 128).any(axis=(1, 2)))
+    assert ink_rows[-1] - ink_rows[0] >= 9  # the caption is drawn, its letters ~10 pixels tall
     with pytest.raises(ValueError, match="at least one"):
         side_by_side([])
+
+
+def test_side_by_side_wraps_a_long_caption():
+    frames = [np.zeros((20, 40, 3), np.uint8)]  # 32 pixels for the text: one 20-pixel word per line
+    one_line = side_by_side([("ab", frames)])[0].shape[0]
+    three_lines = side_by_side([("ab cd ef", frames)], font_size=20)[0].shape[0]
+    assert one_line == 20 + 14 + 4 + 6 and three_lines == 20 + 3 * (20 + 4) + 6
 
 
 def test_gif_is_written_at_the_given_fps(tmp_path):
