@@ -516,7 +516,7 @@ def test_bad_lever_settings_are_named():
         "lookahead_critic='model' is not allowed": dict(lookahead_critic="model"),
         "diagnostic_every=-1 is not allowed": dict(diagnostic_every=-1),
         "fit_every=0 is not allowed": dict(fit_every=0),
-        "forecast='model' is not allowed; use one of ('twin', 'last_step')": dict(forecast="model"),
+        "forecast='model' is not allowed; use one of ('twin', 'last_step', 'random_direction')": dict(forecast="model"),
         "lookahead_steps=2 is not allowed with forecast='last_step'": dict(forecast="last_step", lookahead_steps=2),
         "lookahead_epochs=5 is not allowed with forecast='last_step': it sets pi~'s psi pass on twin data, which "
         "last_step does not run; set lookahead_epochs=None": dict(forecast="last_step", lookahead_epochs=5),

@@ -4,10 +4,10 @@ A lookahead iteration calls the update operator psi twice (``Trainer._lookahead_
 ``Trainer._real_phase``): ``pi~ = psi(pi^k, pi^k)`` on twin data, on a throw-away copy of the actors
 with the real critic only read, then ``pi^{k+1} = psi(pi~, pi^k)`` on real data sampled by
 ``mu = pi~``. This module holds :class:`LookaheadConfig`, :class:`Lookahead` (pi~ from the twin's
-data, the levers that denoise it, mu), :class:`LastStep` (the twin-free control pi~ = pi^k + (pi^k -
-pi^{k-1}), ``forecast="last_step"``) and the ``lookahead/`` measurements such as the paper's
+data, the levers that denoise it, mu) and the ``lookahead/`` measurements such as the paper's
 ``KL(pi^{k+1} || pi^k) - KL(pi^{k+1} || pi~)``; the twin itself (learned or oracle) is
-:mod:`~marl_lookahead.algos.twin`.
+:mod:`~marl_lookahead.algos.twin`, the twin-free forecasts (``"last_step"``, ``"random_direction"``)
+:mod:`~marl_lookahead.algos.twin_free`.
 """
 
 from __future__ import annotations
@@ -30,18 +30,21 @@ from marl_lookahead.algos.policies import Agent, action_distribution, clone_mode
 from marl_lookahead.algos.returns import ADVANTAGE_MODES
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, flatten
 from marl_lookahead.algos.twin import LearnedTwin, Logs, OracleTwin, Twin
+from marl_lookahead.algos.twin_free import LastStep, RandomDirection, lerp_states
 from marl_lookahead.algos.update import CLIP_AROUND, UpdateConfig, UpdateStats, fit_critic, update_in_place
 from marl_lookahead.algos.utils import check_positive, timed
 
 MODELS = ("learned", "oracle")
-FORECASTS = ("twin", "last_step")
+FORECASTS = ("twin", "last_step", "random_direction")
+TWIN_FREE = ("last_step", "random_direction")  # the forecasts that need no twin
 FIRST_AGENT = ("lookahead", "start")
 LOOKAHEAD_CRITIC = ("real", "copy")
-SCALE_FILE, LAST_STEP_FILE = "lookahead_scale.json", "last_step.pt"
-# the settings of pi~'s psi pass on twin data: with forecast="last_step", which runs none, only their class defaults
+SCALE_FILE = "lookahead_scale.json"
+RANDOM_DIRECTION_SEED_OFFSET = 104_729  # forecast="random_direction" draws from seed + this
+# the settings of pi~'s psi pass on twin data: with a twin-free forecast, which runs none, only their class defaults
 _TWIN_PASS_LEVERS = (
     "lookahead_rollouts", "lookahead_epochs", "lookahead_learning_rate", "lookahead_clip_range",
-    "lookahead_ensemble", "lookahead_critic", "lookahead_critic_epochs", "model",
+    "lookahead_target_kl", "lookahead_ensemble", "lookahead_critic", "lookahead_critic_epochs", "model",
 )  # fmt: skip
 _SIZES = (
     "model_rollouts", "model_horizon", "start_window", "buffer_size", "fit_steps", "fit_every",
@@ -62,12 +65,15 @@ class LookaheadConfig:
         0 turns the lookahead off (the trainer is then plain MAPPO / HAPPO).
     :param forecast: where pi~ comes from. ``"twin"``: pi~ = psi(pi^k, pi^k) on the twin's data (the
         paper). ``"last_step"`` (beyond the paper, a twin-free control): pi~ = pi^k + (pi^k - pi^{k-1})
-        in parameter space, the last real step repeated: no twin is built, fitted or rolled out and
-        there is no second psi pass, so a lookahead iteration costs about a plain one; it needs
-        ``lookahead_steps=1`` and refuses the twin pass's levers (``lookahead_rollouts``,
-        ``_epochs``, ``_learning_rate``, ``_clip_range``, ``_ensemble``, ``_critic``, ``_critic_epochs``,
-        ``model``) at anything but their class defaults; the twin's sizes are unused. The first
-        lookahead iteration is the first after warm-up with two real updates behind it.
+        in parameter space, the last real step repeated. ``"random_direction"`` (the other twin-free
+        control): pi~ = pi^k + a step in a uniformly random direction of each agent's actor parameters
+        (:class:`RandomDirection`) whose norm is that of the agent's last real step there. Neither
+        builds, fits or rolls out a twin, and there is no second psi pass, so a lookahead iteration
+        costs about a plain one; both need ``lookahead_steps=1`` and refuse the twin pass's levers
+        (``lookahead_rollouts``, ``_epochs``, ``_learning_rate``, ``_clip_range``, ``_target_kl``,
+        ``_ensemble``, ``_critic``, ``_critic_epochs``, ``model``) at anything but their class defaults;
+        the twin's sizes are unused. Their first lookahead iteration is the first after warm-up with two
+        real updates behind it.
     :param model: ``"learned"`` (the dynamics-ensemble twin fitted on the replay buffer) or
         ``"oracle"`` (copies of the real env started from the current real states; their steps are
         not counted: an upper bound on what a perfect model gives).
@@ -111,6 +117,11 @@ class LookaheadConfig:
     :param lookahead_epochs: epochs of the lookahead update (None: each agent's ``n_epochs``).
     :param lookahead_learning_rate: constant learning rate of the lookahead update (None: the agent's).
     :param lookahead_clip_range: constant PPO clip of the lookahead update (None: the agent's).
+    :param lookahead_target_kl: trust region of pi~ around pi^k: the lookahead update's epochs stop
+        early, SB3's ``target_kl`` rule on the copies, before a minibatch step whose estimated
+        KL(pi^k || pi) on that minibatch of twin data exceeds 1.5 x this (None: the agents' own
+        ``target_kl``, SB3's default None: no early stop). Logged as ``lookahead/<agent>/lookahead_kl``
+        (over the whole twin batch).
     :param lookahead_ensemble: K >= 1 lookahead policies, each from pi^k on its own twin batch, averaged
         in parameter space (every policy parameter, log_std included) into pi~.
     :param lookahead_scale: alpha: the behaviour is mu = pi^k + alpha (pi~ - pi^k) in parameter
@@ -168,6 +179,7 @@ class LookaheadConfig:
     lookahead_epochs: int | None = None
     lookahead_learning_rate: float | None = None
     lookahead_clip_range: float | None = None
+    lookahead_target_kl: float | None = None
     lookahead_ensemble: int = 1
     lookahead_scale: float | str = 1.0
     scale_ema: float = 0.9
@@ -195,7 +207,7 @@ class LookaheadConfig:
             check_positive("first_fit_epochs", self.first_fit_epochs, integer=True)
         if self.max_disagreement is not None:
             check_positive("max_disagreement", self.max_disagreement)
-        for name in ("lookahead_rollouts", "lookahead_learning_rate", "lookahead_clip_range"):
+        for name in ("lookahead_rollouts", "lookahead_learning_rate", "lookahead_clip_range", "lookahead_target_kl"):
             if getattr(self, name) is not None:
                 check_positive(name, getattr(self, name))
         for name in ("lookahead_epochs", "lookahead_critic_epochs"):
@@ -232,28 +244,29 @@ class LookaheadConfig:
                 "first_agent='start' is not allowed with shared_order=False: the first agent of the order is "
                 "only known before the real rollout when one order serves both passes; set shared_order=True"
             )
-        if self.forecast == "last_step":
-            self._check_last_step()
+        if self.forecast in TWIN_FREE:
+            self._check_twin_free()
         if not isinstance(self.model_kwargs, Mapping):
             raise TypeError(
                 f"model_kwargs={self.model_kwargs!r} is not allowed; use a dict of DynamicsEnsemble.for_env arguments"
             )
         self.off_policy_config(UpdateConfig())  # checks is_clip, factor_clip, rho_bar and c_bar
 
-    def _check_last_step(self) -> None:
-        """``forecast="last_step"`` runs no psi pass on twin data: refuse the settings of one."""
+    def _check_twin_free(self) -> None:
+        """``forecast="last_step"`` / ``"random_direction"`` run no psi pass on twin data: refuse the
+        settings of one."""
         if self.lookahead_steps > 1:
             raise ValueError(
-                f"lookahead_steps={self.lookahead_steps} is not allowed with forecast='last_step': it repeats "
-                "the last real step once; use lookahead_steps=1 (or 0: off)"
+                f"lookahead_steps={self.lookahead_steps} is not allowed with forecast={self.forecast!r}: it "
+                "takes one step of the last real step's size; use lookahead_steps=1 (or 0: off)"
             )
         defaults = {f.name: f.default for f in dataclasses.fields(self)}
         for name in _TWIN_PASS_LEVERS:
             default = defaults[name]
             if getattr(self, name) != default:
                 raise ValueError(
-                    f"{name}={getattr(self, name)!r} is not allowed with forecast='last_step': it sets pi~'s "
-                    f"psi pass on twin data, which last_step does not run; set {name}={default!r}"
+                    f"{name}={getattr(self, name)!r} is not allowed with forecast={self.forecast!r}: it sets "
+                    f"pi~'s psi pass on twin data, which {self.forecast} does not run; set {name}={default!r}"
                 )
 
     @classmethod
@@ -266,8 +279,8 @@ class LookaheadConfig:
         (rollouts, horizon, warm-up, model) stay the regime's."""
         faithful = dict(
             forecast="twin", lookahead_rollouts=None, lookahead_epochs=None, lookahead_learning_rate=None,
-            lookahead_clip_range=None, lookahead_ensemble=1, lookahead_scale=1.0, shared_order=False,
-            first_agent="lookahead", lookahead_critic="real", lookahead_critic_epochs=None,
+            lookahead_clip_range=None, lookahead_target_kl=None, lookahead_ensemble=1, lookahead_scale=1.0,
+            shared_order=False, first_agent="lookahead", lookahead_critic="real", lookahead_critic_epochs=None,
         )  # fmt: skip
         base = cls.for_env(env_id, regime=regime) if env_id is not None else cls()
         return dataclasses.replace(base, **{**faithful, **overrides})
@@ -297,13 +310,14 @@ class LookaheadConfig:
 class Lookahead:
     """pi~ and mu for one trainer: the twin (:class:`~marl_lookahead.algos.twin.LearnedTwin` or
     :class:`~marl_lookahead.algos.twin.OracleTwin`), pi~ = psi(pi^k, pi^k) on its data (or, with
-    ``forecast="last_step"``, no twin and pi~ from :class:`LastStep`) and the behaviour
+    a twin-free forecast, no twin and pi~ from :mod:`~marl_lookahead.algos.twin_free`) and the behaviour
     mu = pi^k + alpha (pi~ - pi^k). Methods that measure something return their ``lookahead/`` values.
 
     :param config: the settings.
     :param env_id: the trainer's env (the twin's template, or what the oracle copies).
     :param env_kwargs: its keyword arguments.
-    :param seed: seeds the dynamics ensemble, the twin's sampling and the oracle copies.
+    :param seed: seeds the dynamics ensemble, the twin's sampling and the oracle copies (and, with
+        ``forecast="random_direction"``, the directions: ``seed + RANDOM_DIRECTION_SEED_OFFSET``).
     :param real_batch_size: real steps per iteration (``n_envs * n_steps``), the unit of
         ``lookahead_rollouts``.
     :param real: the trainer's real collector (``model="oracle"`` starts its copies in its envs' states).
@@ -327,10 +341,12 @@ class Lookahead:
         self.real_batch_size = real_batch_size
         self.scale_state = {"ema": 0.0, "count": 0}  # lookahead_scale="auto": EMA of the measured alpha*
         base_seed = 0 if seed is None else seed
-        self.twin: Twin | None = None  # None with forecast="last_step"
-        self.last_step: LastStep | None = None  # forecast="last_step" only
+        self.twin: Twin | None = None  # None with a twin-free forecast
+        self.last_step: LastStep | None = None  # the twin-free forecasts only
         if config.forecast == "last_step":
             self.last_step = LastStep()
+        elif config.forecast == "random_direction":
+            self.last_step = RandomDirection(None if seed is None else seed + RANDOM_DIRECTION_SEED_OFFSET)
         elif config.model == "oracle":
             if real is None:
                 raise ValueError("model='oracle' needs the real collector (real=) to copy its envs' states")
@@ -345,7 +361,7 @@ class Lookahead:
 
     def ready(self, num_timesteps: int) -> bool:
         """Whether warm-up is over: ``warmup_steps`` real steps done and the twin has data (with
-        ``forecast="last_step"``: two real updates are behind)."""
+        a twin-free forecast: two real updates are behind)."""
         return num_timesteps >= max(1, self.config.warmup_steps) and self._memory.has_data()
 
     def fit_twin(self, iteration: int) -> Logs:
@@ -358,7 +374,7 @@ class Lookahead:
         return {**self.twin.fit(), "model_refit": 1.0}
 
     def add(self, batch: RolloutBatch, models: Mapping[str, Agent]) -> Logs:
-        """Algorithm 1, line 7: the twin takes in the real batch (with ``forecast="last_step"`` the
+        """Algorithm 1, line 7: the twin takes in the real batch (with a twin-free forecast the
         memory records ``models``, the policies after the real update)."""
         return self._memory.add(batch, models)
 
@@ -377,7 +393,7 @@ class Lookahead:
         parameter space; with ``lookahead_critic="copy"`` each reads a critic copy first fitted on
         its batch. ``order``: HAPPO's shared order (None: psi draws one). Returns ``(pi~, the first
         member's stats, the last member's rollout logs)``; adds the phases' wall times to ``times``.
-        With ``forecast="last_step"``: ``(copies of start at pi^k + (pi^k - pi^{k-1}), None, {})``."""
+        With a twin-free forecast: ``(copies of start at its pi~, None, {})``."""
         if self.last_step is not None:
             return self.last_step.extrapolate(start), None, {}
         cfg = self.config
@@ -412,6 +428,8 @@ class Lookahead:
                 model.lr_schedule = ConstantSchedule(cfg.lookahead_learning_rate)
             if cfg.lookahead_clip_range is not None:
                 model.clip_range = ConstantSchedule(cfg.lookahead_clip_range)
+            if cfg.lookahead_target_kl is not None:
+                model.target_kl = cfg.lookahead_target_kl
             if cfg.lookahead_rollouts is not None:  # as many minibatches as the real update
                 model.batch_size = math.ceil(model.batch_size * model_batch_size / self.real_batch_size)
         return clones
@@ -475,63 +493,8 @@ class Lookahead:
             self.twin.close()
 
 
-PolicyStates = dict[str, dict[str, th.Tensor]]  # {agent: policy state_dict}
-
-
-class LastStep:
-    """``forecast="last_step"``: the policies after the last two real updates, pi^{k-1} and pi^k, so
-    that pi~ = pi^k + (pi^k - pi^{k-1}) (the last real step repeated, in parameter space) needs no twin.
-    It takes the twin's place in the trainer's calls (``has_data``, ``add``, the state methods)."""
-
-    def __init__(self) -> None:
-        self.previous: PolicyStates | None = None  # pi^{k-1}
-        self.last: PolicyStates | None = None  # pi^k
-
-    def has_data(self) -> bool:
-        """Whether two real updates are recorded (the step pi^k - pi^{k-1} exists)."""
-        return self.previous is not None
-
-    def add(self, batch: RolloutBatch, models: Mapping[str, Agent]) -> Logs:
-        """Record ``models`` (the policies right after a real update; ``batch`` is not needed)."""
-        self.previous = self.last
-        self.last = {agent: _cloned_state(model) for agent, model in models.items()}
-        return {}
-
-    @th.no_grad()
-    def extrapolate(self, start: Mapping[str, Agent]) -> dict[str, Agent]:
-        """Copies of ``start`` (pi^k) whose policy parameters are ``pi^k + (pi^k - pi^{k-1})``."""
-        out = clone_models(start)
-        for agent, model in out.items():
-            model.policy.load_state_dict(_lerp(self.previous[agent], start[agent].policy.state_dict(), 2.0))
-        return out
-
-    def state_dict(self) -> dict[str, PolicyStates | None]:
-        return {"previous": self.previous, "last": self.last}
-
-    def load_state_dict(self, state: dict[str, PolicyStates | None]) -> None:
-        self.previous, self.last = state["previous"], state["last"]
-
-    def write(self, folder: Path) -> None:
-        th.save(self.state_dict(), folder / LAST_STEP_FILE)
-
-    def read(self, folder: Path) -> None:
-        self.load_state_dict(th.load(folder / LAST_STEP_FILE, weights_only=True))
-
-
-def _cloned_state(model: Agent) -> dict[str, th.Tensor]:
-    """A copy of ``model``'s policy state_dict (the live one changes in place with every update)."""
-    return {key: value.detach().clone() for key, value in model.policy.state_dict().items()}
-
-
-def _lerp(begin: Mapping[str, th.Tensor], end: Mapping[str, th.Tensor], alpha: float) -> dict[str, th.Tensor]:
-    """``begin + alpha (end - begin)`` for every floating tensor of two state_dicts (others: ``end``'s)."""
-    return {
-        key: begin[key] + alpha * (end[key] - begin[key]) if end[key].is_floating_point() else end[key] for key in end
-    }
-
-
 def update_logs(lookahead_stats: UpdateStats | None, real_stats: UpdateStats) -> Logs:
-    """How far pi~ moved from pi^k in the twin (None: no twin pass, ``forecast="last_step"``), the
+    """How far pi~ moved from pi^k in the twin (None: no twin pass, a twin-free forecast), the
     joint ratio and the behaviour weights."""
     logs = {}
     if lookahead_stats is not None:
@@ -588,7 +551,7 @@ def interpolate_policies(start: Mapping[str, Agent], lookahead: Mapping[str, Age
     out = clone_models(lookahead)
     for agent, model in out.items():
         model.policy.load_state_dict(
-            _lerp(start[agent].policy.state_dict(), lookahead[agent].policy.state_dict(), alpha)
+            lerp_states(start[agent].policy.state_dict(), lookahead[agent].policy.state_dict(), alpha)
         )
     return out
 

@@ -27,6 +27,7 @@ from stable_baselines3.common.logger import HumanOutputFormat, Logger, make_outp
 from tqdm.auto import tqdm
 
 from marl_lookahead.algos import state
+from marl_lookahead.algos.action_bounds import bound_logs
 from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.diagnostics import Diagnostics, floor_logs, step_logs
 from marl_lookahead.algos.lookahead import (
@@ -64,6 +65,9 @@ class IterationStats:
     :param lookahead: ``lookahead/`` values of the lookahead (twin fit and rollout, scale, buffer,
         kl_gain, ...), in the order they were measured.
     :param diagnostics: ``lookahead/`` values of the step diagnostics and the noise floor.
+    :param actions: ``actions/`` values: how far pi^{k+1}'s Gaussian means (and pi~'s, as
+        ``<agent>/lookahead_mean_...``) lie outside the action box on the real batch
+        (:func:`~marl_lookahead.algos.action_bounds.bound_logs`).
     :param times: wall time of each phase, in seconds.
     """
 
@@ -71,6 +75,7 @@ class IterationStats:
     update: UpdateStats | None = None
     lookahead: dict[str, float] = field(default_factory=dict)
     diagnostics: dict[str, float] = field(default_factory=dict)
+    actions: dict[str, float] = field(default_factory=dict)
     times: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -81,7 +86,7 @@ class IterationStats:
 
 class LookaheadStep(NamedTuple):
     """What the lookahead phase hands the real phase: mu, pi~ (before scaling) and pi~'s update stats
-    (None with ``forecast="last_step"``: no psi pass)."""
+    (None with a twin-free forecast: no psi pass)."""
 
     behaviour: dict[str, Agent]
     policies: dict[str, Agent]
@@ -107,6 +112,10 @@ class Trainer:
         all models share (a conflict raises); a value here is written into every model.
     :param fixed_order: HAPPO updates the agents in ``possible_agents`` order instead of a fresh random
         order each iteration.
+    :param mean_bound_coef: weight of the actor-loss penalty on Gaussian means outside the Box action
+        bounds (:class:`UpdateConfig`; every psi pass, the lookahead's included); 0: none. How far the
+        means lie outside is logged every iteration as ``actions/<agent>/mean_out_of_bounds`` and
+        ``_fraction`` (``actions/<agent>/lookahead_mean_out_of_bounds`` for pi~).
     :param lookahead: False (plain), True (:meth:`LookaheadConfig.for_env` defaults), a
         :class:`LookaheadConfig` or a dict of its fields (overriding those defaults); with
         ``lookahead_steps=0`` training is exactly plain.
@@ -159,6 +168,7 @@ class Trainer:
         gamma: float | None = None,
         gae_lambda: float | None = None,
         fixed_order: bool = False,
+        mean_bound_coef: float = 0.0,
         lookahead: bool | LookaheadConfig | Mapping[str, Any] = False,
         critic_kwargs: dict[str, Any] | None = None,
         env_kwargs: dict[str, Any] | None = None,
@@ -212,7 +222,9 @@ class Trainer:
             check_positive("n_steps", shared["n_steps"], integer=True)
             self.n_steps = int(shared["n_steps"])
             # psi(pi^k, pi^k): the plain real update, the lookahead's update and the plain noise floor
-            self.on_policy_config = UpdateConfig(algo, shared["gamma"], shared["gae_lambda"], self.fixed_order)
+            self.on_policy_config = UpdateConfig(
+                algo, shared["gamma"], shared["gae_lambda"], self.fixed_order, mean_bound_coef=mean_bound_coef
+            )
             self.critic_from_agents: dict[str, int] = {}  # critic fields defaulted to the agents' values
             self.critic = None if algo == "ippo" else self._build_critic(critic_kwargs or {}, device)
             self.log_dir, self.log_formats, self.verbose = log_dir, tuple(log_formats), verbose
@@ -391,10 +403,12 @@ class Trainer:
                 halves = diagnostics.floor_policies(self.models, self.critic, batch, config, order)
         with timed(stats.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
             self.models, stats.update = update_in_place(self.models, self.critic, batch, config, self.rng, order=order)
+        stats.actions.update(bound_logs(self.models, batch))
         if self.lookahead is not None:
             stats.lookahead.update(self.lookahead.add(batch, self.models))
         if lookahead is not None:
             stats.lookahead.update(update_logs(lookahead.update, stats.update))
+            stats.actions.update(bound_logs(lookahead.policies, batch, name="lookahead_mean"))  # pi~'s
             # one forward pass per distinct model: mu is pi~ itself for every agent at alpha = 1
             after, predicted, ahead = shared_distributions(batch, self.models, behaviour, lookahead.policies)
             stats.lookahead.update(kl_gain_logs(start, after, predicted))
@@ -469,6 +483,8 @@ class Trainer:
             log("train/order", " ".join(stats.order), exclude=("tensorboard", "csv"))
         for key, value in iteration.lookahead_logs.items():
             log(f"lookahead/{key}", value)
+        for key, value in iteration.actions.items():
+            log(f"actions/{key}", value)
         if self.lookahead is not None or self.diagnostics is not None:
             for phase, seconds in iteration.times.items():
                 log(f"lookahead/time_{phase}", seconds)
@@ -503,6 +519,7 @@ class Trainer:
             gamma=self.on_policy_config.gamma,
             gae_lambda=self.on_policy_config.gae_lambda,
             fixed_order=self.fixed_order,
+            mean_bound_coef=self.on_policy_config.mean_bound_coef,
             lookahead=None if self.lookahead_config is None else self.lookahead_config.to_dict(),
             critic_kwargs=(
                 None if self.critic is None else {k: v for k, v in self.critic.config.items() if k != "state_dim"}

@@ -36,6 +36,7 @@ from gymnasium import spaces
 from sb3_contrib import MaskablePPO
 from stable_baselines3.common.utils import explained_variance, update_learning_rate
 
+from marl_lookahead.algos.action_bounds import mean_bound_penalty
 from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.policies import Agent, action_distribution, evaluate_actions
 from marl_lookahead.algos.returns import ADVANTAGE_MODES, vtrace
@@ -80,6 +81,9 @@ class UpdateConfig:
         J(pi, mu).
     :param clip_around: trust region around the start policy (``"start"``) or the behaviour (``"behaviour"``).
     :param factor_clip: if set, HAPPO's factor M is clipped to ``[1 / factor_clip, factor_clip]``.
+    :param mean_bound_coef: weight c_b >= 0 of the penalty ``c_b * 0.5 mean_n sum_d e_d^2`` added to each
+        Box-action agent's loss, e the distance of its Gaussian mean outside the action bounds
+        (:mod:`~marl_lookahead.algos.action_bounds`; zero inside the box); 0 (default): no penalty.
     """
 
     algo: str = "mappo"
@@ -92,6 +96,7 @@ class UpdateConfig:
     is_clip: float | None = None
     clip_around: str = "start"
     factor_clip: float | None = None
+    mean_bound_coef: float = 0.0
 
     def __post_init__(self) -> None:
         for name, allowed in (("algo", ALGOS), ("advantage", ADVANTAGE_MODES), ("clip_around", CLIP_AROUND)):
@@ -105,6 +110,9 @@ class UpdateConfig:
             check_positive("is_clip", self.is_clip)
         if self.factor_clip is not None and not (isinstance(self.factor_clip, (int, float)) and self.factor_clip > 1):
             raise ValueError(f"factor_clip={self.factor_clip!r} is not allowed; use None or a number > 1")
+        coef = self.mean_bound_coef
+        if isinstance(coef, bool) or not isinstance(coef, (int, float)) or not (0 <= coef < float("inf")):
+            raise ValueError(f"mean_bound_coef={coef!r} is not allowed; use a finite number >= 0 (0: no penalty)")
 
 
 @dataclass
@@ -180,7 +188,7 @@ def update_in_place(
             samples = replace(
                 samples, value_targets=rows(_flat(targets, model)), old_values=rows(_flat(values[agent], model))
             )
-        stats.agents[agent] = _train_actor(agent, model, samples, rng)
+        stats.agents[agent] = _train_actor(agent, model, samples, rng, config.mean_bound_coef)
         new_logp = _log_prob(model, obs, actions, mask)
         d = (new_logp - start_logp[agent]).double()
         stats.agents[agent].update(
@@ -365,9 +373,12 @@ class AgentSamples:
             })  # fmt: skip
 
 
-def _train_actor(agent: str, model: Agent, samples: AgentSamples, rng: np.random.Generator) -> dict[str, float]:
+def _train_actor(
+    agent: str, model: Agent, samples: AgentSamples, rng: np.random.Generator, mean_bound_coef: float = 0.0
+) -> dict[str, float]:
     """Minibatch epochs of one agent's clipped surrogate (plus its value head when ``samples`` has
-    value targets, IPPO); with masks, the distributions are masked by each step's stored action mask."""
+    value targets, IPPO; plus ``mean_bound_coef`` times the out-of-bounds mean penalty when positive);
+    with masks, the distributions are masked by each step's stored action mask."""
     policy = model.policy
     policy.set_training_mode(True)
     progress = model._current_progress_remaining
@@ -381,6 +392,7 @@ def _train_actor(agent: str, model: Agent, samples: AgentSamples, rng: np.random
     stop = False
     for _ in range(model.n_epochs):
         for rows in samples.minibatches(model.batch_size, rng):
+            dist = None
             if rows.value_targets is None:
                 dist = action_distribution(model, rows.obs, rows.mask)
                 logp, entropy = dist.log_prob(rows.actions), dist.entropy()
@@ -393,6 +405,8 @@ def _train_actor(agent: str, model: Agent, samples: AgentSamples, rng: np.random
             policy_loss = -(rows.factor * rows.weight * surrogate).mean()
             entropy_mean = entropy.mean() if entropy is not None else -logp.mean()
             loss = policy_loss - model.ent_coef * entropy_mean
+            if mean_bound_coef > 0:
+                loss = loss + mean_bound_coef * mean_bound_penalty(model, rows.obs, dist)
             if rows.value_targets is not None:
                 target, old = rows.value_targets, rows.old_values
                 values = values.flatten()
