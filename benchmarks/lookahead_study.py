@@ -15,7 +15,9 @@ Every run uses the code of one git commit (``--commit``, default HEAD), exported
 into ``<out>/code/<commit>/`` and put first on the worker's ``sys.path``: uncommitted edits in the
 working tree never leak into a run, and each run records its commit(s).
 
-An arm is ``{"lookahead": bool, "regime": preset regime ("harl", "grl2"), "config": LookaheadConfig overrides}``;
+An arm is ``{"lookahead": bool, "regime": preset regime ("harl", "grl2"), "config": LookaheadConfig overrides}``,
+optionally with ``"algo"`` (default ``"happo"``), ``"ppo"`` (agent_models overrides) and ``"trainer"`` (Trainer
+overrides, e.g. ``mean_bound_coef``);
 ``--extra-arms`` JSON adds arms (e.g. the best combination). Every run, plain HAPPO included, runs the
 noise-floor diagnostics every ``--diagnostic-every`` iterations (plain HAPPO: ``lookahead_steps=0``,
 which trains exactly as plain HAPPO and only adds the diagnostics).
@@ -110,6 +112,25 @@ ARMS: dict[str, dict] = {
     # plain HAPPO with a smaller step (actors' clip 0.2 -> 0.1): does a more conservative on-policy update give
     # what the off-policy corrected update from a perturbed behaviour gives?
     "happo-grl2-clip-0.1": {"lookahead": False, "regime": "grl2", "config": {}, "ppo": {"clip_range": 0.1}},
+    # actions that stay in the box (issue 21 item 2, Walker2d 2x3 where the means drifted to 10-19 outside):
+    # the actor-loss penalty on out-of-bound means (coefficient 1), pi~'s trust region (the lookahead epochs
+    # stop early past an estimated KL(pi^k || pi~) of 1.5 x 0.05 on a minibatch), and both
+    "happo-grl2-bound": {"lookahead": False, "regime": "grl2", "config": {}, "trainer": {"mean_bound_coef": 1.0}},
+    "lookahead-grl2-400-bound": {
+        "lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400}, "trainer": {"mean_bound_coef": 1.0},
+    },
+    "lookahead-grl2-400-tr": {
+        "lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400, "lookahead_target_kl": 0.05},
+    },
+    "lookahead-grl2-400-bound-tr": {
+        "lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400, "lookahead_target_kl": 0.05},
+        "trainer": {"mean_bound_coef": 1.0},
+    },
+    # the random-direction control: mu = pi^k + a step of the last real step's norm in a random direction of
+    # each agent's actor parameters (no twin): "any perturbation" against "the previous policy" and "pi~"
+    "grl2-random-direction": {"lookahead": True, "regime": "grl2", "config": {
+        "forecast": "random_direction", "lookahead_epochs": None,
+    }},
 }  # fmt: skip
 COLUMNS = (
     "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain",
@@ -156,6 +177,8 @@ def missing_fields(arm: dict, code: Path) -> list[str]:
         "arm = json.loads(sys.argv[2]); miss = [k for k in arm['config'] if k not in names];"
         "miss += [] if arm['regime'] in (None, 'harl') or 'regime' in presets.__code__.co_varnames else ['regime'];"
         "miss += [] if 'diagnostic_every' in names else ['diagnostic_every'];"
+        "import inspect; from marl_lookahead.algos import Trainer;"
+        "miss += [k for k in arm.get('trainer', {}) if k not in inspect.signature(Trainer).parameters];"
         "print(json.dumps(miss))"
     )
     result = subprocess.run(
@@ -179,8 +202,9 @@ def build_trainer(arm: dict, env: str, seed: int, diagnostic_every: int):
     regime = regime_of(arm)
     if regime == "harl" and not hasattr(importlib.import_module("marl_lookahead.algos.presets"), "preset_regimes"):
         regime = None  # a snapshot before 932d710: HARL's values were every task's own preset, unnamed
-    cfg = presets(env, "happo", regime=regime)
+    cfg = presets(env, arm.get("algo", "happo"), regime=regime)
     cfg["ppo"].update(arm.get("ppo", {}))  # an arm may also override the agents' PPO settings
+    cfg["trainer"].update(arm.get("trainer", {}))  # and the Trainer's
     lookahead = {**cfg["lookahead"], **arm["config"], "diagnostic_every": diagnostic_every}
     if not arm["lookahead"]:
         lookahead.update(PLAIN)
@@ -235,7 +259,8 @@ def run_one(
         def _on_step(self) -> bool:
             times = {f"time_{k}": v for k, v in trainer.times.items()}
             logs = iteration_logs(trainer)
-            progress["iterations"].append({"steps": trainer.num_timesteps, **logs, **times})
+            actions = {f"actions/{k}": v for k, v in getattr(trainer.last_iteration, "actions", {}).items()}
+            progress["iterations"].append({"steps": trainer.num_timesteps, **logs, **actions, **times})
             return True
 
     iteration = trainer.n_envs * trainer.n_steps
