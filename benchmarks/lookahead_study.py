@@ -42,6 +42,7 @@ import subprocess
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
@@ -199,7 +200,7 @@ def build_trainer(arm: dict, env: str, seed: int, diagnostic_every: int):
 
     from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, presets
 
-    regime = regime_of(arm)
+    regime = None if arm["regime"] == "default" else regime_of(arm)  # "default": the task's own regime
     if regime == "harl" and not hasattr(importlib.import_module("marl_lookahead.algos.presets"), "preset_regimes"):
         regime = None  # a snapshot before 932d710: HARL's values were every task's own preset, unnamed
     cfg = presets(env, arm.get("algo", "happo"), regime=regime)
@@ -322,13 +323,18 @@ def groups(runs: list[dict]) -> dict[tuple[str, int], list[dict]]:
     return out
 
 
-def summarize(runs: list[dict]) -> list[dict]:
-    """One row of ``COLUMNS`` per env, budget and arm."""
-    return [row for (env, steps), group in groups(runs).items() for row in summarize_group(group, env, steps)]
+def summarize(runs: list[dict], reference: Callable[[dict], str | None] = plain_arm) -> list[dict]:
+    """One row of ``COLUMNS`` per env, budget and arm (``reference``: see :func:`summarize_group`)."""
+    return [
+        row for (env, steps), group in groups(runs).items() for row in summarize_group(group, env, steps, reference)
+    ]
 
 
-def summarize_group(runs: list[dict], env: str, steps: int) -> list[dict]:
-    """One row of ``COLUMNS`` per arm of the runs of one env and budget."""
+def summarize_group(
+    runs: list[dict], env: str, steps: int, reference: Callable[[dict], str | None] = plain_arm
+) -> list[dict]:
+    """One row of ``COLUMNS`` per arm of the runs of one env and budget; ``reference(arm spec)`` names the
+    arm whose wall time per step is the unit of ``time_per_step_ratio`` (default: :func:`plain_arm`)."""
     by_arm: dict[str, dict[int, dict]] = {}
     for r in runs:
         by_arm.setdefault(r["arm"], {})[r["seed"]] = r
@@ -344,7 +350,7 @@ def summarize_group(runs: list[dict], env: str, steps: int) -> list[dict]:
         for key in ("kl_gain", "kl_gain_floor", "step_cosine", "step_cosine_floor"):
             values = [value_of(it, key, r["arm_spec"]) for r in seeds.values() for it in r["iterations"] if key in it]
             row[key] = float(np.mean(values)) if values else math.nan
-        ref = plain_arm(next(iter(seeds.values()))["arm_spec"])
+        ref = reference(next(iter(seeds.values()))["arm_spec"])
         both = sorted(set(seeds) & set(per_step.get(ref, {})))
         row["time_per_step_ratio"] = (
             float(np.mean([per_step[arm][s] for s in both]) / np.mean([per_step[ref][s] for s in both]))
@@ -476,9 +482,12 @@ def markdown(rows: list[dict], runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def plot(curves: list[dict], path: Path) -> None:
-    """Per env and budget, the mean evaluation curve of each arm over its seeds (rows of the curves
-    CSV), one standard error shaded (plain arms dashed)."""
+def plot(
+    curves: list[dict], path: Path, columns: int | None = None, plain: Callable[[str], bool] | None = None
+) -> None:
+    """Per env and budget a panel (``columns`` per row, default: all in one row) of the mean evaluation
+    curve of each arm over its seeds (rows of the curves CSV), one standard error shaded; arms for which
+    ``plain(arm)`` holds are dashed (default: the plain arms of ``ARMS``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -487,11 +496,16 @@ def plot(curves: list[dict], path: Path) -> None:
     panels: dict[tuple, dict[str, dict[int, list[dict]]]] = {}
     for c in curves:
         panels.setdefault((c["env"], c["budget"]), {}).setdefault(c["arm"], {}).setdefault(c["seed"], []).append(c)
-    fig, axes = plt.subplots(1, len(panels), figsize=(9 * len(panels), 5.5), squeeze=False)
+    columns = columns or len(panels)
+    rows = math.ceil(len(panels) / columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(9 * columns, 5.5 * rows), squeeze=False)
+    for ax in axes.flat[len(panels) :]:
+        ax.set_visible(False)
+    plain = plain or (lambda arm: ARMS.get(arm, {}).get("lookahead") is False)
     palette = plt.get_cmap("tab20").colors
     palette = palette[::2] + palette[1::2]  # ten distinct hues first, then their light shades
     color = {arm: palette[i % 20] for i, arm in enumerate(sorted({c["arm"] for c in curves}))}  # same in every panel
-    for ax, ((env, steps), arms) in zip(axes[0], sorted(panels.items())):
+    for ax, ((env, steps), arms) in zip(axes.flat, sorted(panels.items())):
         for arm, seeds in arms.items():
             runs = [sorted(points, key=lambda c: c["steps"]) for points in seeds.values()]
             n = min(len(r) for r in runs)
@@ -499,7 +513,7 @@ def plot(curves: list[dict], path: Path) -> None:
             y = np.array([[r[k]["eval_return"] for r in runs] for k in range(n)])
             mean = y.mean(1)
             se = y.std(1, ddof=1) / np.sqrt(y.shape[1]) if y.shape[1] > 1 else np.zeros(n)
-            style = "--" if ARMS.get(arm, {}).get("lookahead") is False else "-"
+            style = "--" if plain(arm) else "-"
             ax.plot(x, mean, style, color=color[arm], label=f"{arm} (n={len(runs)})")
             ax.fill_between(x, mean - se, mean + se, color=color[arm], alpha=0.15)
         ax.set(xlabel="env steps", ylabel="deterministic evaluation return", title=f"{env}, {steps} steps")

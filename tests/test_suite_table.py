@@ -1,0 +1,104 @@
+"""The suite driver's outputs (``benchmarks/suite.py``) on fabricated runs: per-seed and summary CSVs,
+the Table 1 markdown (best bold, average rank) and the figure; nothing is trained."""
+
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import suite  # noqa: E402
+
+CHEETAH, WALKER = "mamujoco/HalfCheetah-2x3-v0", "mamujoco/Walker2d-2x3-v0"
+
+
+def fabricated_run(env, arm, seed, returns, wall=10.0, kl=None):
+    """A ``result.json`` as the study's runs write it: evaluations every 100 steps, ``wall`` training
+    seconds at the end."""
+    curve = [
+        dict(steps=100 * k, eval_return=float(r), wall_s=wall * k / (len(returns) - 1)) for k, r in enumerate(returns)
+    ]
+    iterations = [{"steps": 100, "actions/agent_0/mean_out_of_bounds": 0.5, "actions/agent_1/mean_out_of_bounds": 1.5}]
+    if kl is not None:
+        iterations[0].update(kl_gain=kl, kl_gain_floor=2 * kl)
+    return dict(arm=arm, arm_spec=suite.ARMS[arm], env=env, seed=seed, commits=["a" * 40, "b" * 40], curve=curve,
+                iterations=iterations)  # fmt: skip
+
+
+RUNS = [
+    fabricated_run(CHEETAH, "happo", 0, [0, 100, 200], wall=10.0),
+    fabricated_run(CHEETAH, "happo", 1, [0, 100, 400], wall=10.0),
+    fabricated_run(CHEETAH, "lookahead", 0, [0, 300, 500], wall=20.0, kl=-0.1),
+    fabricated_run(CHEETAH, "lookahead", 1, [0, 300, 700], wall=20.0, kl=-0.3),
+    fabricated_run(CHEETAH, "sb3-ppo", 0, [0, 100, 200], wall=5.0),  # ties with HAPPO's seed-0 final
+    fabricated_run(WALKER, "happo", 0, [0, 900, 900], wall=10.0),
+    fabricated_run(WALKER, "lookahead", 0, [0, 0, 300], wall=30.0),
+]
+
+
+def write_runs(out, runs, steps=200):
+    for run in runs:
+        folder = out / "runs" / run["env"].replace("/", "_") / str(steps) / run["arm"] / f"seed{run['seed']}"
+        folder.mkdir(parents=True)
+        (folder / "result.json").write_text(json.dumps(run))
+
+
+def test_seed_and_suite_rows_from_fabricated_runs():
+    runs = [{**r, "budget": 200} for r in RUNS]
+    seeds = suite.seed_rows(runs)
+    first = seeds[2]  # lookahead seed 0
+    assert (first["final"], first["auc"], first["kl_gain"], first["kl_gain_floor"]) == (500, 800 / 3, -0.1, -0.2)
+    assert first["wall_s_per_step"] == 20.0 / 200 and first["mean_out_of_bounds"] == 1.0
+    assert first["commit"] == "a" * 12 + "+" + "b" * 12 and math.isnan(seeds[0]["kl_gain"])
+    rows = {(r["env"], r["arm"]): r for r in suite.suite_rows(seeds)}
+    look = rows[(CHEETAH, "lookahead")]
+    assert (look["seeds"], look["final_mean"], look["final_se"]) == (2, 600, pytest.approx(100))
+    assert look["auc_mean"] == pytest.approx((800 + 1000) / 6) and look["time_per_step_ratio"] == 2.0
+    assert rows[(CHEETAH, "sb3-ppo")]["time_per_step_ratio"] == 0.5  # seed 0 only, against HAPPO's seed 0
+    assert (
+        rows[(WALKER, "lookahead")]["time_per_step_ratio"] == pytest.approx(3.0)
+        and rows[(WALKER, "happo")]["final_se"] == 0
+    )
+
+
+def test_table_has_tasks_as_columns_arms_as_rows_best_in_bold_and_average_ranks():
+    rows = [
+        dict(env=CHEETAH, arm="happo", final_mean=300.0, final_se=100.0),
+        dict(env=CHEETAH, arm="lookahead", final_mean=600.0, final_se=100.0),
+        dict(env=CHEETAH, arm="sb3-ppo", final_mean=300.0, final_se=0.0),
+        dict(env=WALKER, arm="happo", final_mean=900.0, final_se=10.0),
+        dict(env=WALKER, arm="lookahead", final_mean=300.0, final_se=math.nan),
+    ]
+    lines = suite.table(rows, "final").splitlines()
+    assert lines[0] == "| arm | HalfCheetah-2x3 | Walker2d-2x3 | average rank |"
+    assert lines[1] == "|---|---|---|---|"
+    # ranks: cheetah lookahead 1, happo and sb3 tie at 2.5; walker happo 1, lookahead 2
+    assert lines[2] == "| happo | 300 (100) | **900 (10)** | 1.75 |"
+    assert lines[3] == "| lookahead | **600 (100)** | 300 (n/a) | 1.50 |"
+    assert lines[4] == "| sb3-ppo | 300 (0) | - | 2.50 |"
+    assert len(lines) == 5
+
+
+def test_write_outputs_writes_the_csvs_figure_and_table_and_keeps_other_machines_rows(tmp_path):
+    out, results = tmp_path / "out", tmp_path / "results"
+    write_runs(out, RUNS[:5])
+    suite.write_outputs(out, results)
+    write_runs(tmp_path / "elsewhere", RUNS[5:])  # a second machine's runs, into the same results
+    rows = suite.write_outputs(tmp_path / "elsewhere", results)
+    with open(results / "suite.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        assert tuple(reader.fieldnames) == suite.SUITE_COLUMNS
+        table_rows = list(reader)
+    assert {(r["env"], r["arm"]) for r in table_rows} == {(r["env"], r["arm"]) for r in RUNS}
+    assert len(suite.read_rows(results / "suite-seeds.csv")) == len(RUNS)
+    assert tuple(suite.read_rows(results / "suite-seeds.csv")[0]) == suite.SEED_COLUMNS
+    assert len(suite.read_rows(results / "suite-curves.csv")) == 3 * len(RUNS)
+    assert (results / "suite.png").stat().st_size > 0
+    text = (results / "suite_table.md").read_text()
+    assert text == suite.table_file(rows)
+    assert "| lookahead | **600 (100)** | 300 (0) | 1.50 |" in text  # cheetah's lookahead is kept from run 1
+    assert np.isclose(suite.read_rows(results / "suite.csv")[0]["final_mean"], 300.0)
