@@ -102,3 +102,14 @@ def test_write_outputs_writes_the_csvs_figure_and_table_and_keeps_other_machines
     assert text == suite.table_file(rows)
     assert "| lookahead | **600 (100)** | 300 (0) | 1.50 |" in text  # cheetah's lookahead is kept from run 1
     assert np.isclose(suite.read_rows(results / "suite.csv")[0]["final_mean"], 300.0)
+
+
+@pytest.mark.parametrize("task", list(suite.TASKS))
+def test_every_arm_has_a_valid_config_on_every_task(task):
+    from marl_lookahead.algos import LookaheadConfig, presets
+
+    env = suite.TASKS[task][0]
+    for name, arm in suite.ARMS.items():
+        cfg = presets(env, arm.get("algo", "happo"))
+        config = LookaheadConfig(**{**cfg["lookahead"], **arm["config"]})
+        assert config.forecast == arm["config"].get("forecast", "twin"), name

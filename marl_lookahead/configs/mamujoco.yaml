@@ -45,6 +45,8 @@ tasks:
     ppo: {clip_range: 0.05, n_epochs: 15}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, n_epochs: 15}}
   mamujoco/HalfCheetah-6x1-v0: {}
+  # HalfCheetah 3x2 (a task of the suite, benchmarks/suite.py): the file's defaults, not tuned for it
+  mamujoco/HalfCheetah-3x2-v0: {}
   mamujoco/Ant-2x4-v0: {}
   mamujoco/Ant-4x2-v0:
     ppo: {clip_range: 0.1, ent_coef: 0.0}
