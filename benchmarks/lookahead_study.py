@@ -482,6 +482,44 @@ def markdown(rows: list[dict], runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def bounds_markdown(runs: list[dict], tail: float = 0.25) -> str:
+    """Per run, how far the agents' Gaussian means lie outside the action box (the ``actions/`` logs,
+    averaged over agents): over the whole run, over its last ``tail`` of iterations and the worst iteration;
+    the same for pi~ and pi~'s own step ``lookahead/<agent>/lookahead_kl`` (KL(pi^k || pi~) on the twin
+    batch) where the run has them. Runs from before the ``actions/`` logs are left out."""
+
+    def per_iteration(it: dict, suffix: str) -> float:
+        values = [v for k, v in it.items() if k.endswith(suffix) and k.startswith(("actions/", "agent"))]
+        return float(np.mean(values)) if values else math.nan
+
+    def stats(values: list[float]) -> str:
+        values = [v for v in values if not math.isnan(v)]
+        if not values:
+            return "n/a"
+        last = values[-max(1, int(len(values) * tail)) :]
+        return f"{np.mean(values):.2f} / {np.mean(last):.2f} / {max(values):.2f}"
+
+    lines = [
+        "| env | steps | arm | seed | final return | mean outside (run / last quarter / worst) | fraction of states "
+        "| pi~'s mean outside | pi~'s KL to pi^k (twin batch) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    order = {name: i for i, name in enumerate(ARMS)}
+    for r in sorted(runs, key=lambda r: (r["env"], r["budget"], order.get(r["arm"], len(order)), r["seed"])):
+        its = r["iterations"]
+        if not any(k.startswith("actions/") for it in its for k in it):
+            continue
+        lines.append(
+            f"| {r['env'].split('/')[-1]} | {r['budget']} | {r['arm']} | {r['seed']} "
+            f"| {r['curve'][-1]['eval_return']:.0f} "
+            f"| {stats([per_iteration(it, '/mean_out_of_bounds') for it in its])} "
+            f"| {stats([per_iteration(it, '/mean_out_of_bounds_fraction') for it in its])} "
+            f"| {stats([per_iteration(it, '/lookahead_mean_out_of_bounds') for it in its])} "
+            f"| {stats([per_iteration(it, '/lookahead_kl') for it in its])} |"
+        )
+    return "\n".join(lines)
+
+
 def plot(
     curves: list[dict], path: Path, columns: int | None = None, plain: Callable[[str], bool] | None = None
 ) -> None:
@@ -554,6 +592,7 @@ def main() -> None:
     out, results = Path(args.out), Path(args.results)
     if args.summarize_only:
         print(markdown(write_outputs(out, results), finished_runs(out)))
+        print("\n" + bounds_markdown(finished_runs(out)))
         return
     commit, code = export_code(args.commit, out)
     print(f"code: {commit} ({code})", flush=True)
