@@ -24,7 +24,6 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
 from stable_baselines3.common.logger import HumanOutputFormat, Logger, make_output_format
-from tqdm.auto import tqdm
 
 from marl_lookahead.algos import state
 from marl_lookahead.algos.action_bounds import bound_logs
@@ -46,6 +45,7 @@ from marl_lookahead.algos.policies import (
     env_has_action_masks,
     shared_hyperparameters,
 )
+from marl_lookahead.algos.progress import NO_PROGRESS, TrainingProgress
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
 from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update_in_place, update_order
 from marl_lookahead.algos.utils import check_positive, timed
@@ -249,6 +249,7 @@ class Trainer:
             raise
         self.last_iteration = IterationStats()  # what the last iteration did (empty before the first)
         self.num_timesteps, self.iteration = 0, 0
+        self._progress: TrainingProgress = NO_PROGRESS  # learn's progress bar while it runs
         self.episodes: deque[tuple[float, int]] = deque(maxlen=stats_window_size)
         self.successes: deque[float] = deque(maxlen=stats_window_size)  # of episodes that report one
         self.nan_checkpoint = nan_checkpoint
@@ -306,7 +307,8 @@ class Trainer:
 
         :param callback: an SB3 ``BaseCallback`` (or list, or ``fn(locals, globals) -> bool``); its
             ``on_step`` runs once per iteration, after the update; returning False stops training.
-        :param progress_bar: show a bar with steps/s and the latest mean episode return.
+        :param progress_bar: show a bar that moves with every vector step, with steps/s, the latest mean
+            episode return and, in iterations longer than a few seconds, the phase (rollout, update, ...).
         :param log_interval: dump the logger every this many iterations.
         """
         check_positive("total_timesteps", total_timesteps, integer=True)
@@ -315,7 +317,7 @@ class Trainer:
         start_steps, start_time = self.num_timesteps, time.perf_counter()
         callback = self._init_callback(callback)
         callback.on_training_start(locals(), globals())
-        bar = tqdm(total=int(total_timesteps), unit="steps", disable=not progress_bar)
+        self._progress = bar = TrainingProgress(int(total_timesteps), enabled=progress_bar)
         try:
             while self.num_timesteps < end:
                 self._set_progress(end)
@@ -329,14 +331,13 @@ class Trainer:
                 self._record(stats, start_steps, start_time)
                 if self.iteration % log_interval == 0:
                     self.logger.dump(step=self.num_timesteps)
-                bar.update(stats.batch.size)
-                if self.episodes:
-                    bar.set_postfix(ep_rew_mean=f"{self._ep_rew_mean():.3g}")
+                bar.end_iteration(self.num_timesteps - start_steps, self._ep_rew_mean() if self.episodes else None)
                 callback.update_locals(locals())
                 if not callback.on_step():
                     break
         finally:
             bar.close()
+            self._progress = NO_PROGRESS
         callback.on_training_end()
         for model in self.models.values():
             model.num_timesteps = self.num_timesteps
@@ -366,14 +367,15 @@ class Trainer:
         only how pi~ is made (K members, their data and hyperparameters, a critic copy) and mu
         (pi^k + alpha (pi~ - pi^k), the shared order's first agent at pi^k)."""
         look = self.lookahead
-        with timed(stats.times, "model_fit"):
+        with self._progress.phase("model fit"), timed(stats.times, "model_fit"):
             stats.lookahead.update(look.fit_twin(self.iteration))
         policies = self.models
-        for _ in range(self.lookahead_config.lookahead_steps):
-            policies, update_stats, logs = look.lookahead_policies(
-                policies, self.critic, self.rng, self.on_policy_config, order, stats.times
-            )
-            stats.lookahead.update(logs)
+        with self._progress.phase("lookahead"):
+            for _ in range(self.lookahead_config.lookahead_steps):
+                policies, update_stats, logs = look.lookahead_policies(
+                    policies, self.critic, self.rng, self.on_policy_config, order, stats.times
+                )
+                stats.lookahead.update(logs)
         behaviour, logs = look.behaviour(self.models, policies, order)
         stats.lookahead.update(logs)
         return LookaheadStep(behaviour, policies, update_stats)
@@ -387,8 +389,8 @@ class Trainer:
         behaviour = self.models if lookahead is None else lookahead.behaviour
         config = self.on_policy_config if lookahead is None else self.off_policy_config
         callback.on_rollout_start()
-        with timed(stats.times, "real_rollout"):
-            batch, episodes, successes = self.collector.collect(behaviour, self.n_steps)
+        with self._progress.phase("rollout"), timed(stats.times, "real_rollout"):
+            batch, episodes, successes = self.collector.collect(behaviour, self.n_steps, on_step=self._progress.advance)
         stats.batch = batch
         self.num_timesteps += batch.size
         self.episodes.extend(episodes)
@@ -401,7 +403,7 @@ class Trainer:
         if floor:
             with timed(stats.times, "diagnostics"):  # throw-away updates on the two halves, own RNG
                 halves = diagnostics.floor_policies(self.models, self.critic, batch, config, order)
-        with timed(stats.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
+        with self._progress.phase("update"), timed(stats.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
             self.models, stats.update = update_in_place(self.models, self.critic, batch, config, self.rng, order=order)
         stats.actions.update(bound_logs(self.models, batch))
         if self.lookahead is not None:
@@ -548,16 +550,19 @@ class Trainer:
         optimizer, value-norm statistics; not for IPPO), ``rng.pt``, ``trainer.json``, the episodes in
         progress (``collector.npz``: current observations, states and episode counters;
         ``env_states.json``: each env copy's snapshot, null when the env has no ``get_env_state``)
-        and, with the learned lookahead twin, ``buffer.npz``, ``dynamics.pt`` and ``twin.pt``. Every
-        file but the SB3 zips loads without unpickling code (JSON, npz or
-        ``torch.load(weights_only=True)``); the zips hold cloudpickle: load them from trusted sources.
+        and, with the learned lookahead twin, ``buffer.npz``, ``dynamics.pt`` and ``twin.pt``. The
+        agents' settings are also written as JSON (``agents.json``), so :meth:`load` reads every file
+        without unpickling (JSON, npz or ``torch.load(weights_only=True)``; of the SB3 zips only the
+        ``.pth`` tensors).
 
         :param keep: afterwards keep only the ``keep`` newest checkpoints next to ``path`` (by name).
         """
         return state.save_trainer(self, path, keep=keep)
 
     @classmethod
-    def load(cls, path: str | os.PathLike, device: str = "cpu", **overrides: Any) -> Trainer:
+    def load(
+        cls, path: str | os.PathLike, device: str = "cpu", *, trust_pickle: bool = False, **overrides: Any
+    ) -> Trainer:
         """Rebuild a trainer from :meth:`save` so that training continues as if never interrupted.
 
         Weights, optimizers, value norm, RNG streams, counters, the lookahead's buffer and model, and
@@ -566,9 +571,12 @@ class Trainer:
 
         :param overrides: any of ``vec_backend``, ``log_dir``, ``log_formats``, ``verbose``,
             ``nan_checkpoint``, ``step_timeout``, ``on_non_finite``, ``envs_per_actor``, ``on_worker_failure``.
+        :param trust_pickle: load a checkpoint without ``agents.json`` (written by an older version) by
+            unpickling its SB3 zips, which runs any code they hold: only for checkpoints you trust.
         :raises CheckpointError: the checkpoint is partial or corrupt (its manifest does not verify).
+        :raises UnsafeCheckpointError: it has no ``agents.json`` and ``trust_pickle`` is False.
         """
-        return state.load_trainer(cls, path, device, overrides)
+        return state.load_trainer(cls, path, device, overrides, trust_pickle)
 
     def close(self) -> None:
         """Close the envs (the oracle's copies too)."""
