@@ -26,6 +26,7 @@ import torch as th
 from stable_baselines3.common.utils import ConstantSchedule
 
 from marl_lookahead.algos.critic import CentralCritic
+from marl_lookahead.algos.normalization import Normalizer
 from marl_lookahead.algos.policies import Agent, action_distribution, clone_models
 from marl_lookahead.algos.returns import ADVANTAGE_MODES
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, flatten
@@ -307,6 +308,8 @@ class Lookahead:
     :param real_batch_size: real steps per iteration (``n_envs * n_steps``), the unit of
         ``lookahead_rollouts``.
     :param real: the trainer's real collector (``model="oracle"`` starts its copies in its envs' states).
+    :param normalizer: the trainer's observation / reward normalization: the twin models raw
+        transitions, and its rollouts are normalized with these statistics for the policies (None: none).
     """
 
     def __init__(
@@ -317,6 +320,7 @@ class Lookahead:
         seed: int | None,
         real_batch_size: int | None = None,
         real: RolloutCollector | None = None,
+        normalizer: Normalizer | None = None,
     ) -> None:
         self.config = config
         self.n_rollouts = config.model_rollouts  # model trajectories per twin batch
@@ -334,9 +338,11 @@ class Lookahead:
         elif config.model == "oracle":
             if real is None:
                 raise ValueError("model='oracle' needs the real collector (real=) to copy its envs' states")
-            self.twin = OracleTwin(env_id, env_kwargs, base_seed, self.n_rollouts, config.model_horizon, real)
+            self.twin = OracleTwin(
+                env_id, env_kwargs, base_seed, self.n_rollouts, config.model_horizon, real, normalizer
+            )
         else:
-            self.twin = LearnedTwin(env_id, env_kwargs, base_seed, self.n_rollouts, config)
+            self.twin = LearnedTwin(env_id, env_kwargs, base_seed, self.n_rollouts, config, normalizer)
 
     @property
     def _memory(self) -> Twin | LastStep:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch as th
@@ -14,6 +15,9 @@ from marl_lookahead.algos.batched import BatchedActors
 from marl_lookahead.algos.policies import Agent, action_distribution, draw_actions
 from marl_lookahead.envs.contract import VectorEnv
 from marl_lookahead.envs.vector import make_vec
+
+if TYPE_CHECKING:
+    from marl_lookahead.algos.normalization import Normalizer
 
 
 @dataclass
@@ -48,6 +52,9 @@ class RolloutBatch:
     :param truncated: ``(T, n)`` bool, the episode was cut by a time limit (bootstrap from next_state).
     :param valid: ``(T, n)`` bool, False where the env returned NaN/inf and was reset
         (``on_non_finite="reset"``): such steps are left out of training; None: all True.
+    :param raw: the same steps as the env gave them, when this batch holds what the networks see
+        (normalized observations, states and rewards, :class:`~marl_lookahead.algos.normalization.Normalizer`);
+        None: this batch is the env's own.
     """
 
     agents: dict[str, AgentBatch]
@@ -57,10 +64,16 @@ class RolloutBatch:
     terminated: np.ndarray
     truncated: np.ndarray
     valid: np.ndarray | None = None
+    raw: RolloutBatch | None = None
 
     def __post_init__(self) -> None:
         if self.valid is None:
             self.valid = np.ones(self.reward.shape, dtype=bool)
+
+    @property
+    def env_batch(self) -> RolloutBatch:
+        """The steps as the env gave them (``raw``, or this batch itself)."""
+        return self if self.raw is None else self.raw
 
     @property
     def n_steps(self) -> int:
@@ -130,11 +143,16 @@ class RolloutCollector:
     batch and the episodes they cut short are not reported; so are the lost steps of restarted env
     actors (``info["worker_restarted"]``). ``batched_actors=True`` samples with :class:`BatchedActors`
     (one forward pass per group of same-shaped actors; equal to the per-agent path up to float32
-    rounding, not bit for bit).
+    rounding, not bit for bit). With a ``normalizer`` the policies act on normalized observations and
+    :meth:`collect` returns the normalized batch (the env's own as its ``raw``); the collector keeps
+    the env's raw observations and never changes the normalizer's statistics.
     """
 
-    def __init__(self, vec_env: VectorEnv, seed: int | None = None, batched_actors: bool = False) -> None:
-        self.vec_env, self.batched_actors = vec_env, bool(batched_actors)
+    def __init__(
+        self, vec_env: VectorEnv, seed: int | None = None, batched_actors: bool = False,
+        normalizer: Normalizer | None = None,
+    ) -> None:  # fmt: skip
+        self.vec_env, self.batched_actors, self.normalizer = vec_env, bool(batched_actors), normalizer
         self.reset(seed)
 
     def reset(self, seed: int | None = None) -> None:
@@ -178,7 +196,8 @@ class RolloutCollector:
         steps, episodes, successes = [], [], []
         sample = action_sampler(behaviour, self.batched_actors)  # stacks the current weights once
         for _ in range(n_steps):
-            actions, log_prob = sample(self.obs, masks=self.masks)
+            seen = self.obs if self.normalizer is None else self.normalizer.obs(self.obs)
+            actions, log_prob = sample(seen, masks=self.masks)
             obs, reward, terminated, truncated, info = self.vec_env.step(env_actions(behaviour, actions))
             valid = ~info["non_finite"] if drop_non_finite else np.ones(len(reward), dtype=bool)
             if "worker_restarted" in info:  # a restarted env actor's lost step (backend="ray")
@@ -224,6 +243,8 @@ class RolloutCollector:
             truncated=stack("truncated").astype(bool),
             valid=stack("valid"),
         )
+        if self.normalizer is not None:
+            batch = self.normalizer.batch(batch)
         return batch, episodes, successes
 
 
@@ -235,6 +256,7 @@ def evaluate_policies(
     seed: int | None = None,
     max_envs: int = 16,
     batched_actors: bool = False,
+    normalizer: Normalizer | None = None,
     **env_kwargs,
 ) -> dict[str, object]:
     """Play ``n_episodes`` full episodes (at most ``max_envs`` at once) and report their returns.
@@ -242,8 +264,8 @@ def evaluate_policies(
     Episode ``k`` runs in an env seeded with ``seed + k``. Global torch RNG state is left untouched. Every
     batch has the same number of env copies (a jitted native vector env compiles once); the copies of the
     last batch beyond ``n_episodes`` are not counted.
-    Actions are chosen under the env's action masks where it gives them; ``batched_actors`` as in
-    :class:`RolloutCollector`.
+    Actions are chosen under the env's action masks where it gives them; ``batched_actors`` and
+    ``normalizer`` (the policies see its normalized observations) as in :class:`RolloutCollector`.
 
     :return: ``{"mean_return", "std_return", "returns", "mean_length", "lengths"}``, plus
         ``"success_rate"`` (over the episodes that report one) when the env reports success.
@@ -264,7 +286,8 @@ def evaluate_policies(
                 running = np.arange(n) < counted  # only each counted env's first episode counts
                 while running.any():
                     masks = info.get("action_masks")
-                    actions, _ = sample(obs, deterministic=deterministic, masks=masks)
+                    seen = obs if normalizer is None else normalizer.obs(obs)
+                    actions, _ = sample(seen, deterministic=deterministic, masks=masks)
                     obs, reward, _, _, info = vec_env.step(env_actions(models, actions))
                     total += np.where(running, reward, 0.0)
                     length += running

@@ -9,7 +9,9 @@ value, :meth:`Trainer.save` and :meth:`Trainer.load` are loops over that one lis
 
 A checkpoint directory holds ``<agent>.zip`` per agent (plain SB3), ``critic.pt``, ``rng.pt``,
 ``trainer.json`` (config and counters), ``collector.npz`` and ``env_states.json`` (the episodes in
-progress) and, with the learned lookahead twin, ``buffer.npz``, ``dynamics.pt`` and ``twin.pt``.
+progress), with the learned lookahead twin ``buffer.npz``, ``dynamics.pt`` and ``twin.pt`` and, with
+normalization, ``normalizer.npz`` (its statistics) and ``policies.pt`` (the policies' own weights, on
+normalized observations: the zips have the normalization folded in and act on raw observations).
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ CHECKPOINT_VERSION = 1
 AGENT_CLASSES = {"PPO": PPO, "MaskablePPO": MaskablePPO}
 CONFIG_FILE, RNG_FILE, CRITIC_FILE = "trainer.json", "rng.pt", "critic.pt"
 COLLECTOR_FILE, ENV_STATES_FILE = "collector.npz", "env_states.json"
+NORMALIZER_FILE, POLICIES_FILE = "normalizer.npz", "policies.pt"
 LOADABLE_OVERRIDES = (
     "vec_backend", "log_dir", "log_formats", "verbose", "nan_checkpoint", "step_timeout", "on_non_finite",
     "envs_per_actor", "on_worker_failure",
@@ -77,6 +80,8 @@ def trainer_parts(trainer: Trainer) -> list[Part]:
             write=lambda folder: th.save(critic.checkpoint(), folder / CRITIC_FILE),
             read=lambda folder: critic.restore(th.load(folder / CRITIC_FILE, weights_only=True)),
         ))  # fmt: skip
+    if trainer.normalizer is not None:
+        parts.append(_normalizer(trainer))
     if trainer.lookahead is not None:
         look = trainer.lookahead
         parts.append(Part("lookahead", look.state_dict, look.load_state_dict, write=look.write, read=look.read))
@@ -94,11 +99,37 @@ def _policies(trainer: Trainer) -> Part:
             trainer.models[agent].policy.optimizer.load_state_dict(optimizer)
 
     def write(folder: Path) -> None:
+        normalizer = trainer.normalizer
         for agent, model in trainer.models.items():
             model.num_timesteps = trainer.num_timesteps
-            model.save(folder / f"{agent}.zip")
+            exported = model if normalizer is None or not normalizer.observations else normalizer.folded(agent, model)
+            exported.save(folder / f"{agent}.zip")
 
     return Part("policies", state_dict, load_state_dict, write=write)
+
+
+def _normalizer(trainer: Trainer) -> Part:
+    """The normalization statistics (``normalizer.npz``) and, as the zips hold the policies with the
+    normalization folded in, the policies' own weights (``policies.pt``), read back over the zips'."""
+    normalizer = trainer.normalizer
+
+    def write(folder: Path) -> None:
+        np.savez(folder / NORMALIZER_FILE, **normalizer.state_dict())
+        if normalizer.observations:
+            th.save({agent: m.policy.state_dict() for agent, m in trainer.models.items()}, folder / POLICIES_FILE)
+
+    def read(folder: Path) -> None:
+        names = (NORMALIZER_FILE,) + ((POLICIES_FILE,) if normalizer.observations else ())
+        missing = [name for name in names if not (folder / name).is_file()]
+        if missing:
+            raise FileNotFoundError(f"checkpoint {folder} is incomplete: missing {missing} (normalization is on)")
+        with np.load(folder / NORMALIZER_FILE, allow_pickle=False) as arrays:
+            normalizer.load_state_dict(dict(arrays))
+        if normalizer.observations:
+            for agent, weights in th.load(folder / POLICIES_FILE, weights_only=True).items():
+                trainer.models[agent].policy.load_state_dict(weights)
+
+    return Part("normalizer", normalizer.state_dict, normalizer.load_state_dict, write=write, read=read)
 
 
 def _counters(trainer: Trainer) -> Part:

@@ -37,6 +37,7 @@ from marl_lookahead.algos.lookahead import (
     shared_distributions,
     update_logs,
 )
+from marl_lookahead.algos.normalization import Normalizer, make_normalizer
 from marl_lookahead.algos.policies import (
     Agent,
     agent_models,
@@ -146,6 +147,15 @@ class Trainer:
         group of agents whose actor networks have the same shapes (:class:`BatchedActors`; the agents'
         SB3 policies stay the source of truth, re-stacked every rollout). Off by default: it equals the
         per-agent path only up to float32 rounding (``baddbmm`` vs ``addmm``), not bit for bit.
+    :param normalize_observations: the policies and the critic see each agent's observation and the
+        global state as ``clip((x - mean) / sqrt(var + 1e-8), +-clip_observations)`` with running
+        statistics of the real transitions (:mod:`~marl_lookahead.algos.normalization`; the lookahead's
+        twin models raw ones). The SB3 zips of :meth:`save` have the map folded into their first layers
+        and act on raw observations. Box observations and ``MlpPolicy`` agents only.
+    :param normalize_reward: the update sees rewards divided by the running std of each env copy's
+        discounted return (``gamma``), clipped to ``+-clip_reward`` (VecNormalize's ``norm_reward``).
+    :param clip_observations: bound of the normalized observations and states (> 0).
+    :param clip_reward: bound of the scaled rewards (> 0).
     """
 
     def __init__(
@@ -175,6 +185,10 @@ class Trainer:
         nan_checkpoint: str | None = None,
         device: str = "cpu",
         batched_actors: bool = False,
+        normalize_observations: bool = False,
+        normalize_reward: bool = False,
+        clip_observations: float = 10.0,
+        clip_reward: float = 10.0,
     ) -> None:
         if not isinstance(env, str):
             raise TypeError(f"env must be a registered env id (str), got {type(env).__name__}")
@@ -215,10 +229,18 @@ class Trainer:
             self.on_policy_config = UpdateConfig(algo, shared["gamma"], shared["gae_lambda"], self.fixed_order)
             self.critic_from_agents: dict[str, int] = {}  # critic fields defaulted to the agents' values
             self.critic = None if algo == "ippo" else self._build_critic(critic_kwargs or {}, device)
+            self.normalizer: Normalizer | None = make_normalizer(
+                self.models, None if self.critic is None else self.critic.config["state_dim"], self.n_envs,
+                shared["gamma"], observations=normalize_observations, reward=normalize_reward,
+                clip_observations=clip_observations, clip_reward=clip_reward,
+            )  # fmt: skip
             self.log_dir, self.log_formats, self.verbose = log_dir, tuple(log_formats), verbose
             self.logger = self._make_logger()
             self.batched_actors = bool(batched_actors)
-            self.collector = RolloutCollector(self.vec_env, seed=seed, batched_actors=self.batched_actors)
+            self.clip_observations, self.clip_reward = clip_observations, clip_reward
+            self.collector = RolloutCollector(
+                self.vec_env, seed=seed, batched_actors=self.batched_actors, normalizer=self.normalizer
+            )
             self.lookahead: Lookahead | None = None
             self.diagnostics: Diagnostics | None = None  # step diagnostics and the noise floor
             if self.lookahead_config is not None:
@@ -226,7 +248,7 @@ class Trainer:
                 if self.lookahead_config.lookahead_steps > 0:
                     self.lookahead = Lookahead(
                         self.lookahead_config, env, self.env_kwargs, seed, self.n_envs * self.n_steps,
-                        real=self.collector,
+                        real=self.collector, normalizer=self.normalizer,
                     )  # fmt: skip
                     # psi(mu, pi^k) with mu = pi~: the real update of a lookahead iteration
                     self.off_policy_config = self.lookahead_config.off_policy_config(self.on_policy_config)
@@ -392,7 +414,9 @@ class Trainer:
         with timed(stats.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
             self.models, stats.update = update_in_place(self.models, self.critic, batch, config, self.rng, order=order)
         if self.lookahead is not None:
-            stats.lookahead.update(self.lookahead.add(batch, self.models))
+            stats.lookahead.update(self.lookahead.add(batch.env_batch, self.models))
+        if self.normalizer is not None:  # the next iteration's statistics
+            self.normalizer.update(batch.env_batch)
         if lookahead is not None:
             stats.lookahead.update(update_logs(lookahead.update, stats.update))
             # one forward pass per distinct model: mu is pi~ itself for every agent at alpha = 1
@@ -453,6 +477,9 @@ class Trainer:
         elapsed = max(time.perf_counter() - start_time, 1e-9)
         if getattr(self.vec_env, "backend", None) == "ray":  # env actors restarted so far (lost steps left out)
             log("rollout/worker_restarts", self.vec_env.worker_restarts)
+        if self.normalizer is not None:  # normalized entries at the clip bound (export's fold not exact there)
+            for key, value in self.normalizer.clip_logs(batch).items():
+                log(f"rollout/{key}", value)
         if self.on_non_finite == "reset":  # env copies reset in this rollout for NaN/inf numbers
             log("rollout/non_finite_resets", int((~batch.valid).sum()))
         log("time/fps", int((self.num_timesteps - start_steps) / elapsed))
@@ -490,6 +517,7 @@ class Trainer:
             deterministic,
             seed,
             batched_actors=self.batched_actors,
+            normalizer=self.normalizer,
             **self.env_kwargs,
         )
 
@@ -520,6 +548,10 @@ class Trainer:
             stats_window_size=self.stats_window_size,
             nan_checkpoint=self.nan_checkpoint,
             batched_actors=self.batched_actors,
+            normalize_observations=self.normalizer is not None and self.normalizer.observations,
+            normalize_reward=self.normalizer is not None and self.normalizer.reward,
+            clip_observations=self.clip_observations,
+            clip_reward=self.clip_reward,
         )
 
     def save(self, path: str | os.PathLike, keep: int | None = None) -> Path:

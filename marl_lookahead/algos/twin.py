@@ -22,6 +22,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 import torch as th
 
+from marl_lookahead.algos.normalization import Normalizer
 from marl_lookahead.algos.policies import Agent, env_has_action_masks
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, env_actions, flatten
 from marl_lookahead.envs.vector import make_vec
@@ -80,12 +81,16 @@ class LearnedTwin:
         classifier (``seed + 2``).
     :param n_rollouts: model trajectories per rollout.
     :param config: the :class:`~marl_lookahead.algos.LookaheadConfig` (buffer, model and fit settings).
+    :param normalizer: what the policies see of the model's raw transitions (None: them as they are).
     """
 
-    def __init__(self, env_id: str, env_kwargs: dict[str, Any], seed: int, n_rollouts: int, config: Any) -> None:
+    def __init__(
+        self, env_id: str, env_kwargs: dict[str, Any], seed: int, n_rollouts: int, config: Any,
+        normalizer: Normalizer | None = None,
+    ) -> None:  # fmt: skip
         from marl_lookahead.envs.registry import make
 
-        self.config = config
+        self.config, self.normalizer = config, normalizer
         template = make(env_id, **env_kwargs)
         masked = env_has_action_masks(template)
         self.buffer = ReplayBuffer.for_env(template, config.buffer_size, masks=masked)
@@ -132,7 +137,7 @@ class LearnedTwin:
     def rollout(self, policies: Mapping[str, Agent], rng: np.random.Generator) -> tuple[RolloutBatch, Logs]:
         """From buffer states (``rng`` is not used: the model env has its own generator)."""
         if self.collector is None:
-            self.collector = RolloutCollector(_NumpyTwin(self.model_env))
+            self.collector = RolloutCollector(_NumpyTwin(self.model_env), normalizer=self.normalizer)
         else:
             self.collector.reset()
         counts = dict(self.model_env.counts)
@@ -141,7 +146,7 @@ class LearnedTwin:
         done = {key: self.model_env.counts[key] - counts[key] for key in keys}
         trajectories = max(1, done["episodes"])
         return batch, dict(
-            model_reward_mean=float(batch.reward.mean()),
+            model_reward_mean=float(batch.env_batch.reward.mean()),
             model_disagreement=float(np.mean(self.collector.vec_env.disagreement)),
             cut_by_disagreement_fraction=done["cut_by_disagreement"] / trajectories,
             non_finite_fraction=done["non_finite"] / trajectories,
@@ -226,14 +231,16 @@ class OracleTwin:
     :param n_rollouts: env copies (trajectories per rollout).
     :param horizon: steps per rollout.
     :param real: the trainer's real collector, whose envs' states the copies start from.
+    :param normalizer: what the policies see of the copies' transitions (None: them as they are).
     """
 
     def __init__(
         self, env_id: str, env_kwargs: dict[str, Any], seed: int, n_rollouts: int, horizon: int,
-        real: RolloutCollector,
+        real: RolloutCollector, normalizer: Normalizer | None = None,
     ) -> None:  # fmt: skip
         self.horizon, self.real = horizon, real
-        self.collector = RolloutCollector(make_vec(env_id, n_rollouts, seed=seed + 1, **env_kwargs))
+        vec_env = make_vec(env_id, n_rollouts, seed=seed + 1, **env_kwargs)
+        self.collector = RolloutCollector(vec_env, normalizer=normalizer)
         self._warned = False
 
     def has_data(self) -> bool:
@@ -250,7 +257,7 @@ class OracleTwin:
         """From the real envs' current states (cycled), when they can be copied; else fresh episodes."""
         self._start(int(rng.integers(2**31)))
         batch, _, _ = self.collector.collect(policies, self.horizon)
-        return batch, {"model_reward_mean": float(batch.reward.mean())}
+        return batch, {"model_reward_mean": float(batch.env_batch.reward.mean())}
 
     def _start(self, seed: int) -> None:
         """Reset the copies, then put them in the real envs' current states (cycled)."""
