@@ -15,7 +15,8 @@ Every run uses the code of one git commit (``--commit``, default HEAD), exported
 into ``<out>/code/<commit>/`` and put first on the worker's ``sys.path``: uncommitted edits in the
 working tree never leak into a run, and each run records its commit(s).
 
-An arm is ``{"lookahead": bool, "regime": preset regime ("harl", "grl2"), "config": LookaheadConfig overrides}``;
+An arm is ``{"lookahead": bool, "regime": preset regime ("harl", "grl2"), "config": LookaheadConfig overrides}``
+(optionally ``"ppo"``: agent settings, ``"trainer"``: Trainer arguments, over the preset's);
 ``--extra-arms`` JSON adds arms (e.g. the best combination). Every run, plain HAPPO included, runs the
 noise-floor diagnostics every ``--diagnostic-every`` iterations (plain HAPPO: ``lookahead_steps=0``,
 which trains exactly as plain HAPPO and only adds the diagnostics).
@@ -50,6 +51,8 @@ from learning import mean_and_stderr, write_csv  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PLAIN = {"lookahead_steps": 0}
+NORM_OBS = {"normalize_observations": True}
+NORM_BOTH = {"normalize_observations": True, "normalize_reward": True}
 ARMS: dict[str, dict] = {
     "happo": {"lookahead": False, "regime": "harl", "config": {}},
     "lookahead": {"lookahead": True, "regime": "harl", "config": {}},
@@ -110,6 +113,11 @@ ARMS: dict[str, dict] = {
     # plain HAPPO with a smaller step (actors' clip 0.2 -> 0.1): does a more conservative on-policy update give
     # what the off-policy corrected update from a perturbed behaviour gives?
     "happo-grl2-clip-0.1": {"lookahead": False, "regime": "grl2", "config": {}, "ppo": {"clip_range": 0.1}},
+    # running observation / state normalization (VecNormalize-style), and with return-based reward scaling
+    "happo-norm-obs": {"lookahead": False, "regime": "harl", "config": {}, "trainer": NORM_OBS},
+    "happo-norm-obs-reward": {"lookahead": False, "regime": "harl", "config": {}, "trainer": NORM_BOTH},
+    "happo-grl2-norm-obs": {"lookahead": False, "regime": "grl2", "config": {}, "trainer": NORM_OBS},
+    "happo-grl2-norm-obs-reward": {"lookahead": False, "regime": "grl2", "config": {}, "trainer": NORM_BOTH},
 }  # fmt: skip
 COLUMNS = (
     "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain",
@@ -181,6 +189,7 @@ def build_trainer(arm: dict, env: str, seed: int, diagnostic_every: int):
         regime = None  # a snapshot before 932d710: HARL's values were every task's own preset, unnamed
     cfg = presets(env, "happo", regime=regime)
     cfg["ppo"].update(arm.get("ppo", {}))  # an arm may also override the agents' PPO settings
+    cfg["trainer"].update(arm.get("trainer", {}))  # ... and Trainer arguments
     lookahead = {**cfg["lookahead"], **arm["config"], "diagnostic_every": diagnostic_every}
     if not arm["lookahead"]:
         lookahead.update(PLAIN)
