@@ -206,10 +206,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
             print(f"{k:>7}  {ret:>10.2f}  {length:>6}")
         print(f"mean return {result['mean_return']:.2f} +- {result['std_return']:.2f} (std)")
         if args.video:
+            from marl_lookahead.algos.normalization import raw_observation_models
             from marl_lookahead.video import record_episode
 
             video = record_episode(
-                trainer.models,
+                raw_observation_models(trainer.models, trainer.normalizer),
                 trainer.env_id,
                 args.video,
                 deterministic=args.deterministic,

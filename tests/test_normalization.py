@@ -97,6 +97,21 @@ def test_resume_with_normalization_equals_uninterrupted_training(tmp_path):
         assert_same_state(normalizer_state(resumed), expected_stats)
 
 
+def test_resume_with_normalization_and_a_learned_twin_equals_uninterrupted_training(tmp_path):
+    env = "toy/TwoVariable-v0"
+    kwargs = dict(lookahead=LookaheadConfig.for_env(env), **NORM)
+    with toy_trainer(env, "happo", **kwargs) as one_run:
+        one_run.learn(6 * one_run.n_envs)
+        expected, expected_stats = state_of(one_run), normalizer_state(one_run)
+    with toy_trainer(env, "happo", **kwargs) as first:
+        first.learn(3 * first.n_envs)
+        path = first.save(tmp_path / "ckpt")
+    with Trainer.load(path, verbose=0) as resumed:
+        resumed.learn(3 * resumed.n_envs)
+        assert_same_state(state_of(resumed), expected)
+        assert_same_state(normalizer_state(resumed), expected_stats)
+
+
 def test_checkpoints_without_normalization_settings_still_load(tmp_path):
     with hetero_trainer("mappo") as first:
         first.learn(16)

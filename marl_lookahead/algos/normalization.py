@@ -252,6 +252,14 @@ def input_layers(model: Agent) -> list[th.nn.Linear]:
     return layers
 
 
+def raw_observation_models(models: Mapping[str, Agent], normalizer: Normalizer | None) -> dict[str, Agent]:
+    """Models that act on the env's raw observations: ``models`` themselves without observation
+    normalization, else :meth:`Normalizer.folded` copies (what :meth:`Trainer.save` writes as zips)."""
+    if normalizer is None or not normalizer.observations:
+        return dict(models)
+    return {agent: normalizer.folded(agent, model) for agent, model in models.items()}
+
+
 def make_normalizer(
     models: Mapping[str, Agent], state_dim: int | None, n_envs: int, gamma: float, **options: Any
 ) -> Normalizer | None:
@@ -273,4 +281,4 @@ def make_normalizer(
     return normalizer
 
 
-__all__ = ["Normalizer", "RunningMeanStd", "input_layers", "make_normalizer"]
+__all__ = ["Normalizer", "RunningMeanStd", "input_layers", "make_normalizer", "raw_observation_models"]

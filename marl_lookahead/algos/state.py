@@ -31,6 +31,7 @@ import torch as th
 from sb3_contrib import MaskablePPO
 from stable_baselines3 import PPO
 
+from marl_lookahead.algos.normalization import raw_observation_models
 from marl_lookahead.algos.update import NonFiniteError
 from marl_lookahead.algos.utils import from_json, to_json
 from marl_lookahead.checkpoint import verify_checkpoint, write_checkpoint
@@ -99,11 +100,10 @@ def _policies(trainer: Trainer) -> Part:
             trainer.models[agent].policy.optimizer.load_state_dict(optimizer)
 
     def write(folder: Path) -> None:
-        normalizer = trainer.normalizer
-        for agent, model in trainer.models.items():
+        for model in trainer.models.values():
             model.num_timesteps = trainer.num_timesteps
-            exported = model if normalizer is None or not normalizer.observations else normalizer.folded(agent, model)
-            exported.save(folder / f"{agent}.zip")
+        for agent, model in raw_observation_models(trainer.models, trainer.normalizer).items():
+            model.save(folder / f"{agent}.zip")
 
     return Part("policies", state_dict, load_state_dict, write=write)
 
