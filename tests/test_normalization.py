@@ -1,6 +1,7 @@
 """Observation normalization and reward scaling in the Trainer: the running statistics, where they are
 applied and fitted, checkpoints, and SB3 zips that act on raw observations."""
 
+import csv
 import json
 import os
 import shutil
@@ -191,6 +192,19 @@ def test_the_twin_models_raw_transitions_and_its_rollouts_are_normalized(monkeyp
         np.testing.assert_array_equal(buffer.state[-real.size :], flatten(real.state))
         # fitted on the real steps only (4 iterations), never on the twin's rollouts
         assert normalizer.state_rms.count == pytest.approx(1e-4 + trainer.num_timesteps)
+
+
+def test_the_fraction_of_clipped_entries_is_logged(tmp_path):
+    kwargs = dict(normalize_observations=True, clip_observations=0.5, log_dir=str(tmp_path), log_formats=("csv",))
+    with hetero_trainer("happo", **kwargs) as trainer:
+        trainer.learn(32)
+        batch = trainer.last_iteration.batch
+    with open(tmp_path / "progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    obs = np.concatenate([np.abs(part.obs).reshape(-1) for part in batch.agents.values()])
+    assert float(rows[-1]["rollout/obs_clip_fraction"]) == pytest.approx((obs >= 0.5).mean())
+    assert float(rows[-1]["rollout/state_clip_fraction"]) == pytest.approx((np.abs(batch.state) >= 0.5).mean())
+    assert 0 < float(rows[-1]["rollout/obs_clip_fraction"]) < 1
 
 
 def test_evaluation_sees_normalized_observations():

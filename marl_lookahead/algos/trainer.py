@@ -60,7 +60,8 @@ LOG_FORMATS = ("stdout", "csv", "tensorboard", "json", "log")
 class IterationStats:
     """What one iteration did: returned by :meth:`Trainer._iteration`, logged by :meth:`Trainer._record`.
 
-    :param batch: the real rollout (sampled by mu).
+    :param batch: the real rollout (sampled by mu) as the update saw it (normalized, the env's own as
+        ``batch.raw``, with ``normalize_observations`` / ``normalize_reward``).
     :param update: the stats of the real update psi(mu, pi^k).
     :param lookahead: ``lookahead/`` values of the lookahead (twin fit and rollout, scale, buffer,
         kl_gain, ...), in the order they were measured.
