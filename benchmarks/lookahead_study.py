@@ -53,6 +53,8 @@ from learning import mean_and_stderr, write_csv  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PLAIN = {"lookahead_steps": 0}
+NORM_OBS = {"normalize_observations": True}
+NORM_BOTH = {"normalize_observations": True, "normalize_reward": True}
 ARMS: dict[str, dict] = {
     "happo": {"lookahead": False, "regime": "harl", "config": {}},
     "lookahead": {"lookahead": True, "regime": "harl", "config": {}},
@@ -113,7 +115,7 @@ ARMS: dict[str, dict] = {
     # plain HAPPO with a smaller step (actors' clip 0.2 -> 0.1): does a more conservative on-policy update give
     # what the off-policy corrected update from a perturbed behaviour gives?
     "happo-grl2-clip-0.1": {"lookahead": False, "regime": "grl2", "config": {}, "ppo": {"clip_range": 0.1}},
-    # actions that stay in the box (issue 21 item 2, Walker2d 2x3 where the means drifted to 10-19 outside):
+    # actions that stay in the box (Walker2d 2x3 where the means drifted to 10-19 outside):
     # the actor-loss penalty on out-of-bound means (coefficient 1), pi~'s trust region (the lookahead epochs
     # stop early past an estimated KL(pi^k || pi~) of 1.5 x 0.05 on a minibatch), and both
     "happo-grl2-bound": {"lookahead": False, "regime": "grl2", "config": {}, "trainer": {"mean_bound_coef": 1.0}},
@@ -132,6 +134,11 @@ ARMS: dict[str, dict] = {
     "grl2-random-direction": {"lookahead": True, "regime": "grl2", "config": {
         "forecast": "random_direction", "lookahead_epochs": None,
     }},
+    # running observation / state normalization (VecNormalize-style), and with return-based reward scaling
+    "happo-norm-obs": {"lookahead": False, "regime": "harl", "config": {}, "trainer": NORM_OBS},
+    "happo-norm-obs-reward": {"lookahead": False, "regime": "harl", "config": {}, "trainer": NORM_BOTH},
+    "happo-grl2-norm-obs": {"lookahead": False, "regime": "grl2", "config": {}, "trainer": NORM_OBS},
+    "happo-grl2-norm-obs-reward": {"lookahead": False, "regime": "grl2", "config": {}, "trainer": NORM_BOTH},
 }  # fmt: skip
 COLUMNS = (
     "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain",
