@@ -23,9 +23,9 @@ LAYERS: list[tuple[str, ...]] = [
     ("model",),
     ("algos",),
     ("video", "figure3", "pretrained"),
-    ("runs",),
+    ("run_folder", "run_checks", "runs"),
     ("sweep", "demo"),
-    ("cli",),
+    ("cli", "cli_errors"),
     ("__main__",),
 ]
 
