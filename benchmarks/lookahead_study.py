@@ -15,7 +15,9 @@ Every run uses the code of one git commit (``--commit``, default HEAD), exported
 into ``<out>/code/<commit>/`` and put first on the worker's ``sys.path``: uncommitted edits in the
 working tree never leak into a run, and each run records its commit(s).
 
-An arm is ``{"lookahead": bool, "regime": preset regime ("harl", "grl2"), "config": LookaheadConfig overrides}``;
+An arm is ``{"lookahead": bool, "regime": preset regime ("harl", "grl2"), "config": LookaheadConfig overrides}``,
+optionally with ``"algo"`` (default ``"happo"``), ``"ppo"`` (agent_models overrides) and ``"trainer"`` (Trainer
+overrides, e.g. ``mean_bound_coef``);
 ``--extra-arms`` JSON adds arms (e.g. the best combination). Every run, plain HAPPO included, runs the
 noise-floor diagnostics every ``--diagnostic-every`` iterations (plain HAPPO: ``lookahead_steps=0``,
 which trains exactly as plain HAPPO and only adds the diagnostics).
@@ -40,6 +42,7 @@ import subprocess
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
@@ -50,6 +53,8 @@ from learning import mean_and_stderr, write_csv  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PLAIN = {"lookahead_steps": 0}
+NORM_OBS = {"normalize_observations": True}
+NORM_BOTH = {"normalize_observations": True, "normalize_reward": True}
 ARMS: dict[str, dict] = {
     "happo": {"lookahead": False, "regime": "harl", "config": {}},
     "lookahead": {"lookahead": True, "regime": "harl", "config": {}},
@@ -110,6 +115,30 @@ ARMS: dict[str, dict] = {
     # plain HAPPO with a smaller step (actors' clip 0.2 -> 0.1): does a more conservative on-policy update give
     # what the off-policy corrected update from a perturbed behaviour gives?
     "happo-grl2-clip-0.1": {"lookahead": False, "regime": "grl2", "config": {}, "ppo": {"clip_range": 0.1}},
+    # actions that stay in the box (Walker2d 2x3 where the means drifted to 10-19 outside):
+    # the actor-loss penalty on out-of-bound means (coefficient 1), pi~'s trust region (the lookahead epochs
+    # stop early past an estimated KL(pi^k || pi~) of 1.5 x 0.05 on a minibatch), and both
+    "happo-grl2-bound": {"lookahead": False, "regime": "grl2", "config": {}, "trainer": {"mean_bound_coef": 1.0}},
+    "lookahead-grl2-400-bound": {
+        "lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400}, "trainer": {"mean_bound_coef": 1.0},
+    },
+    "lookahead-grl2-400-tr": {
+        "lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400, "lookahead_target_kl": 0.05},
+    },
+    "lookahead-grl2-400-bound-tr": {
+        "lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400, "lookahead_target_kl": 0.05},
+        "trainer": {"mean_bound_coef": 1.0},
+    },
+    # the random-direction control: mu = pi^k + a step of the last real step's norm in a random direction of
+    # each agent's actor parameters (no twin): "any perturbation" against "the previous policy" and "pi~"
+    "grl2-random-direction": {"lookahead": True, "regime": "grl2", "config": {
+        "forecast": "random_direction", "lookahead_epochs": None,
+    }},
+    # running observation / state normalization (VecNormalize-style), and with return-based reward scaling
+    "happo-norm-obs": {"lookahead": False, "regime": "harl", "config": {}, "trainer": NORM_OBS},
+    "happo-norm-obs-reward": {"lookahead": False, "regime": "harl", "config": {}, "trainer": NORM_BOTH},
+    "happo-grl2-norm-obs": {"lookahead": False, "regime": "grl2", "config": {}, "trainer": NORM_OBS},
+    "happo-grl2-norm-obs-reward": {"lookahead": False, "regime": "grl2", "config": {}, "trainer": NORM_BOTH},
 }  # fmt: skip
 COLUMNS = (
     "env", "arm", "steps", "seeds", "final_mean", "final_se", "auc_mean", "auc_se", "kl_gain",
@@ -156,6 +185,8 @@ def missing_fields(arm: dict, code: Path) -> list[str]:
         "arm = json.loads(sys.argv[2]); miss = [k for k in arm['config'] if k not in names];"
         "miss += [] if arm['regime'] in (None, 'harl') or 'regime' in presets.__code__.co_varnames else ['regime'];"
         "miss += [] if 'diagnostic_every' in names else ['diagnostic_every'];"
+        "import inspect; from marl_lookahead.algos import Trainer;"
+        "miss += [k for k in arm.get('trainer', {}) if k not in inspect.signature(Trainer).parameters];"
         "print(json.dumps(miss))"
     )
     result = subprocess.run(
@@ -176,11 +207,12 @@ def build_trainer(arm: dict, env: str, seed: int, diagnostic_every: int):
 
     from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, presets
 
-    regime = regime_of(arm)
+    regime = None if arm["regime"] == "default" else regime_of(arm)  # "default": the task's own regime
     if regime == "harl" and not hasattr(importlib.import_module("marl_lookahead.algos.presets"), "preset_regimes"):
         regime = None  # a snapshot before 932d710: HARL's values were every task's own preset, unnamed
-    cfg = presets(env, "happo", regime=regime)
+    cfg = presets(env, arm.get("algo", "happo"), regime=regime)
     cfg["ppo"].update(arm.get("ppo", {}))  # an arm may also override the agents' PPO settings
+    cfg["trainer"].update(arm.get("trainer", {}))  # and the Trainer's
     lookahead = {**cfg["lookahead"], **arm["config"], "diagnostic_every": diagnostic_every}
     if not arm["lookahead"]:
         lookahead.update(PLAIN)
@@ -235,7 +267,8 @@ def run_one(
         def _on_step(self) -> bool:
             times = {f"time_{k}": v for k, v in trainer.times.items()}
             logs = iteration_logs(trainer)
-            progress["iterations"].append({"steps": trainer.num_timesteps, **logs, **times})
+            actions = {f"actions/{k}": v for k, v in getattr(trainer.last_iteration, "actions", {}).items()}
+            progress["iterations"].append({"steps": trainer.num_timesteps, **logs, **actions, **times})
             return True
 
     iteration = trainer.n_envs * trainer.n_steps
@@ -297,13 +330,18 @@ def groups(runs: list[dict]) -> dict[tuple[str, int], list[dict]]:
     return out
 
 
-def summarize(runs: list[dict]) -> list[dict]:
-    """One row of ``COLUMNS`` per env, budget and arm."""
-    return [row for (env, steps), group in groups(runs).items() for row in summarize_group(group, env, steps)]
+def summarize(runs: list[dict], reference: Callable[[dict], str | None] = plain_arm) -> list[dict]:
+    """One row of ``COLUMNS`` per env, budget and arm (``reference``: see :func:`summarize_group`)."""
+    return [
+        row for (env, steps), group in groups(runs).items() for row in summarize_group(group, env, steps, reference)
+    ]
 
 
-def summarize_group(runs: list[dict], env: str, steps: int) -> list[dict]:
-    """One row of ``COLUMNS`` per arm of the runs of one env and budget."""
+def summarize_group(
+    runs: list[dict], env: str, steps: int, reference: Callable[[dict], str | None] = plain_arm
+) -> list[dict]:
+    """One row of ``COLUMNS`` per arm of the runs of one env and budget; ``reference(arm spec)`` names the
+    arm whose wall time per step is the unit of ``time_per_step_ratio`` (default: :func:`plain_arm`)."""
     by_arm: dict[str, dict[int, dict]] = {}
     for r in runs:
         by_arm.setdefault(r["arm"], {})[r["seed"]] = r
@@ -319,7 +357,7 @@ def summarize_group(runs: list[dict], env: str, steps: int) -> list[dict]:
         for key in ("kl_gain", "kl_gain_floor", "step_cosine", "step_cosine_floor"):
             values = [value_of(it, key, r["arm_spec"]) for r in seeds.values() for it in r["iterations"] if key in it]
             row[key] = float(np.mean(values)) if values else math.nan
-        ref = plain_arm(next(iter(seeds.values()))["arm_spec"])
+        ref = reference(next(iter(seeds.values()))["arm_spec"])
         both = sorted(set(seeds) & set(per_step.get(ref, {})))
         row["time_per_step_ratio"] = (
             float(np.mean([per_step[arm][s] for s in both]) / np.mean([per_step[ref][s] for s in both]))
@@ -451,9 +489,50 @@ def markdown(rows: list[dict], runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def plot(curves: list[dict], path: Path) -> None:
-    """Per env and budget, the mean evaluation curve of each arm over its seeds (rows of the curves
-    CSV), one standard error shaded (plain arms dashed)."""
+def bounds_markdown(runs: list[dict], tail: float = 0.25) -> str:
+    """Per run, how far the agents' Gaussian means lie outside the action box (the ``actions/`` logs,
+    averaged over agents): over the whole run, over its last ``tail`` of iterations and the worst iteration;
+    the same for pi~ and pi~'s own step ``lookahead/<agent>/lookahead_kl`` (KL(pi^k || pi~) on the twin
+    batch) where the run has them. Runs from before the ``actions/`` logs are left out."""
+
+    def per_iteration(it: dict, suffix: str) -> float:
+        values = [v for k, v in it.items() if k.endswith(suffix) and k.startswith(("actions/", "agent"))]
+        return float(np.mean(values)) if values else math.nan
+
+    def stats(values: list[float]) -> str:
+        values = [v for v in values if not math.isnan(v)]
+        if not values:
+            return "n/a"
+        last = values[-max(1, int(len(values) * tail)) :]
+        return f"{np.mean(values):.2f} / {np.mean(last):.2f} / {max(values):.2f}"
+
+    lines = [
+        "| env | steps | arm | seed | final return | mean outside (run / last quarter / worst) | fraction of states "
+        "| pi~'s mean outside | pi~'s KL to pi^k (twin batch) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    order = {name: i for i, name in enumerate(ARMS)}
+    for r in sorted(runs, key=lambda r: (r["env"], r["budget"], order.get(r["arm"], len(order)), r["seed"])):
+        its = r["iterations"]
+        if not any(k.startswith("actions/") for it in its for k in it):
+            continue
+        lines.append(
+            f"| {r['env'].split('/')[-1]} | {r['budget']} | {r['arm']} | {r['seed']} "
+            f"| {r['curve'][-1]['eval_return']:.0f} "
+            f"| {stats([per_iteration(it, '/mean_out_of_bounds') for it in its])} "
+            f"| {stats([per_iteration(it, '/mean_out_of_bounds_fraction') for it in its])} "
+            f"| {stats([per_iteration(it, '/lookahead_mean_out_of_bounds') for it in its])} "
+            f"| {stats([per_iteration(it, '/lookahead_kl') for it in its])} |"
+        )
+    return "\n".join(lines)
+
+
+def plot(
+    curves: list[dict], path: Path, columns: int | None = None, plain: Callable[[str], bool] | None = None
+) -> None:
+    """Per env and budget a panel (``columns`` per row, default: all in one row) of the mean evaluation
+    curve of each arm over its seeds (rows of the curves CSV), one standard error shaded; arms for which
+    ``plain(arm)`` holds are dashed (default: the plain arms of ``ARMS``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -462,11 +541,16 @@ def plot(curves: list[dict], path: Path) -> None:
     panels: dict[tuple, dict[str, dict[int, list[dict]]]] = {}
     for c in curves:
         panels.setdefault((c["env"], c["budget"]), {}).setdefault(c["arm"], {}).setdefault(c["seed"], []).append(c)
-    fig, axes = plt.subplots(1, len(panels), figsize=(9 * len(panels), 5.5), squeeze=False)
+    columns = columns or len(panels)
+    rows = math.ceil(len(panels) / columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(9 * columns, 5.5 * rows), squeeze=False)
+    for ax in axes.flat[len(panels) :]:
+        ax.set_visible(False)
+    plain = plain or (lambda arm: ARMS.get(arm, {}).get("lookahead") is False)
     palette = plt.get_cmap("tab20").colors
     palette = palette[::2] + palette[1::2]  # ten distinct hues first, then their light shades
     color = {arm: palette[i % 20] for i, arm in enumerate(sorted({c["arm"] for c in curves}))}  # same in every panel
-    for ax, ((env, steps), arms) in zip(axes[0], sorted(panels.items())):
+    for ax, ((env, steps), arms) in zip(axes.flat, sorted(panels.items())):
         for arm, seeds in arms.items():
             runs = [sorted(points, key=lambda c: c["steps"]) for points in seeds.values()]
             n = min(len(r) for r in runs)
@@ -474,7 +558,7 @@ def plot(curves: list[dict], path: Path) -> None:
             y = np.array([[r[k]["eval_return"] for r in runs] for k in range(n)])
             mean = y.mean(1)
             se = y.std(1, ddof=1) / np.sqrt(y.shape[1]) if y.shape[1] > 1 else np.zeros(n)
-            style = "--" if ARMS.get(arm, {}).get("lookahead") is False else "-"
+            style = "--" if plain(arm) else "-"
             ax.plot(x, mean, style, color=color[arm], label=f"{arm} (n={len(runs)})")
             ax.fill_between(x, mean - se, mean + se, color=color[arm], alpha=0.15)
         ax.set(xlabel="env steps", ylabel="deterministic evaluation return", title=f"{env}, {steps} steps")
@@ -515,6 +599,7 @@ def main() -> None:
     out, results = Path(args.out), Path(args.results)
     if args.summarize_only:
         print(markdown(write_outputs(out, results), finished_runs(out)))
+        print("\n" + bounds_markdown(finished_runs(out)))
         return
     commit, code = export_code(args.commit, out)
     print(f"code: {commit} ({code})", flush=True)

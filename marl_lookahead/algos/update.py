@@ -42,6 +42,7 @@ from gymnasium import spaces
 from sb3_contrib import MaskablePPO
 from stable_baselines3.common.utils import explained_variance, update_learning_rate
 
+from marl_lookahead.algos.action_bounds import mean_bound_penalty
 from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.policies import Agent, evaluate_actions, log_prob_and_entropy
 from marl_lookahead.algos.returns import ADVANTAGE_MODES, vtrace
@@ -87,6 +88,9 @@ class UpdateConfig:
         J(pi, mu).
     :param clip_around: trust region around the start policy (``"start"``) or the behaviour (``"behaviour"``).
     :param factor_clip: if set, HAPPO's factor M is clipped to ``[1 / factor_clip, factor_clip]``.
+    :param mean_bound_coef: weight c_b >= 0 of the penalty ``c_b * 0.5 mean_n sum_d e_d^2`` added to each
+        Box-action agent's loss, e the distance of its Gaussian mean outside the action bounds
+        (:mod:`~marl_lookahead.algos.action_bounds`; zero inside the box); 0 (default): no penalty.
     """
 
     algo: str = "mappo"
@@ -99,6 +103,7 @@ class UpdateConfig:
     is_clip: float | None = None
     clip_around: str = "start"
     factor_clip: float | None = None
+    mean_bound_coef: float = 0.0
 
     def __post_init__(self) -> None:
         for name, allowed in (("algo", ALGOS), ("advantage", ADVANTAGE_MODES), ("clip_around", CLIP_AROUND)):
@@ -112,6 +117,9 @@ class UpdateConfig:
             check_positive("is_clip", self.is_clip)
         if self.factor_clip is not None and not (isinstance(self.factor_clip, (int, float)) and self.factor_clip > 1):
             raise ValueError(f"factor_clip={self.factor_clip!r} is not allowed; use None or a number > 1")
+        coef = self.mean_bound_coef
+        if isinstance(coef, bool) or not isinstance(coef, (int, float)) or not (0 <= coef < float("inf")):
+            raise ValueError(f"mean_bound_coef={coef!r} is not allowed; use a finite number >= 0 (0: no penalty)")
 
 
 @dataclass
@@ -189,7 +197,7 @@ def update_in_place(
             samples = replace(
                 samples, value_targets=rows(_flat(targets, model)), old_values=rows(_flat(values[agent], model))
             )
-        stats.agents[agent] = _train_actor(agent, model, samples, shuffles)
+        stats.agents[agent] = _train_actor(agent, model, samples, shuffles, config.mean_bound_coef)
         new_logp = _log_prob(model, obs, actions, mask)
         d = (new_logp - start_logp[agent]).double()
         stats.agents[agent].update(
@@ -377,9 +385,12 @@ class AgentSamples:
         return AgentSamples(**{name: None if column is None else fn(column) for name, column in columns.items()})
 
 
-def _train_actor(agent: str, model: Agent, samples: AgentSamples, shuffles: EpochShuffles) -> dict[str, float]:
+def _train_actor(
+    agent: str, model: Agent, samples: AgentSamples, shuffles: EpochShuffles, mean_bound_coef: float = 0.0
+) -> dict[str, float]:
     """Minibatch epochs of one agent's clipped surrogate (plus its value head when ``samples`` has
-    value targets, IPPO); with masks, the distributions are masked by each step's stored action mask.
+    value targets, IPPO; plus ``mean_bound_coef`` times the out-of-bounds mean penalty when positive);
+    with masks, the distributions are masked by each step's stored action mask.
 
     The minibatch statistics are summed on the device and read once, after the last epoch; a non-finite
     loss stops the update at the end of its epoch. Only ``target_kl`` reads a number per minibatch (SB3's
@@ -410,6 +421,8 @@ def _train_actor(agent: str, model: Agent, samples: AgentSamples, shuffles: Epoc
             surrogate = th.min(ratio * adv, th.clamp(ratio, 1 - eps, 1 + eps) * adv)
             policy_loss = -(rows.factor * rows.weight * surrogate).mean()
             loss = policy_loss - model.ent_coef * entropy
+            if mean_bound_coef > 0:
+                loss = loss + mean_bound_coef * mean_bound_penalty(model, rows.obs)
             if rows.value_targets is not None:
                 target, old = rows.value_targets, rows.old_values
                 values = values.flatten()
