@@ -11,7 +11,7 @@ to SB3's ``train()``.
 
     python benchmarks/update_profile.py                       # the working tree
     python benchmarks/update_profile.py /tmp/snapshot         # a `git archive` snapshot of another commit
-    python benchmarks/update_profile.py --env mamujoco/Walker2d-2x3-v0 --sb3-env Walker2d-v5 --algo mappo
+    python benchmarks/update_profile.py --env mamujoco/Walker2d-2x3-v0 --sb3-env Walker2d-v5 --regime grl2 --algo mappo
     python benchmarks/update_profile.py --adam loop --sb3-distributions   # levers off, one at a time
 
 ``--adam`` switches the actors' and the critic's Adam to another implementation (``fused`` is the
@@ -49,6 +49,7 @@ def main() -> None:
     parser.add_argument("--env", default="mamujoco/HalfCheetah-2x3-v0")
     parser.add_argument("--sb3-env", default="HalfCheetah-v5")
     parser.add_argument("--algo", default="happo", choices=("happo", "mappo"))
+    parser.add_argument("--regime", help="the preset's regime ('grl2', 'harl'); default: the task's own")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--adam", choices=("fused", "foreach", "loop"), help="default: the code's own")
     parser.add_argument("--sb3-distributions", action="store_true", help="log-probs via SB3's distributions")
@@ -76,7 +77,7 @@ def main() -> None:
             return log_prob, dist.entropy().mean()
 
         update.log_prob_and_entropy = sb3_log_prob_and_entropy
-    cfg = presets(args.env, args.algo)
+    cfg = presets(args.env, args.algo, regime=args.regime)
     trainer = Trainer(args.env, agent_models(args.env, seed=0, **cfg["ppo"]), seed=0, verbose=0, **cfg["trainer"])
     trainer._set_progress(10**6)
     batch, _, _ = trainer.collector.collect(trainer.models, trainer.n_steps)

@@ -444,7 +444,7 @@ def _train_actor(
             th.nn.utils.clip_grad_norm_(parameters, model.max_grad_norm)
             policy.optimizer.step()
         if not th.isfinite(totals[0]):
-            raise NonFiniteError(f"{agent}: the actor loss is {totals[0].item()} (summed over epoch {epoch})", agent)
+            raise NonFiniteError(f"{agent}: the actor loss is {totals[0].item()} in epoch {epoch}", agent)
         if stop:
             break
     _check_finite(agent, parameters, "policy parameters")
