@@ -51,8 +51,6 @@ PPO_VALUES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "target_kl": (lambda v: v is None or _number(v) and v > 0, "a positive finite number or null"),
     "stats_window_size": (lambda v: _int(v) and 1 <= v <= 10**7, "an integer in [1, 10000000]"),
     "verbose": (lambda v: _int(v) and 0 <= v <= 2, "0, 1 or 2"),
-    "seed": (lambda v: v is None or _int(v) and 0 <= v <= MAX_SEED, f"an integer in [0, {MAX_SEED}] or null"),
-    "device": (lambda v: isinstance(v, str), "a torch device name"),
     "policy_kwargs": (lambda v: v is None or isinstance(v, Mapping), "a mapping of policy arguments or null"),
 }
 SIZES: dict[str, tuple[Callable[[Any], bool], str]] = {

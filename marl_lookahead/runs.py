@@ -88,7 +88,8 @@ def trainer_keys() -> list[str]:
 def ppo_keys() -> list[str]:
     from stable_baselines3 import PPO
 
-    return [k for k in inspect.signature(PPO.__init__).parameters if k not in {"self", "policy", "env"}]
+    owned = {"self", "policy", "env", "seed", "device", "_init_setup_model"}  # set per agent by agent_models
+    return [k for k in inspect.signature(PPO.__init__).parameters if k not in owned]
 
 
 def known_keys() -> list[str]:

@@ -57,6 +57,7 @@ VALUES = {  # key: its valid values (tiny) or invalid ones
     "critic_kwargs.learning_rate": good_or_bad(st.floats(1e-5, 1e-2)),
     **{key: st.integers(0, 3) for key in ("bogus", "ppo.bogus", "env_kwargs.bogus", "lookahead.bogus")},
     **{key: st.integers(0, 3) for key in ("critic_kwargs.bogus", "ppo.policy_kwargs.bogus", "steps.x", "ppo")},
+    **{key: st.integers(0, 3) for key in ("ppo.seed", "ppo.device", "ppo._init_setup_model")},
 }
 RAW = st.sampled_from(["", "=", "ppo.", ".x", "a..b=1", "seed", "steps=[unclosed", "seed=!!python/object:os.system x"])
 ASSIGNMENT = st.one_of(

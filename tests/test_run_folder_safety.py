@@ -333,6 +333,7 @@ def test_the_run_folder_is_named_by_the_seed_set_in_the_config(tmp_path, monkeyp
         ("lookahead.bogus=1", "unknown lookahead key(s) ['bogus']; allowed: advantage,"),
         ("critic_kwargs.bogus=1", "unknown critic_kwargs key(s) ['bogus']; allowed: activation,"),
         ("ppo.policy_kwargs.bogus=1", "unknown ppo.policy_kwargs key(s) ['bogus']; allowed: activation_fn,"),
+        ("ppo.seed=1", "unknown ppo key(s) ['seed']"),  # the run's seed is given to each agent
         ("ppo.learning_rate=abc", "ppo.learning_rate must be a positive finite number, got 'abc'"),
         ("ppo.batch_size=0", "ppo.batch_size must be an integer in [2, 1000000000000], got 0"),
         ("ppo.policy_kwargs.net_arch=[0]", "ppo.policy_kwargs.net_arch must be a list of layer widths"),
