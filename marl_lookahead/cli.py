@@ -102,21 +102,26 @@ def _seeds(args: argparse.Namespace, config: dict) -> list[int]:
 
 
 def _train_config(args: argparse.Namespace) -> dict:
+    """The run config: the preset, then the ``--config`` file, then the command line's ENV_ID,
+    ``--algo``, ``--steps``, ``--n-envs``, ``--lookahead`` and ``--set`` (later ones win)."""
     import marl_lookahead as ml
     from marl_lookahead import runs
 
-    ml.spec(args.env)  # unknown ids fail here with the close matches
+    file_config = runs.load_file(args.config) if args.config else {}
+    env = args.env or file_config.get("env")
+    if env is None:
+        raise UserError("give an ENV_ID (see `marl-lookahead envs`), a config with `env:`, or --resume RUN_DIR")
+    ml.spec(env)  # unknown ids fail here with the close matches
     config: dict = {}
     if args.preset is not None:
-        config.update(runs.preset_config(args.env, args.algo or "happo", args.preset))
-    if args.config:
-        config = {**config, **runs.load_file(args.config)}
-    config["env"] = args.env
+        config.update(runs.preset_config(env, args.algo or file_config.get("algo") or "happo", args.preset))
+    config = {**config, **file_config}
+    config["env"] = env
     for key, value in (("algo", args.algo), ("steps", args.steps), ("n_envs", args.n_envs)):
         if value is not None:
             config[key] = value
     if args.lookahead:  # with a preset, the lookahead settings of the same regime, written out
-        config["lookahead"] = True if args.preset is None else runs.preset_lookahead(args.env, args.preset)
+        config["lookahead"] = True if args.preset is None else runs.preset_lookahead(env, args.preset)
     config.setdefault("steps", 100_000)
     config.setdefault("checkpoint_every", 0)
     config.setdefault("keep_checkpoints", runs.DEFAULT_KEEP)
@@ -134,15 +139,17 @@ def cmd_train(args: argparse.Namespace) -> int:
         )
         _print_result(result)
         return 0
+    base = _train_config(args)
     if not args.out:
         raise UserError("train needs --out runs/NAME (or --resume runs/NAME/seed-S)")
-    base = _train_config(args)
     jobs = [(runs.validate({**base, "seed": seed}), f"{args.out}/seed-{seed}") for seed in _seeds(args, base)]
     if args.workers > 1 and len(jobs) > 1:
         return _train_in_workers(jobs, args.workers, args.overwrite)
     for k, (cfg, out) in enumerate(jobs):
         try:
-            _print_result(runs.train_run(cfg, out, overwrite=args.overwrite, progress_bar=not args.no_progress))
+            _print_result(
+                runs.train_run(cfg, out, overwrite=args.overwrite, progress_bar=not args.no_progress), cfg["steps"]
+            )
         except runs.TrainingInterrupted:
             if jobs[k + 1 :]:
                 print(f"not started: {', '.join(out for _, out in jobs[k + 1 :])}", file=sys.stderr)
@@ -161,19 +168,25 @@ def _train_in_workers(jobs: list[tuple[dict, str]], workers: int, overwrite: boo
             for cfg, out in jobs
         ]
         status = 0
-        for future in futures:
+        for future, (cfg, _) in zip(futures, jobs):
             try:
-                _print_result(future.result())
+                _print_result(future.result(), cfg["steps"])
             except runs.TrainingInterrupted as stopped:
                 print(f"marl-lookahead train: {stopped}", file=sys.stderr)
                 status = 128 + stopped.signum
     return status
 
 
-def _print_result(result: dict) -> None:
+def _print_result(result: dict, requested: int | None = None) -> None:
+    """One line per finished run; says so when whole iterations ran past the ``requested`` steps."""
     evaluation = result["evaluation"]
+    rounded = (
+        f" ({requested} requested, rounded up to whole iterations of n_envs x n_steps env steps)"
+        if requested is not None and result["steps"] != requested
+        else ""
+    )
     print(
-        f"{result['run_dir']}: {result['steps']} steps, evaluation return "
+        f"{result['run_dir']}: {result['steps']} steps{rounded}, evaluation return "
         f"{evaluation['mean_return']:.2f} +- {evaluation['std_return']:.2f} "
         f"over {len(evaluation['returns'])} episodes"
     )
@@ -216,10 +229,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
             print(f"{k:>7}  {ret:>10.2f}  {length:>6}")
         print(f"mean return {result['mean_return']:.2f} +- {result['std_return']:.2f} (std)")
         if args.video:
+            from marl_lookahead.algos.normalization import raw_observation_models
             from marl_lookahead.video import record_episode
 
             video = record_episode(
-                trainer.models,
+                raw_observation_models(trainer.models, trainer.normalizer),
                 trainer.env_id,
                 args.video,
                 deterministic=args.deterministic,
@@ -255,11 +269,11 @@ def build_parser() -> argparse.ArgumentParser:
     envs = sub.add_parser("envs", parents=[common], help="list registered env ids")
     envs.add_argument("--namespace", help="only ids under this namespace, e.g. mamujoco or toy")
     envs.set_defaults(func=cmd_envs)
-    from marl_lookahead.algos.update import ALGOS
+    from marl_lookahead.sweep import BACKENDS, BASE_ALGOS  # light: --help imports neither torch nor SB3
 
     train = sub.add_parser("train", parents=[common], help="train agents on an env (one dir per seed)")
     train.add_argument("env", nargs="?", help="registered env id, e.g. mamujoco/HalfCheetah-2x3-v0")
-    train.add_argument("--algo", choices=ALGOS, help="default: happo with --preset, else the Trainer's")
+    train.add_argument("--algo", choices=BASE_ALGOS, help="default: happo with --preset, else the Trainer's")
     train.add_argument("--lookahead", action="store_true", help="the paper's lookahead double-update")
     train.add_argument("--steps", type=int, help="env steps in total (default 100000)")
     train.add_argument("--seed", type=int, help="seed of the run (default: the config's seed, else 0)")
@@ -271,7 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
         "the other MA-MuJoCo tasks), or a regime of the task ('harl', 'grl2'); with --lookahead its lookahead "
         "settings too",
     )
-    train.add_argument("--config", help="YAML run config (see marl_lookahead/runs.py for the keys)")
+    train.add_argument(
+        "--config", help="YAML run config: env, steps, seed, checkpoint_every, ppo, any Trainer argument (see runs.py)"
+    )
     train.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
     train.add_argument("--out", help="run group directory; seeds go to OUT/seed-S")
     train.add_argument(
@@ -284,8 +300,6 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--workers", type=int, default=1, help="seeds trained in parallel processes")
     train.add_argument("--no-progress", action="store_true", help="SB3 stdout tables instead of a progress bar")
     train.set_defaults(func=cmd_train)
-
-    from marl_lookahead.sweep import BACKENDS
 
     sweep = sub.add_parser(
         "sweep", parents=[common], help="run a sweep spec (see marl_lookahead/sweep.py for its keys)"
@@ -312,8 +326,14 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("--x", choices=("steps", "time"), default="steps")
     plot.set_defaults(func=cmd_plot)
 
-    demo = sub.add_parser("demo", parents=[common], help="the README's main job")
-    demo.add_argument("--quick", action="store_true", help="a one-minute version (used by the tests)")
+    from marl_lookahead.demo import MINUTES  # light: the demo imports its stack when it runs
+
+    demo = sub.add_parser(
+        "demo", parents=[common], help=f"the README's main job (~{MINUTES['full']} min on 2 idle cores)"
+    )
+    demo.add_argument(
+        "--quick", action="store_true", help=f"a shorter version (~{MINUTES['quick']} min on 2 idle cores; CI runs it)"
+    )
     demo.add_argument("--out", default="runs/demo", help="where the plots and runs go")
     demo.set_defaults(func=cmd_demo)
     return parser
@@ -329,10 +349,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _dispatch(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    if args.command == "train" and not args.resume and not args.env:
-        print(
-            "marl-lookahead train: error: give an ENV_ID (see `marl-lookahead envs`) or --resume RUN_DIR",
-            file=sys.stderr,
-        )
-        return 2
     return args.func(args)

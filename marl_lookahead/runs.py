@@ -88,8 +88,9 @@ def trainer_keys() -> list[str]:
 def ppo_keys() -> list[str]:
     from stable_baselines3 import PPO
 
-    owned = {"self", "policy", "env", "seed", "device", "_init_setup_model"}  # set per agent by agent_models
-    return [k for k in inspect.signature(PPO.__init__).parameters if k not in owned]
+    owned = {"self", "policy", "env", "seed", "device"}  # set per agent by agent_models
+    parameters = inspect.signature(PPO.__init__).parameters
+    return [k for k in parameters if k not in owned and not k.startswith("_")]
 
 
 def known_keys() -> list[str]:
