@@ -209,14 +209,11 @@ def _gif(
     path: Path, fresh_dir: Path, shipped: dict[str, Any], info: dict[str, Any], titles: tuple[str, str], max_steps: int
 ) -> Path:
     """The fresh run's final policy and the shipped one, the same seeded episode side by side."""
-    from marl_lookahead.algos.agent_record import AGENT_CLASSES
+    from marl_lookahead.algos.agent_record import load_agents
     from marl_lookahead.video import play, side_by_side, write_video
 
     classes = json.loads((fresh_dir / "trainer.json").read_text()).get("agent_classes", {})
-    fresh = {
-        agent: AGENT_CLASSES[classes.get(agent, "PPO")].load(fresh_dir / f"{agent}.zip", device="cpu")
-        for agent in shipped
-    }
+    fresh = load_agents(fresh_dir, list(shipped), classes)  # from agents.json and the zips' tensors: no pickle
     panels = []
     for title, models in zip(titles, (fresh, shipped)):
         frames, total, played, fps = play(
