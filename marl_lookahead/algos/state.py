@@ -7,9 +7,12 @@ in-memory ``state_dict`` / ``load_state_dict`` pair and, for checkpoints, ``writ
 value, :meth:`Trainer.save` and :meth:`Trainer.load` are loops over that one list
 (:func:`snapshot`, :func:`restore`, :func:`save_trainer`, :func:`load_trainer`).
 
-A checkpoint directory holds ``<agent>.zip`` per agent (plain SB3), ``critic.pt``, ``rng.pt``,
+A checkpoint directory holds ``<agent>.zip`` per agent (plain SB3) with ``agents.json`` (their settings
+as JSON, :mod:`~marl_lookahead.algos.agent_record`: loading unpickles nothing), ``critic.pt``, ``rng.pt``,
 ``trainer.json`` (config and counters), ``collector.npz`` and ``env_states.json`` (the episodes in
-progress) and, with the learned lookahead twin, ``buffer.npz``, ``dynamics.pt`` and ``twin.pt``.
+progress), with the learned lookahead twin ``buffer.npz``, ``dynamics.pt`` and ``twin.pt`` and, with
+normalization, ``normalizer.npz`` (its statistics) and ``policies.pt`` (the policies' own weights, on
+normalized observations: the zips have the normalization folded in and act on raw observations).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import pickle
 import re
 import warnings
 from collections.abc import Callable, Sequence
@@ -26,21 +30,21 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
-from sb3_contrib import MaskablePPO
-from stable_baselines3 import PPO
 
+from marl_lookahead.algos.agent_record import load_agents, write_agents
+from marl_lookahead.algos.normalization import raw_observation_models
 from marl_lookahead.algos.update import NonFiniteError
 from marl_lookahead.algos.utils import from_json, to_json
-from marl_lookahead.checkpoint import verify_checkpoint, write_checkpoint
+from marl_lookahead.checkpoint import CheckpointError, verify_checkpoint, write_checkpoint
 from marl_lookahead.envs.errors import NonFiniteEnvError
 
 if TYPE_CHECKING:
     from marl_lookahead.algos.trainer import Trainer
 
 CHECKPOINT_VERSION = 1
-AGENT_CLASSES = {"PPO": PPO, "MaskablePPO": MaskablePPO}
 CONFIG_FILE, RNG_FILE, CRITIC_FILE = "trainer.json", "rng.pt", "critic.pt"
 COLLECTOR_FILE, ENV_STATES_FILE = "collector.npz", "env_states.json"
+NORMALIZER_FILE, POLICIES_FILE = "normalizer.npz", "policies.pt"
 LOADABLE_OVERRIDES = (
     "vec_backend", "log_dir", "log_formats", "verbose", "nan_checkpoint", "step_timeout", "on_non_finite",
     "envs_per_actor", "on_worker_failure",
@@ -77,6 +81,8 @@ def trainer_parts(trainer: Trainer) -> list[Part]:
             write=lambda folder: th.save(critic.checkpoint(), folder / CRITIC_FILE),
             read=lambda folder: critic.restore(th.load(folder / CRITIC_FILE, weights_only=True)),
         ))  # fmt: skip
+    if trainer.normalizer is not None:
+        parts.append(_normalizer(trainer))
     if trainer.lookahead is not None:
         look = trainer.lookahead
         parts.append(Part("lookahead", look.state_dict, look.load_state_dict, write=look.write, read=look.read))
@@ -94,11 +100,35 @@ def _policies(trainer: Trainer) -> Part:
             trainer.models[agent].policy.optimizer.load_state_dict(optimizer)
 
     def write(folder: Path) -> None:
-        for agent, model in trainer.models.items():
+        for model in trainer.models.values():
             model.num_timesteps = trainer.num_timesteps
-            model.save(folder / f"{agent}.zip")
+        write_agents(raw_observation_models(trainer.models, trainer.normalizer), folder)
 
     return Part("policies", state_dict, load_state_dict, write=write)
+
+
+def _normalizer(trainer: Trainer) -> Part:
+    """The normalization statistics (``normalizer.npz``) and, as the zips hold the policies with the
+    normalization folded in, the policies' own weights (``policies.pt``), read back over the zips'."""
+    normalizer = trainer.normalizer
+
+    def write(folder: Path) -> None:
+        np.savez(folder / NORMALIZER_FILE, **normalizer.state_dict())
+        if normalizer.observations:
+            th.save({agent: m.policy.state_dict() for agent, m in trainer.models.items()}, folder / POLICIES_FILE)
+
+    def read(folder: Path) -> None:
+        names = (NORMALIZER_FILE,) + ((POLICIES_FILE,) if normalizer.observations else ())
+        missing = [name for name in names if not (folder / name).is_file()]
+        if missing:
+            raise FileNotFoundError(f"checkpoint {folder} is incomplete: missing {missing} (normalization is on)")
+        with np.load(folder / NORMALIZER_FILE, allow_pickle=False) as arrays:
+            normalizer.load_state_dict(dict(arrays))
+        if normalizer.observations:
+            for agent, weights in th.load(folder / POLICIES_FILE, weights_only=True).items():
+                trainer.models[agent].policy.load_state_dict(weights)
+
+    return Part("normalizer", normalizer.state_dict, normalizer.load_state_dict, write=write, read=read)
 
 
 def _counters(trainer: Trainer) -> Part:
@@ -245,9 +275,11 @@ def save_trainer(trainer: Trainer, path: str | os.PathLike, keep: int | None = N
     return write_checkpoint(path, write, keep=keep)
 
 
-def load_trainer(cls: type[Trainer], path: str | os.PathLike, device: str, overrides: dict[str, Any]) -> Trainer:
-    """:meth:`Trainer.load`: a trainer built from the checkpoint's config and SB3 zips, then every
-    part's ``read``."""
+def load_trainer(
+    cls: type[Trainer], path: str | os.PathLike, device: str, overrides: dict[str, Any], trust_pickle: bool = False
+) -> Trainer:
+    """:meth:`Trainer.load`: a trainer built from the checkpoint's config and agent records
+    (:func:`~marl_lookahead.algos.agent_record.load_agents`), then every part's ``read``."""
     path = Path(path)
     bad = sorted(set(overrides) - set(LOADABLE_OVERRIDES))
     if bad:
@@ -260,18 +292,24 @@ def load_trainer(cls: type[Trainer], path: str | os.PathLike, device: str, overr
         raise ValueError(f"{path}: checkpoint version {state.get('version')} is not {CHECKPOINT_VERSION}")
     config = {**state["config"], **overrides}
     config["lookahead"] = config.get("lookahead") or False
-    classes = state.get("agent_classes", {})
-    models = {
-        agent: AGENT_CLASSES[classes.get(agent, "PPO")].load(path / f"{agent}.zip", device=device)
-        for agent in state["agents"]
-    }
+    models = load_agents(path, state["agents"], state.get("agent_classes", {}), device, trust_pickle)
     try:
         trainer = cls(config.pop("env"), models, device=device, **config)
     except (ValueError, TypeError) as error:
         raise ValueError(f"checkpoint {path} does not fit env {state['config']['env']!r}: {error}") from error
     for part in trainer_parts(trainer):
         if part.read is not None:
-            part.read(path)
+            try:
+                part.read(path)
+            except pickle.UnpicklingError as error:
+                first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+                trainer.close()
+                raise CheckpointError(
+                    f"checkpoint {path}: the {part.name} files hold more than tensors and plain values "
+                    f"(torch.load(weights_only=True) refused them: {first})",
+                    path,
+                    [f"{part.name}: {first}"],
+                ) from None
     return trainer
 
 

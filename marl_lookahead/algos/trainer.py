@@ -26,6 +26,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Conve
 from stable_baselines3.common.logger import HumanOutputFormat, Logger, make_output_format
 
 from marl_lookahead.algos import state
+from marl_lookahead.algos.action_bounds import bound_logs
 from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.diagnostics import Diagnostics, floor_logs, step_logs
 from marl_lookahead.algos.lookahead import (
@@ -36,6 +37,7 @@ from marl_lookahead.algos.lookahead import (
     shared_distributions,
     update_logs,
 )
+from marl_lookahead.algos.normalization import Normalizer, make_normalizer
 from marl_lookahead.algos.policies import (
     Agent,
     agent_models,
@@ -59,11 +61,15 @@ LOG_FORMATS = ("stdout", "csv", "tensorboard", "json", "log")
 class IterationStats:
     """What one iteration did: returned by :meth:`Trainer._iteration`, logged by :meth:`Trainer._record`.
 
-    :param batch: the real rollout (sampled by mu).
+    :param batch: the real rollout (sampled by mu) as the update saw it (normalized, the env's own as
+        ``batch.raw``, with ``normalize_observations`` / ``normalize_reward``).
     :param update: the stats of the real update psi(mu, pi^k).
     :param lookahead: ``lookahead/`` values of the lookahead (twin fit and rollout, scale, buffer,
         kl_gain, ...), in the order they were measured.
     :param diagnostics: ``lookahead/`` values of the step diagnostics and the noise floor.
+    :param actions: ``actions/`` values: how far pi^{k+1}'s Gaussian means (and pi~'s, as
+        ``<agent>/lookahead_mean_...``) lie outside the action box on the real batch
+        (:func:`~marl_lookahead.algos.action_bounds.bound_logs`).
     :param times: wall time of each phase, in seconds.
     """
 
@@ -71,6 +77,7 @@ class IterationStats:
     update: UpdateStats | None = None
     lookahead: dict[str, float] = field(default_factory=dict)
     diagnostics: dict[str, float] = field(default_factory=dict)
+    actions: dict[str, float] = field(default_factory=dict)
     times: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -81,7 +88,7 @@ class IterationStats:
 
 class LookaheadStep(NamedTuple):
     """What the lookahead phase hands the real phase: mu, pi~ (before scaling) and pi~'s update stats
-    (None with ``forecast="last_step"``: no psi pass)."""
+    (None with a twin-free forecast: no psi pass)."""
 
     behaviour: dict[str, Agent]
     policies: dict[str, Agent]
@@ -107,6 +114,10 @@ class Trainer:
         all models share (a conflict raises); a value here is written into every model.
     :param fixed_order: HAPPO updates the agents in ``possible_agents`` order instead of a fresh random
         order each iteration.
+    :param mean_bound_coef: weight of the actor-loss penalty on Gaussian means outside the Box action
+        bounds (:class:`UpdateConfig`; every psi pass, the lookahead's included); 0: none. How far the
+        means lie outside is logged every iteration as ``actions/<agent>/mean_out_of_bounds`` and
+        ``_fraction`` (``actions/<agent>/lookahead_mean_out_of_bounds`` for pi~).
     :param lookahead: False (plain), True (:meth:`LookaheadConfig.for_env` defaults), a
         :class:`LookaheadConfig` or a dict of its fields (overriding those defaults); with
         ``lookahead_steps=0`` training is exactly plain.
@@ -146,6 +157,15 @@ class Trainer:
         group of agents whose actor networks have the same shapes (:class:`BatchedActors`; the agents'
         SB3 policies stay the source of truth, re-stacked every rollout). Off by default: it equals the
         per-agent path only up to float32 rounding (``baddbmm`` vs ``addmm``), not bit for bit.
+    :param normalize_observations: the policies and the critic see each agent's observation and the
+        global state as ``clip((x - mean) / sqrt(var + 1e-8), +-clip_observations)`` with running
+        statistics of the real transitions (:mod:`~marl_lookahead.algos.normalization`; the lookahead's
+        twin models raw ones). The SB3 zips of :meth:`save` have the map folded into their first layers
+        and act on raw observations. Box observations and ``MlpPolicy`` agents only.
+    :param normalize_reward: the update sees rewards divided by the running std of each env copy's
+        discounted return (``gamma``), clipped to ``+-clip_reward`` (VecNormalize's ``norm_reward``).
+    :param clip_observations: bound of the normalized observations and states (> 0).
+    :param clip_reward: bound of the scaled rewards (> 0).
     """
 
     def __init__(
@@ -159,6 +179,7 @@ class Trainer:
         gamma: float | None = None,
         gae_lambda: float | None = None,
         fixed_order: bool = False,
+        mean_bound_coef: float = 0.0,
         lookahead: bool | LookaheadConfig | Mapping[str, Any] = False,
         critic_kwargs: dict[str, Any] | None = None,
         env_kwargs: dict[str, Any] | None = None,
@@ -175,6 +196,10 @@ class Trainer:
         nan_checkpoint: str | None = None,
         device: str = "cpu",
         batched_actors: bool = False,
+        normalize_observations: bool = False,
+        normalize_reward: bool = False,
+        clip_observations: float = 10.0,
+        clip_reward: float = 10.0,
     ) -> None:
         if not isinstance(env, str):
             raise TypeError(f"env must be a registered env id (str), got {type(env).__name__}")
@@ -212,13 +237,23 @@ class Trainer:
             check_positive("n_steps", shared["n_steps"], integer=True)
             self.n_steps = int(shared["n_steps"])
             # psi(pi^k, pi^k): the plain real update, the lookahead's update and the plain noise floor
-            self.on_policy_config = UpdateConfig(algo, shared["gamma"], shared["gae_lambda"], self.fixed_order)
+            self.on_policy_config = UpdateConfig(
+                algo, shared["gamma"], shared["gae_lambda"], self.fixed_order, mean_bound_coef=mean_bound_coef
+            )
             self.critic_from_agents: dict[str, int] = {}  # critic fields defaulted to the agents' values
             self.critic = None if algo == "ippo" else self._build_critic(critic_kwargs or {}, device)
+            self.normalizer: Normalizer | None = make_normalizer(
+                self.models, None if self.critic is None else self.critic.config["state_dim"], self.n_envs,
+                shared["gamma"], observations=normalize_observations, reward=normalize_reward,
+                clip_observations=clip_observations, clip_reward=clip_reward,
+            )  # fmt: skip
             self.log_dir, self.log_formats, self.verbose = log_dir, tuple(log_formats), verbose
             self.logger = self._make_logger()
             self.batched_actors = bool(batched_actors)
-            self.collector = RolloutCollector(self.vec_env, seed=seed, batched_actors=self.batched_actors)
+            self.clip_observations, self.clip_reward = clip_observations, clip_reward
+            self.collector = RolloutCollector(
+                self.vec_env, seed=seed, batched_actors=self.batched_actors, normalizer=self.normalizer
+            )
             self.lookahead: Lookahead | None = None
             self.diagnostics: Diagnostics | None = None  # step diagnostics and the noise floor
             if self.lookahead_config is not None:
@@ -226,7 +261,7 @@ class Trainer:
                 if self.lookahead_config.lookahead_steps > 0:
                     self.lookahead = Lookahead(
                         self.lookahead_config, env, self.env_kwargs, seed, self.n_envs * self.n_steps,
-                        real=self.collector,
+                        real=self.collector, normalizer=self.normalizer,
                     )  # fmt: skip
                     # psi(mu, pi^k) with mu = pi~: the real update of a lookahead iteration
                     self.off_policy_config = self.lookahead_config.off_policy_config(self.on_policy_config)
@@ -393,10 +428,14 @@ class Trainer:
                 halves = diagnostics.floor_policies(self.models, self.critic, batch, config, order)
         with self._progress.phase("update"), timed(stats.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
             self.models, stats.update = update_in_place(self.models, self.critic, batch, config, self.rng, order=order)
+        stats.actions.update(bound_logs(self.models, batch))
         if self.lookahead is not None:
-            stats.lookahead.update(self.lookahead.add(batch, self.models))
+            stats.lookahead.update(self.lookahead.add(batch.env_batch, self.models))
+        if self.normalizer is not None:  # the next iteration's statistics
+            self.normalizer.update(batch.env_batch)
         if lookahead is not None:
             stats.lookahead.update(update_logs(lookahead.update, stats.update))
+            stats.actions.update(bound_logs(lookahead.policies, batch, name="lookahead_mean"))  # pi~'s
             # one forward pass per distinct model: mu is pi~ itself for every agent at alpha = 1
             after, predicted, ahead = shared_distributions(batch, self.models, behaviour, lookahead.policies)
             stats.lookahead.update(kl_gain_logs(start, after, predicted))
@@ -455,6 +494,9 @@ class Trainer:
         elapsed = max(time.perf_counter() - start_time, 1e-9)
         if getattr(self.vec_env, "backend", None) == "ray":  # env actors restarted so far (lost steps left out)
             log("rollout/worker_restarts", self.vec_env.worker_restarts)
+        if self.normalizer is not None:  # normalized entries at the clip bound (export's fold not exact there)
+            for key, value in self.normalizer.clip_logs(batch).items():
+                log(f"rollout/{key}", value)
         if self.on_non_finite == "reset":  # env copies reset in this rollout for NaN/inf numbers
             log("rollout/non_finite_resets", int((~batch.valid).sum()))
         log("time/fps", int((self.num_timesteps - start_steps) / elapsed))
@@ -471,6 +513,8 @@ class Trainer:
             log("train/order", " ".join(stats.order), exclude=("tensorboard", "csv"))
         for key, value in iteration.lookahead_logs.items():
             log(f"lookahead/{key}", value)
+        for key, value in iteration.actions.items():
+            log(f"actions/{key}", value)
         if self.lookahead is not None or self.diagnostics is not None:
             for phase, seconds in iteration.times.items():
                 log(f"lookahead/time_{phase}", seconds)
@@ -492,6 +536,7 @@ class Trainer:
             deterministic,
             seed,
             batched_actors=self.batched_actors,
+            normalizer=self.normalizer,
             **self.env_kwargs,
         )
 
@@ -505,6 +550,7 @@ class Trainer:
             gamma=self.on_policy_config.gamma,
             gae_lambda=self.on_policy_config.gae_lambda,
             fixed_order=self.fixed_order,
+            mean_bound_coef=self.on_policy_config.mean_bound_coef,
             lookahead=None if self.lookahead_config is None else self.lookahead_config.to_dict(),
             critic_kwargs=(
                 None if self.critic is None else {k: v for k, v in self.critic.config.items() if k != "state_dim"}
@@ -522,6 +568,10 @@ class Trainer:
             stats_window_size=self.stats_window_size,
             nan_checkpoint=self.nan_checkpoint,
             batched_actors=self.batched_actors,
+            normalize_observations=self.normalizer is not None and self.normalizer.observations,
+            normalize_reward=self.normalizer is not None and self.normalizer.reward,
+            clip_observations=self.clip_observations,
+            clip_reward=self.clip_reward,
         )
 
     def save(self, path: str | os.PathLike, keep: int | None = None) -> Path:
@@ -533,16 +583,19 @@ class Trainer:
         optimizer, value-norm statistics; not for IPPO), ``rng.pt``, ``trainer.json``, the episodes in
         progress (``collector.npz``: current observations, states and episode counters;
         ``env_states.json``: each env copy's snapshot, null when the env has no ``get_env_state``)
-        and, with the learned lookahead twin, ``buffer.npz``, ``dynamics.pt`` and ``twin.pt``. Every
-        file but the SB3 zips loads without unpickling code (JSON, npz or
-        ``torch.load(weights_only=True)``); the zips hold cloudpickle: load them from trusted sources.
+        and, with the learned lookahead twin, ``buffer.npz``, ``dynamics.pt`` and ``twin.pt``. The
+        agents' settings are also written as JSON (``agents.json``), so :meth:`load` reads every file
+        without unpickling (JSON, npz or ``torch.load(weights_only=True)``; of the SB3 zips only the
+        ``.pth`` tensors).
 
         :param keep: afterwards keep only the ``keep`` newest checkpoints next to ``path`` (by name).
         """
         return state.save_trainer(self, path, keep=keep)
 
     @classmethod
-    def load(cls, path: str | os.PathLike, device: str = "cpu", **overrides: Any) -> Trainer:
+    def load(
+        cls, path: str | os.PathLike, device: str = "cpu", *, trust_pickle: bool = False, **overrides: Any
+    ) -> Trainer:
         """Rebuild a trainer from :meth:`save` so that training continues as if never interrupted.
 
         Weights, optimizers, value norm, RNG streams, counters, the lookahead's buffer and model, and
@@ -551,9 +604,12 @@ class Trainer:
 
         :param overrides: any of ``vec_backend``, ``log_dir``, ``log_formats``, ``verbose``,
             ``nan_checkpoint``, ``step_timeout``, ``on_non_finite``, ``envs_per_actor``, ``on_worker_failure``.
+        :param trust_pickle: load a checkpoint without ``agents.json`` (written by an older version) by
+            unpickling its SB3 zips, which runs any code they hold: only for checkpoints you trust.
         :raises CheckpointError: the checkpoint is partial or corrupt (its manifest does not verify).
+        :raises UnsafeCheckpointError: it has no ``agents.json`` and ``trust_pickle`` is False.
         """
-        return state.load_trainer(cls, path, device, overrides)
+        return state.load_trainer(cls, path, device, overrides, trust_pickle)
 
     def close(self) -> None:
         """Close the envs (the oracle's copies too)."""
