@@ -45,6 +45,14 @@ def reseal(folder):
     checkpoint.verify_checkpoint(folder)
 
 
+def one_error_line(err):
+    """The CLI's error is one line: one ``marl-lookahead CMD: ...`` line (others are notes such as the
+    thread count), and no traceback."""
+    return len([line for line in err.splitlines() if line.startswith("marl-lookahead ")]) == 1 and (
+        "Traceback" not in err
+    )
+
+
 def rewrite_zip_entry(zip_path, name, content):
     with zipfile.ZipFile(zip_path) as archive:
         entries = {n: archive.read(n) for n in archive.namelist()}
@@ -111,7 +119,7 @@ def test_a_folder_without_agent_records_needs_trust_pickle(run_dir, tmp_path, ca
     assert main(["eval", str(folder), "--episodes", "1"]) == 2
     err = capsys.readouterr().err
     assert "no agents.json (written by an older version)" in err and "--trust-pickle" in err
-    assert err.count("\n") == 1
+    assert one_error_line(err)
     with pytest.raises(UnsafeCheckpointError, match="trust_pickle=True"):
         ml.Trainer.load(folder / "final")
     assert main(["eval", str(folder), "--episodes", "1", "--trust-pickle"]) == 0
@@ -151,7 +159,7 @@ def test_tensor_file_payloads_are_refused_in_one_line(run_dir, tmp_path, capsys,
         for flag in ([], ["--trust-pickle"]):  # tensors are read with weights_only=True either way
             assert main([*args, *flag]) == 2
             err = capsys.readouterr().err
-            assert err.count("\n") == 1 and "weights_only" in err, err
+            assert one_error_line(err) and "weights_only" in err, err
     assert not marker.exists()
 
 
@@ -221,7 +229,7 @@ def test_a_second_writer_is_refused_with_the_holders_pid(run_dir, tmp_path, caps
             runs.train_run({}, folder, resume=True, progress_bar=None, echo=lambda _: None)
         assert main(["train", "--resume", str(folder), "--no-progress"]) == 2
         err = capsys.readouterr().err
-        assert f"{folder} is being written by another process (PID {os.getpid()})" in err and err.count("\n") == 1
+        assert f"{folder} is being written by another process (PID {os.getpid()})" in err and one_error_line(err)
         assert (
             main(["eval", str(folder / "checkpoints" / "step-0000000032"), "--episodes", "1"]) == 0
         )  # readers: no lock
@@ -275,7 +283,7 @@ def test_a_new_run_into_a_run_folder_is_refused_and_overwrite_moves_the_old_one_
     args = ["train", ENV, "--steps", "16", "--out", str(group), *TINY]
     assert main(args) == 2
     err = capsys.readouterr().err
-    assert f"--resume {group / 'seed-0'}" in err and "--overwrite" in err and err.count("\n") == 1
+    assert f"--resume {group / 'seed-0'}" in err and "--overwrite" in err and one_error_line(err)
     assert (group / "seed-0" / "final" / MANIFEST).read_bytes() == old_final  # untouched
     assert main([*args, "--overwrite"]) == 0
     out = capsys.readouterr().out
@@ -345,7 +353,7 @@ def test_the_run_folder_is_named_by_the_seed_set_in_the_config(tmp_path, monkeyp
 def test_bad_values_are_one_line_before_anything_is_written(tmp_path, capsys, setting, message):
     assert main(["train", ENV, "--out", str(tmp_path / "runs"), "--set", setting, *TINY]) == 2
     err = capsys.readouterr().err
-    assert message in err and err.count("\n") == 1
+    assert message in err and one_error_line(err)
     assert not (tmp_path / "runs").exists()
 
 
@@ -353,7 +361,7 @@ def test_filesystem_errors_are_one_line_naming_the_path(run_dir, tmp_path, capsy
     (tmp_path / "afile").write_text("")
     assert main(["train", ENV, "--steps", "16", "--out", str(tmp_path / "afile" / "sub"), *TINY]) == 2
     err = capsys.readouterr().err
-    assert "Not a directory" in err and str(tmp_path / "afile") in err and err.count("\n") == 1
+    assert "Not a directory" in err and str(tmp_path / "afile") in err and one_error_line(err)
     assert "last good one is intact" in err
 
 
@@ -372,7 +380,7 @@ def test_a_full_disk_while_checkpointing_is_one_line_and_the_last_checkpoint_sta
     assert main(["train", "--resume", str(folder), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "No space left on device" in err and str(folder) in err
-    assert "last good one is intact" in err and err.count("\n") == 1
+    assert "last good one is intact" in err and one_error_line(err)
     monkeypatch.setattr(checkpoint, "_describe", real)
     assert (folder / "checkpoints" / "step-0000000032" / MANIFEST).read_bytes() == before
     checkpoint.verify_checkpoint(folder / "checkpoints" / "step-0000000032")
