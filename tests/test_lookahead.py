@@ -45,9 +45,9 @@ def record_advantages(monkeypatch):
     seen = []
     original = update_module._train_actor
 
-    def wrapped(agent, model, samples, rng):
+    def wrapped(agent, model, samples, rng, *settings):
         seen.append((agent, len(samples), samples.advantages.double().numpy().copy()))
-        return original(agent, model, samples, rng)
+        return original(agent, model, samples, rng, *settings)
 
     monkeypatch.setattr(update_module, "_train_actor", wrapped)
     return seen
