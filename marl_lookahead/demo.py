@@ -143,11 +143,13 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
 
 
 def _train_arm(config: dict[str, Any], run_dir: Path, progress_bar: bool) -> tuple[dict[str, Any], float]:
-    """One HalfCheetah arm in ``run_dir``: ``(runs.train_run's result, wall seconds)``."""
+    """One HalfCheetah arm in ``run_dir``: ``(runs.train_run's result, wall seconds)``. A run of an earlier
+    demo there is moved aside (``overwrite``), so the demo can be run again."""
     from marl_lookahead import runs
 
     tic = time.perf_counter()
-    result = runs.train_run(config, run_dir, progress_bar=True if progress_bar else None, echo=print)
+    bar = True if progress_bar else None
+    result = runs.train_run(config, run_dir, overwrite=True, progress_bar=bar, echo=print)
     return result, time.perf_counter() - tic
 
 
