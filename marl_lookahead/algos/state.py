@@ -47,7 +47,7 @@ COLLECTOR_FILE, ENV_STATES_FILE = "collector.npz", "env_states.json"
 NORMALIZER_FILE, POLICIES_FILE = "normalizer.npz", "policies.pt"
 LOADABLE_OVERRIDES = (
     "vec_backend", "log_dir", "log_formats", "verbose", "nan_checkpoint", "step_timeout", "on_non_finite",
-    "envs_per_actor", "on_worker_failure",
+    "envs_per_actor", "on_worker_failure", "threads",
 )  # fmt: skip
 
 

@@ -49,7 +49,7 @@ from marl_lookahead.algos.policies import (
 from marl_lookahead.algos.progress import NO_PROGRESS, TrainingProgress
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
 from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update_in_place, update_order
-from marl_lookahead.algos.utils import check_positive, timed
+from marl_lookahead.algos.utils import check_positive, timed, torch_threads
 from marl_lookahead.envs.contract import VectorEnv
 from marl_lookahead.envs.errors import NonFiniteEnvError
 from marl_lookahead.envs.vector import MAKE_VEC_BACKENDS, make_vec
@@ -166,6 +166,12 @@ class Trainer:
         discounted return (``gamma``), clipped to ``+-clip_reward`` (VecNormalize's ``norm_reward``).
     :param clip_observations: bound of the normalized observations and states (> 0).
     :param clip_reward: bound of the scaled rewards (> 0).
+    :param threads: torch intra-op threads while the trainer works (:meth:`learn`, :meth:`evaluate`);
+        the process's own count is restored when they return, so a library user's setting is never
+        changed. 1 (default) suits nets of this size (a second thread does not pay for 100-row
+        minibatches of 128-wide MLPs, and several training processes then do not fight over the cores);
+        None leaves the process's setting alone (set it with ``torch.set_num_threads``). Logged as
+        ``time/threads``.
     """
 
     def __init__(
@@ -200,6 +206,7 @@ class Trainer:
         normalize_reward: bool = False,
         clip_observations: float = 10.0,
         clip_reward: float = 10.0,
+        threads: int | None = 1,
     ) -> None:
         if not isinstance(env, str):
             raise TypeError(f"env must be a registered env id (str), got {type(env).__name__}")
@@ -211,6 +218,9 @@ class Trainer:
         check_positive("stats_window_size", stats_window_size, integer=True)
         if n_steps is not None:
             check_positive("n_steps", n_steps, integer=True)
+        if threads is not None:
+            check_positive("threads", threads, integer=True)
+        self.threads = threads
         self.lookahead_config = _lookahead_config(lookahead, env)
         self.env_id, self.algo, self.n_envs, self.seed = env, algo, int(n_envs), seed
         self.env_kwargs = dict(env_kwargs or {})
@@ -336,6 +346,10 @@ class Trainer:
         """
         check_positive("total_timesteps", total_timesteps, integer=True)
         check_positive("log_interval", log_interval, integer=True)
+        with torch_threads(self.threads):
+            return self._learn(int(total_timesteps), callback, progress_bar, log_interval)
+
+    def _learn(self, total_timesteps: int, callback: Any, progress_bar: bool, log_interval: int) -> Trainer:
         end = self.num_timesteps + int(total_timesteps)
         start_steps, start_time = self.num_timesteps, time.perf_counter()
         callback = self._init_callback(callback)
@@ -500,6 +514,7 @@ class Trainer:
         if self.on_non_finite == "reset":  # env copies reset in this rollout for NaN/inf numbers
             log("rollout/non_finite_resets", int((~batch.valid).sum()))
         log("time/fps", int((self.num_timesteps - start_steps) / elapsed))
+        log("time/threads", th.get_num_threads(), exclude="tensorboard")
         log("time/iterations", self.iteration, exclude="tensorboard")
         log("time/time_elapsed", int(elapsed), exclude="tensorboard")
         log("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
@@ -529,16 +544,17 @@ class Trainer:
         """
         check_positive("n_episodes", n_episodes, integer=True)
         seed = self.seed if seed is None else seed
-        return evaluate_policies(
-            self.models,
-            self.env_id,
-            n_episodes,
-            deterministic,
-            seed,
-            batched_actors=self.batched_actors,
-            normalizer=self.normalizer,
-            **self.env_kwargs,
-        )
+        with torch_threads(self.threads):
+            return evaluate_policies(
+                self.models,
+                self.env_id,
+                n_episodes,
+                deterministic,
+                seed,
+                batched_actors=self.batched_actors,
+                normalizer=self.normalizer,
+                **self.env_kwargs,
+            )
 
     # ------------------------------------------------------------------ checkpoints
     def _config(self) -> dict[str, Any]:
@@ -572,6 +588,7 @@ class Trainer:
             normalize_reward=self.normalizer is not None and self.normalizer.reward,
             clip_observations=self.clip_observations,
             clip_reward=self.clip_reward,
+            threads=self.threads,
         )
 
     def save(self, path: str | os.PathLike, keep: int | None = None) -> Path:
@@ -603,7 +620,8 @@ class Trainer:
         cannot resume mid-episode: they are reset (with a warning) and their episodes restart.
 
         :param overrides: any of ``vec_backend``, ``log_dir``, ``log_formats``, ``verbose``,
-            ``nan_checkpoint``, ``step_timeout``, ``on_non_finite``, ``envs_per_actor``, ``on_worker_failure``.
+            ``nan_checkpoint``, ``step_timeout``, ``on_non_finite``, ``envs_per_actor``, ``on_worker_failure``,
+            ``threads``.
         :param trust_pickle: load a checkpoint without ``agents.json`` (written by an older version) by
             unpickling its SB3 zips, which runs any code they hold: only for checkpoints you trust.
         :raises CheckpointError: the checkpoint is partial or corrupt (its manifest does not verify).
