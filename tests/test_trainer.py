@@ -118,6 +118,7 @@ def test_heterogeneous_spaces_train_save_and_predict(tmp_path, algo):
     expected = {
         "agent_0.zip",
         "agent_1.zip",
+        "agents.json",
         "rng.pt",
         "trainer.json",
         "collector.npz",
