@@ -33,7 +33,7 @@ FRAME_EVERY = 2  # a GIF frame every 2 env steps: 10 fps is real time for HalfCh
 # update (benchmarks/RESULTS.md, lookahead study: 5193 +- 178 vs HAPPO 4065 +- 240 at 1M steps x 4 seeds)
 LOOKAHEAD = {"forecast": "last_step", "lookahead_epochs": None, "lookahead_scale": -1.0, "warmup_steps": 4_000}
 # wall minutes on an idle 2-core machine (measured: benchmarks/RESULTS.md, "First hour"): full, quick
-MINUTES = {"full": 5, "quick": 1}
+MINUTES = {"full": 4, "quick": 1}
 
 
 def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, Any]:
@@ -143,11 +143,13 @@ def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, An
 
 
 def _train_arm(config: dict[str, Any], run_dir: Path, progress_bar: bool) -> tuple[dict[str, Any], float]:
-    """One HalfCheetah arm in ``run_dir``: ``(runs.train_run's result, wall seconds)``."""
+    """One HalfCheetah arm in ``run_dir``: ``(runs.train_run's result, wall seconds)``. A run of an earlier
+    demo there is moved aside (``overwrite``), so the demo can be run again."""
     from marl_lookahead import runs
 
     tic = time.perf_counter()
-    result = runs.train_run(config, run_dir, progress_bar=True if progress_bar else None, echo=print)
+    bar = True if progress_bar else None
+    result = runs.train_run(config, run_dir, overwrite=True, progress_bar=bar, echo=print)
     return result, time.perf_counter() - tic
 
 
@@ -209,20 +211,17 @@ def _gif(
     path: Path, fresh_dir: Path, shipped: dict[str, Any], info: dict[str, Any], titles: tuple[str, str], max_steps: int
 ) -> Path:
     """The fresh run's final policy and the shipped one, the same seeded episode side by side."""
-    from marl_lookahead.algos.agent_record import AGENT_CLASSES
+    from marl_lookahead.algos.agent_record import load_agents
     from marl_lookahead.video import play, side_by_side, write_video
 
     classes = json.loads((fresh_dir / "trainer.json").read_text()).get("agent_classes", {})
-    fresh = {
-        agent: AGENT_CLASSES[classes.get(agent, "PPO")].load(fresh_dir / f"{agent}.zip", device="cpu")
-        for agent in shipped
-    }
+    fresh = load_agents(fresh_dir, list(shipped), classes)  # from agents.json and the zips' tensors: no pickle
     panels = []
     for title, models in zip(titles, (fresh, shipped)):
         frames, total, played, fps = play(
             models, info["env"], seed=0, max_steps=max_steps, frame_every=FRAME_EVERY, **FRAME, **info["env_kwargs"]
         )
-        panels.append((f"{title}: return {total:.0f} in {played} steps", frames))
+        panels.append((f"{title}: return {round(total)} in {played} steps", frames))
     return write_video(path, side_by_side(panels), fps / FRAME_EVERY)
 
 

@@ -88,8 +88,9 @@ def trainer_keys() -> list[str]:
 def ppo_keys() -> list[str]:
     from stable_baselines3 import PPO
 
+    owned = {"self", "policy", "env", "seed", "device"}  # set per agent by agent_models
     parameters = inspect.signature(PPO.__init__).parameters
-    return [k for k in parameters if k not in {"self", "policy", "env"} and not k.startswith("_")]
+    return [k for k in parameters if k not in owned and not k.startswith("_")]
 
 
 def known_keys() -> list[str]:
