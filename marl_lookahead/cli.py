@@ -171,7 +171,7 @@ def _set_threads(threads: int | None, processes: int) -> None:
         torch.set_num_threads(threads)
     chosen = f"{threads}" if threads is not None else f"torch's default ({torch.get_num_threads()})"
     where = f"each of {processes} worker processes" if processes > 1 else "this process"
-    print(f"torch intra-op threads: {chosen} in {where} (--threads to change)", file=sys.stderr)
+    print(f"torch intra-op threads: {chosen} in {where} (--threads to change)")
 
 
 def _train_in_workers(jobs: list[tuple[dict, str]], workers: int, threads: int | None, overwrite: bool = False) -> int:

@@ -144,7 +144,7 @@ def test_cli_train_sets_and_records_its_threads(tmp_path):
         [sys.executable, "-m", "marl_lookahead", *args, *tiny], cwd=tmp_path, capture_output=True, text=True
     )
     assert result.returncode == 0, result.stderr
-    assert "torch intra-op threads: 1 in this process" in result.stderr
+    assert "torch intra-op threads: 1 in this process" in result.stdout
     assert "threads: 1" in (tmp_path / "runs/t/seed-0/config.yaml").read_text()
     bad = subprocess.run([sys.executable, "-m", "marl_lookahead", *args[:-1], "0"], cwd=tmp_path, capture_output=True)
     assert bad.returncode == 2 and b"--threads must be a positive integer, got 0" in bad.stderr
