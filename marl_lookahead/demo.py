@@ -33,7 +33,7 @@ FRAME_EVERY = 2  # a GIF frame every 2 env steps: 10 fps is real time for HalfCh
 # update (benchmarks/RESULTS.md, lookahead study: 5193 +- 178 vs HAPPO 4065 +- 240 at 1M steps x 4 seeds)
 LOOKAHEAD = {"forecast": "last_step", "lookahead_epochs": None, "lookahead_scale": -1.0, "warmup_steps": 4_000}
 # wall minutes on an idle 2-core machine (measured: benchmarks/RESULTS.md, "First hour"): full, quick
-MINUTES = {"full": 4, "quick": 1}
+MINUTES = {"full": 3, "quick": 1}
 
 
 def run_demo(out: str | Path = "runs/demo", quick: bool = False) -> dict[str, Any]:
