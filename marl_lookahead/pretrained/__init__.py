@@ -49,7 +49,11 @@ def load(name: str, device: str = "cpu") -> tuple[dict[str, Any], dict[str, Any]
 
 def export(models: Mapping[str, Any], out: str | Path, meta: Mapping[str, Any]) -> Path:
     """Write ``models`` as a shipped policy folder ``out``: slim zips (fresh, empty optimizer state) and
-    ``info.yaml`` holding ``meta`` plus each agent's class. The models' own optimizers are not changed."""
+    ``info.yaml`` holding ``meta`` plus each agent's class. The models' own optimizers are not changed.
+
+    ``models`` must act on the env's raw observations: a run's saved zips do; a live trainer's models with
+    observation normalization do not (pass ``normalization.raw_observation_models(trainer.models,
+    trainer.normalizer)`` instead)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     agents = {}
