@@ -212,7 +212,8 @@ def build_trainer(arm: dict, env: str, seed: int, diagnostic_every: int):
         regime = None  # a snapshot before 932d710: HARL's values were every task's own preset, unnamed
     cfg = presets(env, arm.get("algo", "happo"), regime=regime)
     cfg["ppo"].update(arm.get("ppo", {}))  # an arm may also override the agents' PPO settings
-    cfg["trainer"].update(arm.get("trainer", {}))  # and the Trainer's
+    for key, value in arm.get("trainer", {}).items():  # and the Trainer's (critic_kwargs key by key)
+        cfg["trainer"][key] = {**cfg["trainer"].get(key, {}), **value} if isinstance(value, dict) else value
     lookahead = {**cfg["lookahead"], **arm["config"], "diagnostic_every": diagnostic_every}
     if not arm["lookahead"]:
         lookahead.update(PLAIN)
