@@ -6,7 +6,7 @@ agents' epochs and minibatch size (the Trainer's default). Runs alternate (HAPPO
 ...) so machine noise hits both; each side's best run (the least disturbed by other load) is reported,
 with the split between rollout and update time of that run. Sides: ``happo`` (default vector env:
 native for MA-MuJoCo), ``ppo`` (SB3), ``--mappo`` adds ``mappo``, ``--batched`` adds ``happo-batched``
-(``batched_actors=True``), ``--sync`` adds ``happo-sync`` (``vec_backend="sync"``), ``--ppo-fused`` adds
+(``batched_actors=True``), ``--sync`` adds ``happo-sync`` (``vec="sync"``), ``--ppo-fused`` adds
 ``ppo-fused`` (SB3 PPO with the fused Adam our default models use; plain ``ppo`` is SB3's default Adam).
 Targets: HAPPO >= 1.0x SB3 PPO, MAPPO >= 1.1x. The grl2 settings are ``--epochs 5 --minibatches 40``.
 
@@ -242,7 +242,7 @@ def main() -> None:
     if args.batched:
         others.append(("happo-batched", make_trainer(args.env, args, batched_actors=True)))
     if args.sync:
-        others.append(("happo-sync", make_trainer(args.env, args, vec_backend="sync")))
+        others.append(("happo-sync", make_trainer(args.env, args, vec="sync")))
     sides.update({name: learner(side) for name, side in others})
     if args.ppo_fused:
         ppo_fused = make_ppo(args.sb3_env, args, fused=True)

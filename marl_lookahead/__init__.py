@@ -14,7 +14,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from marl_lookahead.envs import EnvSpec, VecParallelEnv, list_envs, make, make_vec, register, spec
+from marl_lookahead.envs import EnvSpec, VecConfig, VecParallelEnv, list_envs, make, make_vec, register, spec
 
 __version__ = "0.1.0"
 
@@ -34,6 +34,7 @@ _LAZY = {
 
 __all__ = [
     "EnvSpec",
+    "VecConfig",
     "VecParallelEnv",
     "__version__",
     "list_envs",

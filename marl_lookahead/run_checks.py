@@ -3,8 +3,9 @@ traceback from SB3, torch or an env constructor.
 
 :func:`check_values` checks the PPO arguments SB3 would only assert on, the keys of the keyword
 mappings (``env_kwargs``, ``lookahead``, ``critic_kwargs``, ``ppo.policy_kwargs``) against what the
-code they go to accepts, and bounds the sizes (``steps``, ``n_envs``, seeds) so a huge number fails
-at once instead of as a ``MemoryError`` or an overflow deep inside training.
+code they go to accepts, the env transport ``vec`` (:class:`~marl_lookahead.VecConfig`), and bounds
+the sizes (``steps``, ``n_envs``, seeds) so a huge number fails at once instead of as a
+``MemoryError`` or an overflow deep inside training.
 """
 
 from __future__ import annotations
@@ -90,6 +91,13 @@ def check_values(config: Mapping[str, Any]) -> None:
         from marl_lookahead.algos import LookaheadConfig
 
         _check_keys("lookahead", config["lookahead"], [f.name for f in dataclasses.fields(LookaheadConfig)])
+    if config.get("vec") is not None:
+        from marl_lookahead.envs.vec_config import vec_config
+
+        try:
+            vec_config(config["vec"])
+        except (TypeError, ValueError) as error:
+            raise ValueCheckError(f"vec: {error}") from None
     if isinstance(config.get("critic_kwargs"), Mapping):
         from marl_lookahead.algos.critic import CentralCritic
 

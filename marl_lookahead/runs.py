@@ -1,7 +1,8 @@
 """Run configs and run directories for the command line (``marl-lookahead train`` / ``eval``).
 
 A run config is a flat dict: the run keys below, every :class:`~marl_lookahead.Trainer` argument
-(``algo``, ``n_envs``, ``critic_kwargs``, ...) and ``ppo`` (the per-agent PPO arguments given to
+(``algo``, ``n_envs``, ``critic_kwargs``, ``vec``: the env transport as a mapping of
+:class:`~marl_lookahead.VecConfig` fields, ...) and ``ppo`` (the per-agent PPO arguments given to
 :func:`~marl_lookahead.agent_models`). A run directory ``runs/NAME/seed-S/`` holds ``config.yaml``,
 the SB3 logs (``progress.csv``, tensorboard events), ``evaluations.csv`` (deterministic evaluations every
 ``eval_every`` steps and at the end), ``checkpoints/step-N/`` and ``final/``; every checkpoint is written
@@ -30,6 +31,7 @@ from typing import Any
 import yaml
 
 from marl_lookahead.checkpoint import CheckpointError, clean_staging, verify_checkpoint
+from marl_lookahead.envs.vec_config import nest_legacy_keys
 from marl_lookahead.run_checks import MAX_SEED, MAX_STEPS, ValueCheckError, check_values
 from marl_lookahead.run_folder import check_new_run, move_aside, writer_lock
 
@@ -103,6 +105,10 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
     :class:`ConfigError` (listing the known keys, or the allowed values)."""
     if not isinstance(config, Mapping):
         raise ConfigError(f"a run config must be a mapping of keys to values, got {type(config).__name__}")
+    try:  # the transport's flat keys of older versions (vec_backend, step_timeout, ...) go under vec
+        config = nest_legacy_keys(config)
+    except ValueError as error:
+        raise ConfigError(str(error)) from None
     unknown = sorted(str(k) for k in config if k not in known_keys())
     if unknown:
         raise ConfigError(f"unknown config key(s) {unknown}; known keys: {', '.join(known_keys())}")

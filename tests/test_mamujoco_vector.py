@@ -74,7 +74,7 @@ def _trained_weights(backend):
         n_envs=3,
         seed=3,
         verbose=0,
-        vec_backend=backend,
+        vec=backend,
         env_kwargs={"max_episode_steps": 10},
         critic_kwargs={"net_arch": [8]},
     ) as trainer:

@@ -85,7 +85,7 @@ def test_vector_entry_point_is_make_vecs_default_backend():
         ]
         with ml.make_vec("test/Native-v0", 2, backend="sync") as vec:  # Python-level copies still work
             assert isinstance(vec, ml.VecParallelEnv) and vec.backend == "sync"
-        with pytest.raises(ValueError, match="step_timeout=1.0 needs backend='async', got backend='native'"):
+        with pytest.raises(ValueError, match="step_timeout=1.0 needs backend='async' or 'ray' .* got backend='native'"):
             ml.make_vec("test/Native-v0", 2, step_timeout=1.0)
         with pytest.raises(ValueError, match=r"one of \('sync', 'async', 'ray', 'native'\) for 'test/Native-v0'"):
             ml.make_vec("test/Native-v0", 2, backend="threads")

@@ -147,7 +147,7 @@ def test_sigterm_finishes_the_iteration_checkpoints_and_resumes_exactly(tmp_path
 
 
 def test_ctrl_c_with_async_workers_checkpoints_and_leaves_no_process(tmp_path):
-    process = start_train(tmp_path, "--set", "vec_backend=async", "--n-envs", "2", start_new_session=True)
+    process = start_train(tmp_path, "--set", "vec.backend=async", "--n-envs", "2", start_new_session=True)
     run_dir = tmp_path / SEED_DIR
     wait_for_a_checkpoint(process, run_dir)
     os.killpg(process.pid, signal.SIGINT)  # like Ctrl-C in a terminal: every process of the group gets it

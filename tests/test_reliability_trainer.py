@@ -16,7 +16,7 @@ from marl_lookahead.algos.returns import vtrace
 from marl_lookahead.algos.rollout import RolloutCollector
 from marl_lookahead.algos.update import UpdateConfig, update_in_place
 from marl_lookahead.checkpoint import verify_checkpoint
-from marl_lookahead.envs import register
+from marl_lookahead.envs import VecConfig, register
 from marl_lookahead.envs.vector import make_vec
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*has no get_env_state")
@@ -100,7 +100,7 @@ def parameters(trainer):
 def test_nan_obs_with_raise_stops_with_a_checkpoint_naming_the_env_and_iteration(tmp_path):
     target = tmp_path / "nan"
     with flaky_trainer(11, nan_checkpoint=str(target)) as trainer:  # copy 1: NaN at its step 11
-        assert trainer.on_non_finite == "raise"
+        assert trainer.vec.on_non_finite == "raise"
         trainer.learn(16)  # iteration 1: steps 1-8 of each copy
         good = parameters(trainer)
         with pytest.raises(
@@ -121,7 +121,7 @@ def test_nan_obs_with_raise_stops_with_a_checkpoint_naming_the_env_and_iteration
 
 @pytest.mark.parametrize("algo", ["ippo", "happo"])
 def test_nan_obs_with_reset_trains_on_counts_and_drops_the_steps(tmp_path, algo):
-    with flaky_trainer(5, algo, on_non_finite="reset", log_dir=str(tmp_path), log_formats=["csv"]) as trainer:
+    with flaky_trainer(5, algo, vec={"on_non_finite": "reset"}, log_dir=str(tmp_path), log_formats=["csv"]) as trainer:
         trainer.learn(64)  # 4 iterations, copy 1 is reset at its steps 5, 10, ..., 30
         assert trainer.vec_env.non_finite_count == 6
         assert all(np.isfinite(p).all() for p in parameters(trainer).values())
@@ -153,15 +153,19 @@ def test_collector_marks_reset_steps_invalid_and_update_ignores_them():
 
 
 def test_new_settings_are_saved_overridable_and_run_config_keys(tmp_path):
-    with flaky_trainer(None, on_non_finite="reset") as trainer:
+    with flaky_trainer(None, vec={"on_non_finite": "reset"}) as trainer:
         trainer.learn(16)
         path = trainer.save(tmp_path / "ckpt")
     with Trainer.load(path, verbose=0) as resumed:
-        assert (resumed.on_non_finite, resumed.step_timeout) == ("reset", None)
+        assert resumed.vec == VecConfig(on_non_finite="reset")
         assert resumed.vec_env.on_non_finite == "reset"
+    overrides = {"backend": "async", "step_timeout": 30}  # fields of the saved transport
+    with Trainer.load(path, verbose=0, vec=overrides) as resumed:
+        assert resumed.vec == VecConfig("async", step_timeout=30, on_non_finite="reset")
+        assert (resumed.vec_env.on_non_finite, resumed.vec_env.step_timeout) == ("reset", 30)
     with Trainer.load(path, verbose=0, vec_backend="async", step_timeout=30, on_non_finite="ignore") as resumed:
-        assert (resumed.vec_env.on_non_finite, resumed.vec_env.step_timeout) == ("ignore", 30)
-    assert {"step_timeout", "on_non_finite"} <= set(runs.trainer_keys())
+        assert (resumed.vec_env.on_non_finite, resumed.vec_env.step_timeout) == ("ignore", 30)  # older keys
+    assert "vec" in runs.trainer_keys()
 
 
 def test_non_finite_error_survives_pickling():

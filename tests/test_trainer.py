@@ -53,10 +53,10 @@ def test_resume_equals_uninterrupted_training(tmp_path, algo):
 @pytest.mark.parametrize("backend", ["sync", "async"])
 def test_resume_mid_episode_equals_uninterrupted_training(tmp_path, backend):
     env = "test/HeteroSnapshots-v0"  # 5-step episodes, 8 steps per copy per iteration: always mid-episode
-    with hetero_trainer("happo", env=env, vec_backend=backend) as one_run:
+    with hetero_trainer("happo", env=env, vec=backend) as one_run:
         one_run.learn(48)
         expected = resume_state(one_run)
-    with hetero_trainer("happo", env=env, vec_backend=backend) as first:
+    with hetero_trainer("happo", env=env, vec=backend) as first:
         first.learn(16)
         assert (first.collector.episode_length > 0).any()
         first.save(tmp_path / "ckpt")
@@ -196,7 +196,7 @@ def test_non_finite_loss_stops_with_a_checkpoint_of_the_last_good_state(tmp_path
         "happo",
         env_kwargs={"nan_after": 16},
         nan_checkpoint=str(tmp_path / "nan"),
-        on_non_finite="ignore",  # the NaN reward reaches the loss
+        vec={"on_non_finite": "ignore"},  # the NaN reward reaches the loss
     ) as trainer:
         trainer.learn(32)  # 2 iterations of 8 steps per copy: still finite
         good = state_of(trainer)
@@ -265,7 +265,7 @@ def test_evaluate_does_not_disturb_training_randomness():
 
 
 def test_async_backend_trains():
-    with toy_trainer("toy/TwoVariable-v0", "mappo", vec_backend="async", n_envs=4) as trainer:
+    with toy_trainer("toy/TwoVariable-v0", "mappo", vec="async", n_envs=4) as trainer:
         trainer.learn(8)
         assert trainer.num_timesteps == 8
 

@@ -23,7 +23,7 @@ import os
 import pickle
 import re
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -37,6 +37,7 @@ from marl_lookahead.algos.update import NonFiniteError
 from marl_lookahead.algos.utils import from_json, to_json
 from marl_lookahead.checkpoint import CheckpointError, verify_checkpoint, write_checkpoint
 from marl_lookahead.envs.errors import NonFiniteEnvError
+from marl_lookahead.envs.vec_config import nest_legacy_keys
 
 if TYPE_CHECKING:
     from marl_lookahead.algos.trainer import Trainer
@@ -45,10 +46,7 @@ CHECKPOINT_VERSION = 1
 CONFIG_FILE, RNG_FILE, CRITIC_FILE = "trainer.json", "rng.pt", "critic.pt"
 COLLECTOR_FILE, ENV_STATES_FILE = "collector.npz", "env_states.json"
 NORMALIZER_FILE, POLICIES_FILE = "normalizer.npz", "policies.pt"
-LOADABLE_OVERRIDES = (
-    "vec_backend", "log_dir", "log_formats", "verbose", "nan_checkpoint", "step_timeout", "on_non_finite",
-    "envs_per_actor", "on_worker_failure", "threads",
-)  # fmt: skip
+LOADABLE_OVERRIDES = ("vec", "log_dir", "log_formats", "verbose", "nan_checkpoint", "threads")
 
 
 @dataclass(frozen=True)
@@ -281,6 +279,7 @@ def load_trainer(
     """:meth:`Trainer.load`: a trainer built from the checkpoint's config and agent records
     (:func:`~marl_lookahead.algos.agent_record.load_agents`), then every part's ``read``."""
     path = Path(path)
+    overrides = nest_legacy_keys(overrides)
     bad = sorted(set(overrides) - set(LOADABLE_OVERRIDES))
     if bad:
         raise ValueError(f"Trainer.load cannot override {bad}; allowed: {list(LOADABLE_OVERRIDES)}")
@@ -290,7 +289,10 @@ def load_trainer(
     state = json.loads((path / CONFIG_FILE).read_text())
     if state.get("version") != CHECKPOINT_VERSION:
         raise ValueError(f"{path}: checkpoint version {state.get('version')} is not {CHECKPOINT_VERSION}")
-    config = {**state["config"], **overrides}
+    config = nest_legacy_keys(state["config"])  # the transport as flat keys (older versions)
+    if isinstance(overrides.get("vec"), Mapping):  # fields of the saved transport
+        overrides["vec"] = {**config.get("vec", {}), **overrides["vec"]}
+    config.update(overrides)
     config["lookahead"] = config.get("lookahead") or False
     models = load_agents(path, state["agents"], state.get("agent_classes", {}), device, trust_pickle)
     try:

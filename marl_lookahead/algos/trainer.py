@@ -43,7 +43,6 @@ from marl_lookahead.algos.policies import (
     agent_models,
     check_env_spaces,
     check_models,
-    env_has_action_masks,
     shared_hyperparameters,
 )
 from marl_lookahead.algos.progress import NO_PROGRESS, TrainingProgress
@@ -52,7 +51,8 @@ from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, Upd
 from marl_lookahead.algos.utils import check_positive, timed, torch_threads
 from marl_lookahead.envs.contract import VectorEnv
 from marl_lookahead.envs.errors import NonFiniteEnvError
-from marl_lookahead.envs.vector import MAKE_VEC_BACKENDS, make_vec
+from marl_lookahead.envs.vec_config import VecConfig, vec_config
+from marl_lookahead.envs.vector import make_vec
 
 LOG_FORMATS = ("stdout", "csv", "tensorboard", "json", "log")
 
@@ -127,21 +127,17 @@ class Trainer:
         all agree, else the first agent's (in ``possible_agents`` order) with a warning. Which fields
         were taken from the agents is :attr:`critic_from_agents` and is recorded in checkpoints.
     :param env_kwargs: passed to :func:`marl_lookahead.make` for every env copy (JSON-serializable).
-    :param vec_backend: ``None`` (the env's default: its native vector env where it registers one, such
-        as SMAX's jitted one, else ``"sync"``), ``"sync"``, ``"async"`` (subprocesses), ``"ray"``
-        (Ray actors; see ``envs_per_actor``) or ``"native"``.
-    :param step_timeout: seconds an async env worker may take to answer before training stops with
-        ``EnvTimeoutError`` (None: wait forever; needs ``vec_backend="async"``); with ``"ray"``, an env
-        actor that takes longer is handled as ``on_worker_failure`` says.
-    :param envs_per_actor: ``vec_backend="ray"``: env copies per Ray actor (None: 1).
-    :param on_worker_failure: ``vec_backend="ray"``: an env actor that dies or hangs is restarted, its
-        copies reset and the lost step left out of training, counted in ``rollout/worker_restarts``
-        (``"restart"``, up to 3 restarts per actor), or training stops with ``EnvWorkerError`` /
-        ``EnvTimeoutError`` naming the copies (``"raise"``).
-    :param on_non_finite: what a NaN/inf obs, state or reward from an env does: ``"raise"`` stops
-        training like a non-finite loss (checkpoint of the last good state, error naming the env and the
-        iteration), ``"reset"`` resets that env copy, leaves the step out of training and counts it
-        (``rollout/non_finite_resets``), ``"ignore"`` passes the numbers on.
+    :param vec: how the env copies run (:class:`~marl_lookahead.envs.vec_config.VecConfig`: the backend
+        ``"sync"`` / ``"async"`` / ``"ray"`` / ``"native"``, ``step_timeout``, ``on_non_finite``, the Ray
+        actor options ``envs_per_actor`` / ``on_worker_failure`` / ...), a mapping of its fields or a
+        backend name; None: the env's default backend (its native vector env where it registers one,
+        else ``"sync"``). A mapping, a name or None leave ``on_non_finite`` at ``"raise"`` (a
+        ``VecConfig`` is taken as it is): a NaN/inf obs, state or reward stops training like a non-finite
+        loss (checkpoint of the last good state, error naming the env and the iteration); ``"reset"``
+        resets that env copy, leaves the step out of training and counts it
+        (``rollout/non_finite_resets``); ``"ignore"`` passes the numbers on. With ``"ray"``, an env actor
+        that dies or hangs is restarted (``on_worker_failure="restart"``) and its lost step left out of
+        training, counted in ``rollout/worker_restarts``.
     :param seed: seeds the envs, the torch global RNG (action sampling) and the trainer's RNG (HAPPO
         order, minibatches).
     :param log_dir: folder of the csv / tensorboard logs.
@@ -189,11 +185,7 @@ class Trainer:
         lookahead: bool | LookaheadConfig | Mapping[str, Any] = False,
         critic_kwargs: dict[str, Any] | None = None,
         env_kwargs: dict[str, Any] | None = None,
-        vec_backend: str | None = None,
-        step_timeout: float | None = None,
-        on_non_finite: str = "raise",
-        envs_per_actor: int | None = None,
-        on_worker_failure: str = "restart",
+        vec: VecConfig | Mapping[str, Any] | str | None = None,
         seed: int | None = None,
         log_dir: str | None = None,
         log_formats: Sequence[str] = ("stdout",),
@@ -212,8 +204,7 @@ class Trainer:
             raise TypeError(f"env must be a registered env id (str), got {type(env).__name__}")
         if algo not in ALGOS:
             raise ValueError(f"algo={algo!r} is not allowed; use one of {ALGOS}")
-        if vec_backend is not None and vec_backend not in MAKE_VEC_BACKENDS:
-            raise ValueError(f"vec_backend={vec_backend!r} is not allowed; use None or one of {MAKE_VEC_BACKENDS}")
+        self.vec = vec_config(vec, on_non_finite="raise")
         check_positive("n_envs", n_envs, integer=True)
         check_positive("stats_window_size", stats_window_size, integer=True)
         if n_steps is not None:
@@ -224,20 +215,14 @@ class Trainer:
         self.lookahead_config = _lookahead_config(lookahead, env)
         self.env_id, self.algo, self.n_envs, self.seed = env, algo, int(n_envs), seed
         self.env_kwargs = dict(env_kwargs or {})
-        self.vec_backend, self.fixed_order = vec_backend, bool(fixed_order)
-        self.step_timeout, self.on_non_finite = step_timeout, on_non_finite
-        self.envs_per_actor, self.on_worker_failure = envs_per_actor, on_worker_failure
+        self.fixed_order = bool(fixed_order)
         self.stats_window_size = stats_window_size
         if seed is not None:
             th.manual_seed(seed)
         self.rng = np.random.default_rng(seed)
-        self.vec_env: VectorEnv = make_vec(
-            env, self.n_envs, backend=vec_backend, seed=seed, step_timeout=step_timeout,
-            on_non_finite=on_non_finite, envs_per_actor=envs_per_actor, on_worker_failure=on_worker_failure,
-            **self.env_kwargs,
-        )  # fmt: skip
+        self.vec_env: VectorEnv = make_vec(env, self.n_envs, self.vec, seed=seed, **self.env_kwargs)
         try:
-            masked = env_has_action_masks(self.vec_env)
+            masked = self.vec_env.has_action_masks
             check_env_spaces(self.vec_env, masked)
             self.models: dict[str, Agent] = (
                 dict(models) if models is not None else agent_models(env, seed=seed, device=device, masked=masked)
@@ -506,12 +491,12 @@ class Trainer:
                 outside = (part.actions < space.low) | (part.actions > space.high)
                 log(f"rollout/{agent}/clipped_action_fraction", float(outside.mean()))
         elapsed = max(time.perf_counter() - start_time, 1e-9)
-        if getattr(self.vec_env, "backend", None) == "ray":  # env actors restarted so far (lost steps left out)
+        if self.vec.backend == "ray":  # env actors restarted so far (lost steps left out)
             log("rollout/worker_restarts", self.vec_env.worker_restarts)
         if self.normalizer is not None:  # normalized entries at the clip bound (export's fold not exact there)
             for key, value in self.normalizer.clip_logs(batch).items():
                 log(f"rollout/{key}", value)
-        if self.on_non_finite == "reset":  # env copies reset in this rollout for NaN/inf numbers
+        if self.vec.on_non_finite == "reset":  # env copies reset in this rollout for NaN/inf numbers
             log("rollout/non_finite_resets", int((~batch.valid).sum()))
         log("time/fps", int((self.num_timesteps - start_steps) / elapsed))
         log("time/threads", th.get_num_threads(), exclude="tensorboard")
@@ -572,11 +557,7 @@ class Trainer:
                 None if self.critic is None else {k: v for k, v in self.critic.config.items() if k != "state_dim"}
             ),
             env_kwargs=self.env_kwargs,
-            vec_backend=self.vec_backend,
-            step_timeout=self.step_timeout,
-            on_non_finite=self.on_non_finite,
-            envs_per_actor=self.envs_per_actor,
-            on_worker_failure=self.on_worker_failure,
+            vec=self.vec.to_dict(),
             seed=self.seed,
             log_dir=self.log_dir,
             log_formats=list(self.log_formats),
@@ -619,9 +600,10 @@ class Trainer:
         the episodes in progress all resume exactly. Envs without ``get_env_state``/``set_env_state``
         cannot resume mid-episode: they are reset (with a warning) and their episodes restart.
 
-        :param overrides: any of ``vec_backend``, ``log_dir``, ``log_formats``, ``verbose``,
-            ``nan_checkpoint``, ``step_timeout``, ``on_non_finite``, ``envs_per_actor``, ``on_worker_failure``,
-            ``threads``.
+        :param overrides: any of ``vec`` (a mapping of :class:`VecConfig` fields changes those of the saved
+            transport, a ``VecConfig`` replaces it), ``log_dir``, ``log_formats``, ``verbose``,
+            ``nan_checkpoint``, ``threads``. Checkpoints of older versions, with the transport as flat
+            keys (``vec_backend``, ``step_timeout``, ...), load too, and those keys are overrides as well.
         :param trust_pickle: load a checkpoint without ``agents.json`` (written by an older version) by
             unpickling its SB3 zips, which runs any code they hold: only for checkpoints you trust.
         :raises CheckpointError: the checkpoint is partial or corrupt (its manifest does not verify).

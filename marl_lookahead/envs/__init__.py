@@ -2,6 +2,7 @@
 
 from marl_lookahead.envs.joint import JointEnv
 from marl_lookahead.envs.registry import EnvSpec, list_envs, make, register, spec
+from marl_lookahead.envs.vec_config import VecConfig
 from marl_lookahead.envs.vector import VecParallelEnv, make_vec
 
-__all__ = ["EnvSpec", "JointEnv", "VecParallelEnv", "list_envs", "make", "make_vec", "register", "spec"]
+__all__ = ["EnvSpec", "JointEnv", "VecConfig", "VecParallelEnv", "list_envs", "make", "make_vec", "register", "spec"]

@@ -27,8 +27,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space, concatenate, create_empty_array, iterate
 
 from marl_lookahead.envs.errors import EnvTimeoutError, EnvWorkerError
+from marl_lookahead.envs.vec_config import VecConfig
 
-ON_WORKER_FAILURE = ("restart", "raise")
 START_TIMEOUT = 300.0  # seconds an actor may take to start or restart (a process, imports, env builds)
 
 
@@ -87,42 +87,29 @@ class EnvActor:
 
 
 class RayVectorEnv(VectorEnv):
-    """``len(env_fns)`` copies in Ray actors of ``envs_per_actor`` copies each (see the module doc).
+    """``len(env_fns)`` copies in Ray actors of ``vec.envs_per_actor`` copies each (see the module doc).
 
     :param env_fns: picklable ``() -> gym.Env`` factories, one per copy (sent to the actors).
-    :param envs_per_actor: copies per actor (the last actor may hold fewer).
+    :param vec: the transport (``backend="ray"``): ``envs_per_actor`` (None: 1; the last actor may hold
+        fewer), ``step_timeout`` (seconds an actor may take to answer a reset or step; None: wait
+        forever), ``on_worker_failure``, ``max_restarts`` (Ray's, per actor; -1: unlimited), ``address``
+        (the Ray cluster to join when Ray is not running yet) and the start method of env worker
+        processes inside the actors (:meth:`VecConfig.worker_start_method`).
     :param seed: base of the seeds of copies reset after a restart (copy ``i``, ``r``-th restart:
         ``seed + i + r * n``; None: unseeded).
-    :param step_timeout: seconds an actor may take to answer a reset or step (None: wait forever).
-    :param on_worker_failure: ``"restart"`` or ``"raise"``.
-    :param max_restarts: restarts of each actor (Ray's ``max_restarts``; -1: unlimited).
-    :param address: the Ray cluster to join when Ray is not running yet (None: ``RAY_ADDRESS``, else an
-        embedded single-node Ray).
-    :param start_method: start method of env worker processes inside the actors (``"forkserver"`` or
-        ``"spawn"``).
     """
 
-    def __init__(
-        self,
-        env_fns: Sequence[Callable[[], Any]],
-        envs_per_actor: int = 1,
-        *,
-        seed: int | None = None,
-        step_timeout: float | None = None,
-        on_worker_failure: str = "restart",
-        max_restarts: int = 3,
-        address: str | None = None,
-        start_method: str = "forkserver",
-    ) -> None:
+    def __init__(self, env_fns: Sequence[Callable[[], Any]], vec: VecConfig, seed: int | None = None) -> None:
         from marl_lookahead.optional import init_ray
 
-        ray = init_ray(address)
-        self.num_envs = len(env_fns)
-        starts = range(0, self.num_envs, envs_per_actor)
-        self.chunks = [range(i, min(i + envs_per_actor, self.num_envs)) for i in starts]
-        self.seed, self.step_timeout, self.on_worker_failure = seed, step_timeout, on_worker_failure
-        self.max_restarts, self.worker_restarts = max_restarts, 0
-        remote = ray.remote(max_restarts=max_restarts, max_task_retries=0)(EnvActor)
+        ray = init_ray(vec.address)
+        self.num_envs, per_actor = len(env_fns), vec.envs_per_actor or 1
+        starts = range(0, self.num_envs, per_actor)
+        self.chunks = [range(i, min(i + per_actor, self.num_envs)) for i in starts]
+        self.seed, self.step_timeout, self.on_worker_failure = seed, vec.step_timeout, vec.on_worker_failure
+        self.max_restarts, self.worker_restarts = vec.max_restarts, 0
+        remote = ray.remote(max_restarts=vec.max_restarts, max_task_retries=0)(EnvActor)
+        start_method = vec.worker_start_method()
         self.actors = [remote.remote([env_fns[i] for i in chunk], start_method) for chunk in self.chunks]
         self._closed_actors = False
         obs_space, act_space, metadata = self._get(self.actors[0].spaces.remote(), START_TIMEOUT, 0, "start")

@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import signal
-import sys
 import time
 import traceback
 import warnings
@@ -27,21 +26,19 @@ from gymnasium import spaces
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
 from pettingzoo import ParallelEnv
 
-from marl_lookahead.envs.checks import (
-    ON_NON_FINITE,
-    NonFiniteChecks,
-    batch_actions,
-    cut_episodes,
-    infos_have_action_masks,
-)
-from marl_lookahead.envs.contract import ResetInfo, StepInfo
+from marl_lookahead.envs.checks import NonFiniteChecks, batch_actions, cut_episodes, infos_have_action_masks
+from marl_lookahead.envs.contract import ResetInfo, StepInfo, VectorEnv
 from marl_lookahead.envs.errors import EnvTimeoutError, EnvWorkerError
 from marl_lookahead.envs.joint import JointEnv, no_snapshots
+from marl_lookahead.envs.vec_config import (
+    BACKENDS,
+    MAKE_VEC_BACKENDS,
+    NATIVE_BACKEND,
+    VEC_FIELDS,
+    VecConfig,
+    vec_config,
+)
 from marl_lookahead.validation import check_positive
-
-BACKENDS = ("sync", "async", "ray")  # the backends of VecParallelEnv (Python-level copies)
-NATIVE_BACKEND = "native"  # an env's own vector env, registered as its spec's vector_entry_point
-MAKE_VEC_BACKENDS = (*BACKENDS, NATIVE_BACKEND)
 
 
 class VecParallelEnv(NonFiniteChecks):
@@ -68,21 +65,14 @@ class VecParallelEnv(NonFiniteChecks):
     too, and a worker that does not answer a reset/step/snapshot within ``step_timeout`` seconds raises
     :class:`EnvTimeoutError`. Either closes the vector env, worker processes included.
 
-    Worker processes (async): ``start_method`` is the multiprocessing start method (gymnasium's
-    ``context``): ``"fork"``, ``"forkserver"`` or ``"spawn"`` where the platform has them. None picks
-    ``"forkserver"`` when jax is loaded in this process and the platform would fork (jax is
-    multithreaded and deadlocks in a forked child), else the platform default;
-    :attr:`start_method` is the one used (None for sync).
-
-    Ray actors (``backend="ray"``, :mod:`marl_lookahead.envs.ray_vector`): the copies live in Ray
-    actors of ``envs_per_actor`` copies each (default 1), on the running Ray, else the cluster at
-    ``address`` / ``RAY_ADDRESS``, else an embedded one. An actor that dies or hangs past
-    ``step_timeout`` is restarted up to ``max_restarts`` times; with ``on_worker_failure="restart"``
+    Transport (``vec``, a :class:`~marl_lookahead.envs.vec_config.VecConfig` or a backend name):
+    ``"sync"`` steps the copies in this process, ``"async"`` in worker processes started with
+    ``vec.worker_start_method()`` (:attr:`start_method`; None for sync), ``"ray"`` in Ray actors of
+    ``vec.envs_per_actor`` copies (:mod:`marl_lookahead.envs.ray_vector`). A Ray actor that dies or hangs
+    past ``step_timeout`` is restarted up to ``max_restarts`` times; with ``on_worker_failure="restart"``
     its copies are re-created and reset, and the lost step comes back truncated with reward 0 and
     ``info["worker_restarted"]`` (bool ``(n,)``) True for them (:attr:`worker_restarts` counts the
     restarts); ``"raise"`` raises :class:`EnvWorkerError` / :class:`EnvTimeoutError` naming the copies.
-    ``start_method`` is that of env worker processes started inside the actors: ``"forkserver"``
-    (default where the platform has it) or ``"spawn"``, never ``"fork"``.
 
     Non-finite numbers: ``info["non_finite"]`` (bool ``(n,)``) marks the copies whose obs, state or
     reward (or final obs/state) held NaN/inf in this step, and :attr:`non_finite_count` counts them.
@@ -94,32 +84,13 @@ class VecParallelEnv(NonFiniteChecks):
     """
 
     def __init__(
-        self,
-        env_fns: list[Callable[[], ParallelEnv]],
-        backend: str = "sync",
-        seed: int | None = None,
-        *,
-        step_timeout: float | None = None,
-        on_non_finite: str = "ignore",
-        start_method: str | None = None,
-        envs_per_actor: int | None = None,
-        on_worker_failure: str = "restart",
-        max_restarts: int = 3,
-        address: str | None = None,
+        self, env_fns: list[Callable[[], ParallelEnv]], vec: VecConfig | str = "sync", seed: int | None = None
     ):
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        if on_non_finite not in ON_NON_FINITE:
-            raise ValueError(f"on_non_finite must be one of {ON_NON_FINITE}, got {on_non_finite!r}")
-        check_positive("step_timeout", step_timeout, none_ok=True)
-        if step_timeout is not None:
-            if backend == "sync":
-                raise ValueError(
-                    f"step_timeout={step_timeout!r} needs backend='async' or 'ray' (an env stepped in this "
-                    "process cannot be interrupted), got backend='sync'"
-                )
-        _check_ray_options(backend, envs_per_actor, on_worker_failure, max_restarts, address)
-        self.start_method = _worker_start_method(start_method, backend)
+        vec = vec_config(vec)
+        if vec.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {vec.backend!r}")
+        self.vec, backend = vec, vec.backend
+        self.start_method = vec.worker_start_method()
         probe = env_fns[0]()
         self.possible_agents = list(probe.possible_agents)
         self._observation_spaces = {a: probe.observation_space(a) for a in self.possible_agents}
@@ -131,23 +102,14 @@ class VecParallelEnv(NonFiniteChecks):
             self.has_action_masks = infos_have_action_masks(probe.reset(seed=seed)[1], self.possible_agents)
         finally:
             probe.close()
-        self.backend, self.step_timeout, self.on_non_finite = backend, step_timeout, on_non_finite
+        self.backend, self.step_timeout, self.on_non_finite = backend, vec.step_timeout, vec.on_non_finite
         joint_fns = [_JointFactory(fn, i, in_worker=backend != "sync") for i, fn in enumerate(env_fns)]
         if backend == "sync":
             self._vec = SyncVectorEnv(joint_fns, autoreset_mode=AutoresetMode.SAME_STEP)
         elif backend == "ray":
             from marl_lookahead.envs.ray_vector import RayVectorEnv
 
-            self._vec = RayVectorEnv(
-                joint_fns,
-                envs_per_actor or 1,
-                seed=seed,
-                step_timeout=step_timeout,
-                on_worker_failure=on_worker_failure,
-                max_restarts=max_restarts,
-                address=address,
-                start_method=self.start_method,
-            )
+            self._vec = RayVectorEnv(joint_fns, vec, seed=seed)
         else:
             self._vec = AsyncVectorEnv(joint_fns, autoreset_mode=AutoresetMode.SAME_STEP, context=self.start_method)
         self.num_envs = len(env_fns)
@@ -160,7 +122,7 @@ class VecParallelEnv(NonFiniteChecks):
     @property
     def worker_restarts(self) -> int:
         """Env actors restarted so far (``backend="ray"``; 0 on the other backends)."""
-        return getattr(self._vec, "worker_restarts", 0)
+        return self._vec.worker_restarts if self.backend == "ray" else 0
 
     def action_space(self, agent: str) -> spaces.Space:
         return self._action_spaces[agent]
@@ -358,54 +320,6 @@ def _exit_reason(code: int | None) -> str:
     return f"exit code {code}"
 
 
-def _check_ray_options(
-    backend: str, envs_per_actor: int | None, on_worker_failure: str, max_restarts: int, address: str | None
-) -> None:
-    """The Ray actor options of :class:`VecParallelEnv` (non-default values need ``backend="ray"``)."""
-    from marl_lookahead.envs.ray_vector import ON_WORKER_FAILURE
-
-    check_positive("envs_per_actor", envs_per_actor, integer=True, none_ok=True)
-    if on_worker_failure not in ON_WORKER_FAILURE:
-        raise ValueError(f"on_worker_failure must be one of {ON_WORKER_FAILURE}, got {on_worker_failure!r}")
-    if isinstance(max_restarts, bool) or not isinstance(max_restarts, int) or max_restarts < -1:
-        raise ValueError(f"max_restarts must be an integer >= -1 (-1: unlimited), got {max_restarts!r}")
-    if backend != "ray":
-        for name, value, default in (
-            ("envs_per_actor", envs_per_actor, None),
-            ("address", address, None),
-            ("on_worker_failure", on_worker_failure, "restart"),
-            ("max_restarts", max_restarts, 3),
-        ):
-            if value != default:
-                raise ValueError(f"{name}={value!r} needs backend='ray', got backend={backend!r}")
-
-
-def _worker_start_method(start_method: str | None, backend: str) -> str | None:
-    """The checked start method of the async workers, or of env worker processes inside Ray actors (see
-    :class:`VecParallelEnv`); None for sync."""
-    allowed = tuple(multiprocessing.get_all_start_methods())
-    if backend == "ray":
-        safe = tuple(m for m in ("forkserver", "spawn") if m in allowed)
-        if start_method is not None and start_method not in safe:
-            raise ValueError(
-                f"start_method for env processes inside Ray actors must be None or one of {safe} "
-                f"(a forked child of a Ray worker can hang), got {start_method!r}"
-            )
-        return start_method or safe[0]
-    if start_method is not None:
-        if backend != "async":
-            raise ValueError(f"start_method={start_method!r} needs backend='async', got backend={backend!r}")
-        if start_method not in allowed:
-            raise ValueError(f"start_method must be None or one of {allowed}, got {start_method!r}")
-        return start_method
-    if backend != "async":
-        return None
-    default = multiprocessing.get_context().get_start_method()
-    if "jax" in sys.modules and default == "fork":
-        return "forkserver" if "forkserver" in allowed else "spawn"
-    return default
-
-
 @contextlib.contextmanager
 def _without_worker_error_logs() -> Iterator[None]:
     """Drop the warnings by which gymnasium logs a worker's exception: the :class:`EnvWorkerError` raised
@@ -489,40 +403,29 @@ class _RegisteredEnvFactory:
 
 
 def make_vec(
-    env_id: str,
-    n_envs: int,
-    backend: str | None = None,
-    seed: int | None = None,
-    *,
-    step_timeout: float | None = None,
-    on_non_finite: str = "ignore",
-    start_method: str | None = None,
-    envs_per_actor: int | None = None,
-    on_worker_failure: str = "restart",
-    max_restarts: int = 3,
-    address: str | None = None,
-    **env_kwargs: Any,
-) -> VecParallelEnv:
-    """``n_envs`` copies of the registered env ``env_id``, stepped together.
+    env_id: str, n_envs: int, vec: VecConfig | str | None = None, seed: int | None = None, **kwargs: Any
+) -> VectorEnv:
+    """``n_envs`` copies of the registered env ``env_id``, stepped together as ``vec`` says.
 
-    ``backend``: ``"sync"`` (copies stepped in this process), ``"async"`` (one worker process per
-    copy), ``"ray"`` (copies in Ray actors of ``envs_per_actor`` copies each, on the running Ray, the
-    cluster at ``address`` / ``RAY_ADDRESS`` or an embedded one), ``"native"`` (the env's own vector env,
-    e.g. SMAX's one jitted, vmapped call; only for envs registered with a ``vector_entry_point``) or None:
-    ``"native"`` where the env has one, else ``"sync"``. Every backend implements
-    :class:`~marl_lookahead.envs.contract.VectorEnv`.
+    ``vec``: a :class:`~marl_lookahead.envs.vec_config.VecConfig` (the backend, ``step_timeout``,
+    ``on_non_finite``, the Ray actor options, ...), a backend name or None (the defaults: the env's native
+    vector env where it registers one, such as SMAX's jitted one, else ``"sync"``). Keyword arguments
+    named like a ``VecConfig`` field build it instead (``make_vec(env_id, 4, backend="ray",
+    envs_per_actor=2)``); the others go to :func:`marl_lookahead.make` for every copy (or to the native
+    vector env). Every backend implements :class:`~marl_lookahead.envs.contract.VectorEnv`.
 
-    ``seed`` seeds copy ``i`` with ``seed + i`` at the first :meth:`VecParallelEnv.reset`;
-    ``step_timeout``, ``start_method`` (async, ray), ``on_non_finite`` and the Ray actor options
-    ``envs_per_actor``, ``on_worker_failure``, ``max_restarts``, ``address`` are described at
-    :class:`VecParallelEnv`;
-    ``env_kwargs`` go to :func:`marl_lookahead.make` (or to the native vector env).
+    ``seed`` seeds copy ``i`` with ``seed + i`` at the first reset.
     """
     check_positive("n_envs", n_envs, integer=True)
     from marl_lookahead.envs.registry import spec
 
+    options = {key: kwargs.pop(key) for key in VEC_FIELDS if key in kwargs}
+    if options and vec is not None:
+        raise TypeError(f"make_vec got vec={vec!r} and {sorted(options)}: put every transport option in vec")
+    fields = options if vec is None else vec_config(vec).to_dict()
     env_spec = spec(env_id)  # unknown ids fail here, in the caller's process, with the close matches
     allowed = MAKE_VEC_BACKENDS if env_spec.vector_entry_point is not None else BACKENDS
+    backend = fields.get("backend")
     if backend is None:
         backend = NATIVE_BACKEND if env_spec.vector_entry_point is not None else "sync"
     if backend not in allowed:
@@ -530,22 +433,7 @@ def make_vec(
             f"backend must be None or one of {allowed} for {env_id!r}, got {backend!r}"
             + ("" if backend != NATIVE_BACKEND else " (this env has no native vector env)")
         )
+    vec = VecConfig(**{**fields, "backend": backend})
     if backend == NATIVE_BACKEND:
-        for name, value in (("step_timeout", step_timeout), ("start_method", start_method)):
-            if value is not None:
-                raise ValueError(f"{name}={value!r} needs backend='async', got backend='native'")
-        _check_ray_options(NATIVE_BACKEND, envs_per_actor, on_worker_failure, max_restarts, address)
-        return env_spec.make_vec(int(n_envs), seed=seed, on_non_finite=on_non_finite, **env_kwargs)
-    factory = _RegisteredEnvFactory(env_id, env_kwargs)
-    return VecParallelEnv(
-        [factory] * int(n_envs),
-        backend=backend,
-        seed=seed,
-        step_timeout=step_timeout,
-        on_non_finite=on_non_finite,
-        start_method=start_method,
-        envs_per_actor=envs_per_actor,
-        on_worker_failure=on_worker_failure,
-        max_restarts=max_restarts,
-        address=address,
-    )
+        return env_spec.make_vec(int(n_envs), seed=seed, on_non_finite=vec.on_non_finite, **kwargs)
+    return VecParallelEnv([_RegisteredEnvFactory(env_id, kwargs)] * int(n_envs), vec, seed=seed)
