@@ -20,11 +20,10 @@ from marl_lookahead.algos import (
     update_in_place,
 )
 from marl_lookahead.algos.rollout import RolloutCollector, sample_actions
-from marl_lookahead.algos.twin import _NumpyTwin
 from marl_lookahead.algos.update import _log_prob
 from marl_lookahead.envs import register
 from marl_lookahead.envs.toy import MaskedLanes
-from marl_lookahead.model import BatchedModelEnv, DynamicsEnsemble, ModelParallelEnv, ReplayBuffer
+from marl_lookahead.model import BatchedModelEnv, DynamicsEnsemble, ModelParallelEnv, ModelVecEnv, ReplayBuffer
 from marl_lookahead.model.masks import MaskClassifier
 from stubs import Spaces, assert_same_state, resume_state
 
@@ -209,7 +208,7 @@ def test_twin_masks_follow_the_env_rule_and_model_rollouts_respect_them():
     buffer, dynamics = fitted_twin(env)
     twin = BatchedModelEnv(env, dynamics, buffer, horizon=2, batch_size=64, seed=0)
     models = agent_models(ENV, seed=0, n_steps=2, batch_size=64)
-    collector = RolloutCollector(_NumpyTwin(twin), seed=0)
+    collector = RolloutCollector(ModelVecEnv(twin), seed=0)
     batch, _, _ = collector.collect(models, 6)
     states = batch.state.reshape(-1, 7)
     for agent, part in batch.agents.items():

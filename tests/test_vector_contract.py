@@ -1,5 +1,6 @@
 """One conformance test of the vector-env contract (:mod:`marl_lookahead.envs.contract`) run against every
-backend: sync, async and ray copies of a masked toy game, the native MA-MuJoCo vector env and SMAX's."""
+vector env: sync, async and ray copies of a masked toy game, the native MA-MuJoCo vector env, SMAX's, and
+the learned-model twin of the masked toy game (the lookahead's rollouts step it)."""
 
 import importlib.util
 
@@ -8,6 +9,8 @@ import pytest
 
 import marl_lookahead as ml
 from marl_lookahead.envs.contract import STEP_INFO_KEYS, VectorEnv
+from marl_lookahead.envs.toy import MaskedLanes
+from marl_lookahead.model import BatchedModelEnv, DynamicsEnsemble, ModelVecEnv, ReplayBuffer
 
 N = 3
 CASES = {
@@ -16,7 +19,18 @@ CASES = {
     "ray": ("toy/MaskedLanes-v0", dict(backend="ray", envs_per_actor=2)),
     "native-mamujoco": ("mamujoco/HalfCheetah-2x3-v0", dict(backend="native", max_episode_steps=2)),
     "native-smax": ("smax/3m-v0", dict(backend="native", max_steps=2)),
+    "model-twin": (None, {}),
 }
+
+
+def model_twin(n):
+    """The twin of the masked toy game (its mask rule, exact observation gathers), two-step trajectories."""
+    env = MaskedLanes()
+    buffer = ReplayBuffer.for_env(env, 200, masks=True)
+    buffer.collect(env, steps=200, seed=0)
+    dynamics = DynamicsEnsemble.for_env(env, members=2, elites=1, hidden=(16,), seed=0)
+    dynamics.fit(buffer, max_epochs=2)
+    return ModelVecEnv(BatchedModelEnv(env, dynamics, buffer, horizon=2, batch_size=n, seed=5))
 
 
 def random_actions(vec, info, rng):
@@ -52,7 +66,8 @@ def test_backend_implements_the_vector_env_contract(case, request):
         request.getfixturevalue("ray_address")
     if case == "native-smax" and importlib.util.find_spec("jaxmarl") is None:
         pytest.skip("SMAX needs jaxmarl + jax: run `make test-smax`")
-    with ml.make_vec(env_id, N, seed=5, **kwargs) as vec:
+    vec = model_twin(N) if case == "model-twin" else ml.make_vec(env_id, N, seed=5, **kwargs)
+    try:
         assert isinstance(vec, VectorEnv) and vec.num_envs == N
         obs, info = vec.reset(seed=5)
         check_batch(vec, obs, info)
@@ -73,6 +88,11 @@ def test_backend_implements_the_vector_env_contract(case, request):
             assert np.isnan(info["episode_success"][running]).all()
             ends += int(info["done"].sum())
         assert ends >= N  # every copy ended (and auto-reset) at least once
+        assert vec.non_finite_count == 0 and vec.on_non_finite in ("ignore", "reset", "raise")
+        if case == "model-twin":  # its rows start from buffer states: no snapshots, as the contract allows
+            with pytest.raises(ValueError, match="no get_env_state"):
+                vec.get_env_states()
+            return
         snapshots = vec.get_env_states()
         assert len(snapshots) == N
         actions = random_actions(vec, info, np.random.default_rng(1))
@@ -82,3 +102,23 @@ def test_backend_implements_the_vector_env_contract(case, request):
         for a, b in zip(first[1:4], again[1:4]):
             np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(first[4]["state"], again[4]["state"])
+    finally:
+        vec.close()
+
+
+def test_the_trainer_and_the_collector_rely_on_the_contract_instead_of_probing():
+    import ast
+    import inspect
+
+    from marl_lookahead.algos import rollout, trainer
+
+    for module in (rollout, trainer):
+        probes = [
+            ast.unparse(node)
+            for node in ast.walk(ast.parse(inspect.getsource(module)))
+            if isinstance(node, ast.Call)
+            and isinstance(node.func, ast.Name)
+            and node.func.id in ("getattr", "hasattr")
+            and "env" in ast.unparse(node.args[0])
+        ]
+        assert probes == [], module.__name__

@@ -192,7 +192,7 @@ class RolloutCollector:
         """
         for model in behaviour.values():
             model.policy.set_training_mode(False)
-        drop_non_finite = getattr(self.vec_env, "on_non_finite", None) == "reset"
+        drop_non_finite = self.vec_env.on_non_finite == "reset"
         steps, episodes, successes = [], [], []
         sample = action_sampler(behaviour, self.batched_actors)  # stacks the current weights once
         for _ in range(n_steps):

@@ -28,6 +28,7 @@ from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, env_act
 from marl_lookahead.envs.vector import make_vec
 from marl_lookahead.model import BatchedModelEnv, DynamicsEnsemble, FitReport, ReplayBuffer
 from marl_lookahead.model.masks import MaskClassifier
+from marl_lookahead.model.model_vec_env import ModelVecEnv
 from marl_lookahead.model.signature import env_method
 
 BUFFER_FILE, DYNAMICS_FILE, TWIN_FILE, MASKS_FILE = "buffer.npz", "dynamics.pt", "twin.pt", "mask_model.pt"
@@ -137,7 +138,7 @@ class LearnedTwin:
     def rollout(self, policies: Mapping[str, Agent], rng: np.random.Generator) -> tuple[RolloutBatch, Logs]:
         """From buffer states (``rng`` is not used: the model env has its own generator)."""
         if self.collector is None:
-            self.collector = RolloutCollector(_NumpyTwin(self.model_env), normalizer=self.normalizer)
+            self.collector = RolloutCollector(ModelVecEnv(self.model_env), normalizer=self.normalizer)
         else:
             self.collector.reset()
         counts = dict(self.model_env.counts)
@@ -308,28 +309,3 @@ def fit_logs(report: FitReport) -> Logs:
         model_reward_r2=report.reward_r2,
         model_fit_steps=float(report.steps),
     )
-
-
-class _NumpyTwin:
-    """A :class:`BatchedModelEnv` in the numpy layout of a ``VectorEnv`` (what
-    :class:`RolloutCollector` steps); keeps the mean ensemble disagreement of each step."""
-
-    def __init__(self, twin: BatchedModelEnv) -> None:
-        self.twin, self.num_envs = twin, twin.num_envs
-        self.disagreement: list[float] = []
-
-    def reset(self, seed: int | None = None) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        obs, info = self.twin.reset(seed=seed)
-        self.disagreement = []
-        return _numpy(obs), _numpy(info)
-
-    def step(self, actions: dict[str, np.ndarray]) -> tuple[Any, ...]:
-        obs, rewards, terminated, truncated, info = self.twin.step(actions)
-        self.disagreement.append(float(info["disagreement"].mean()))
-        return _numpy(obs), rewards.numpy(), terminated.numpy(), truncated.numpy(), _numpy(info)
-
-
-def _numpy(tree: Any) -> Any:
-    if isinstance(tree, dict):
-        return {key: _numpy(value) for key, value in tree.items()}
-    return tree.numpy() if isinstance(tree, th.Tensor) else tree

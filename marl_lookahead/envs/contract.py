@@ -2,9 +2,11 @@
 
 :class:`VectorEnv` is implemented by :class:`~marl_lookahead.envs.vector.VecParallelEnv` (backends
 ``"sync"``, ``"async"`` and ``"ray"``), the native MA-MuJoCo vector env
-(:class:`~marl_lookahead.envs.mamujoco.vector.MaMuJoCoVecEnv`) and SMAX's jitted one
-(:class:`~marl_lookahead.envs.smax.SMAXVecEnv`); ``tests/test_vector_contract.py`` runs one
-conformance test against each. Shapes, with ``n = num_envs``: observations ``{agent: (n, *obs_shape)}``,
+(:class:`~marl_lookahead.envs.mamujoco.vector.MaMuJoCoVecEnv`), SMAX's jitted one
+(:class:`~marl_lookahead.envs.smax.SMAXVecEnv`) and the learned-model twin's numpy form
+(:class:`~marl_lookahead.model.ModelVecEnv`, what the lookahead's rollouts step); the rollout collector
+and the trainer use only what is declared here. ``tests/test_vector_contract.py`` runs one conformance
+test against each. Shapes, with ``n = num_envs``: observations ``{agent: (n, *obs_shape)}``,
 actions ``{agent: (n, *act_shape)}`` (Discrete: ``(n,)`` ints), rewards / terminated / truncated ``(n,)``,
 states ``(n, S)``. Episodes auto-reset in the step that ends them: the returned obs / state are the new
 episode's and :class:`StepInfo` holds the ended one's last obs / state.

@@ -3,6 +3,7 @@
 from marl_lookahead.model.buffer import ReplayBuffer, Transitions
 from marl_lookahead.model.dynamics import DynamicsEnsemble, FitReport, ModelStep
 from marl_lookahead.model.model_env import BatchedModelEnv, ModelParallelEnv
+from marl_lookahead.model.model_vec_env import ModelVecEnv
 from marl_lookahead.model.projection import ProjectionNet, ProjectionReport
 from marl_lookahead.model.signature import ActionSpec, EnvSignature
 
@@ -14,6 +15,7 @@ __all__ = [
     "FitReport",
     "ModelParallelEnv",
     "ModelStep",
+    "ModelVecEnv",
     "ProjectionNet",
     "ProjectionReport",
     "ReplayBuffer",
