@@ -169,7 +169,7 @@ def measure_vector20(scenario: str, agent_conf: str, steps: int, rounds: int, n:
     for rows, actions in zip(joint, per_agent):
         rows[:, order] = np.concatenate([actions[a] for a in native.possible_agents], axis=1)
     start = native.get_env_states()
-    model, frame_skip = native._model, native._frame_skip
+    model, frame_skip = native.layout.model, native.layout.frame_skip
     integration = mujoco.mjtState.mjSTATE_INTEGRATION
 
     def restore(datas: list) -> None:

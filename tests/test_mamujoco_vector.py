@@ -176,3 +176,34 @@ def test_non_finite_rewards_raise_or_reset_the_copy(on_non_finite, monkeypatch):
         obs, reward, terminated, truncated, info = vec.step(zeros)
         assert reward[1] == 0.0 and truncated[1] and not terminated[1] and info["non_finite"].tolist() == [0, 1, 0]
         assert vec.non_finite_count == 2 and vec.get_env_states()[1]["t"] == 0  # copy 1 started over
+
+
+def test_the_vector_env_reads_the_robots_public_agent_layout_that_the_single_env_uses():
+    import ast
+    import inspect
+
+    from marl_lookahead.envs.mamujoco import vector
+    from marl_lookahead.envs.mamujoco.agent_layout import AgentLayout
+
+    for obs_mode in ("local", "global"):
+        with MaMuJoCoVecEnv(2, "Walker2d", "2x3", obs_mode=obs_mode) as vec:
+            single = vec.envs[0]
+            assert isinstance(single.layout, AgentLayout) and vec.layout is single.layout
+            assert (vec.layout.onehots is None) == (obs_mode == "local")
+            obs, info = vec.reset(seed=0)
+            for agent in vec.possible_agents:  # the single env observes through the same layout
+                assert single.action_space(agent).shape == vec.layout.act_index[agent].shape
+                if obs_mode == "local":
+                    np.testing.assert_array_equal(single.obs_indices(agent), vec.layout.obs_index[agent])
+                    np.testing.assert_array_equal(obs[agent], info["state"][:, vec.layout.obs_index[agent]])
+    # no private field of another object (the single envs' included) is read: only self's own
+    tree = ast.parse(inspect.getsource(vector))
+    private = [
+        ast.unparse(node)
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Attribute)
+        and node.attr.startswith("_")
+        and not node.attr.startswith("__")
+        and not (isinstance(node.value, ast.Name) and node.value.id == "self")
+    ]
+    assert private == []

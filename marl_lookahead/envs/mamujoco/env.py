@@ -18,6 +18,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from marl_lookahead.envs.mamujoco import arguments
+from marl_lookahead.envs.mamujoco.agent_layout import AgentLayout
 from marl_lookahead.envs.mamujoco.graph import STANDARD_CATEGORIES, nodes_by_depth, observation_quantities
 from marl_lookahead.envs.mamujoco.health import CompiledHealthRule, HealthRule
 from marl_lookahead.envs.mamujoco.quantities import ModelIndex, Quantity, QuantityReader
@@ -111,7 +112,7 @@ class MaMuJoCoEnv(ParallelEnv):
         self.single_agent_env = base  # the unwrapped Gymnasium env that is stepped
         self._base, self._model, self._data = base, base.model, base.data
         self._t = 0
-        self._setup_actions([[actuated[label] for label in labels] for labels in partition])
+        act_index, low, high = self._setup_actions([[actuated[label] for label in labels] for labels in partition])
 
         wanted: dict[str, list[Quantity]] = {}
         if obs_mode == "local":
@@ -127,23 +128,29 @@ class MaMuJoCoEnv(ParallelEnv):
                     spec.clips,
                 )
         layout = spec.layout(base, index)
-        self._setup_state(layout, wanted, spec.rule(base, layout) if spec.rule is not None else None)
+        rule = spec.rule(base, layout) if spec.rule is not None else None
+        obs_index, onehots = self._setup_state(layout, wanted, rule)
+        self.layout = AgentLayout(base.model, base.frame_skip, act_index, low, high, obs_index, onehots)
         self._state = self._current_state(base._get_obs())
 
-    def _setup_actions(self, actuators: list[list[int]]) -> None:
-        """Per-agent action spaces and the map from their concatenation to the joint action."""
-        self._act_index = {agent: np.array(a, dtype=np.int64) for agent, a in zip(self.possible_agents, actuators)}
-        order = np.concatenate(list(self._act_index.values()))
+    def _setup_actions(self, actuators: list[list[int]]) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        """Per-agent action spaces and the map from their concatenation to the joint action; returns
+        each agent's indices in the joint action and its float64 bounds."""
+        act_index = {agent: np.array(a, dtype=np.int64) for agent, a in zip(self.possible_agents, actuators)}
+        order = np.concatenate(list(act_index.values()))
         self._unpermute = None if (order == np.arange(order.size)).all() else np.argsort(order)
         low, high = self._base.action_space.low, self._base.action_space.high
-        self._low, self._high = low.astype(np.float64), high.astype(np.float64)
         self.action_spaces = {
-            agent: spaces.Box(low[idx], high[idx], dtype=np.float32) for agent, idx in self._act_index.items()
+            agent: spaces.Box(low[idx], high[idx], dtype=np.float32) for agent, idx in act_index.items()
         }
         self._act_shapes = [space.shape for space in self.action_spaces.values()]
+        return act_index, low.astype(np.float64), high.astype(np.float64)
 
-    def _setup_state(self, layout: list[Quantity], wanted: dict[str, list[Quantity]], rule: HealthRule | None) -> None:
-        """State = base observation + the wanted quantities it lacks; gathers, rule and spaces on it."""
+    def _setup_state(
+        self, layout: list[Quantity], wanted: dict[str, list[Quantity]], rule: HealthRule | None
+    ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray] | None]:
+        """State = base observation + the wanted quantities it lacks; gathers, rule and spaces on it;
+        returns each agent's observation indices and (global mode) one-hot ids."""
         columns: dict[Quantity, int] = {}
         for position, quantity in enumerate(layout):
             columns.setdefault(quantity, position)
@@ -157,15 +164,16 @@ class MaMuJoCoEnv(ParallelEnv):
         self.state_space = spaces.Box(-np.inf, np.inf, (len(self.state_quantities),), np.float64)
         self._extras = QuantityReader(extras) if extras else None
         self._rule = CompiledHealthRule(rule, columns) if rule is not None else None
-        self._obs_index = {agent: np.array([columns[q] for q in qs], dtype=np.int64) for agent, qs in wanted.items()}
+        obs_index = {agent: np.array([columns[q] for q in qs], dtype=np.int64) for agent, qs in wanted.items()}
         n = len(self.possible_agents)
         if self.obs_mode == "global":
-            self._onehots = dict(zip(self.possible_agents, np.eye(n)))
+            onehots = dict(zip(self.possible_agents, np.eye(n)))
             size = dict.fromkeys(self.possible_agents, self.state_space.shape[0] + n)
         else:
-            self._onehots = None
-            size = {agent: idx.size for agent, idx in self._obs_index.items()}
+            onehots = None
+            size = {agent: idx.size for agent, idx in obs_index.items()}
         self.observation_spaces = {agent: spaces.Box(-np.inf, np.inf, (size[agent],), np.float64) for agent in size}
+        return obs_index, onehots
 
     # --- PettingZoo API -------------------------------------------------------------------------
 
@@ -220,19 +228,19 @@ class MaMuJoCoEnv(ParallelEnv):
     def observe(self, agent: str) -> np.ndarray:
         """``agent``'s current observation."""
         self._agent(agent)
-        if self._onehots is not None:
-            return np.concatenate((self._state, self._onehots[agent]))
-        return self._state[self._obs_index[agent]]
+        if self.layout.onehots is not None:
+            return np.concatenate((self._state, self.layout.onehots[agent]))
+        return self._state[self.layout.obs_index[agent]]
 
     def obs_indices(self, agent: str) -> np.ndarray | None:
         """Int64 indices with ``observe(agent) == state()[obs_indices(agent)]``; None in global mode
         (the observation is ``state()`` followed by the one-hot id, not a gather)."""
         self._agent(agent)
-        return None if self._onehots is not None else self._obs_index[agent].copy()
+        return None if self.layout.onehots is not None else self.layout.obs_index[agent].copy()
 
     def act_indices(self, agent: str) -> np.ndarray:
         """Int64 indices of ``agent``'s actions in the single-agent action vector."""
-        return self._act_index[self._agent(agent)].copy()
+        return self.layout.act_index[self._agent(agent)].copy()
 
     def is_terminal(self, states: np.ndarray) -> np.ndarray:
         """``(B, S)`` states -> ``(B,)`` bool: the scenario's termination rule (health ranges)."""
@@ -306,10 +314,10 @@ class MaMuJoCoEnv(ParallelEnv):
         return np.concatenate((observation, self._extras.read(self._model, self._data)))
 
     def _observations(self) -> dict[str, np.ndarray]:
-        state = self._state
-        if self._onehots is not None:
-            return {agent: np.concatenate((state, onehot)) for agent, onehot in self._onehots.items()}
-        return {agent: state[idx] for agent, idx in self._obs_index.items()}
+        state, layout = self._state, self.layout
+        if layout.onehots is not None:
+            return {agent: np.concatenate((state, onehot)) for agent, onehot in layout.onehots.items()}
+        return {agent: state[idx] for agent, idx in layout.obs_index.items()}
 
     def _joint_action(self, actions: dict[str, np.ndarray]) -> np.ndarray:
         """The clipped float64 single-agent action; ValueError for malformed or non-finite actions."""
@@ -328,13 +336,14 @@ class MaMuJoCoEnv(ParallelEnv):
         square_norm = joint.dot(joint)  # NaN/inf iff an entry is non-finite (or huge)
         if not math.isfinite(square_norm) and not np.isfinite(joint).all():
             check_actions(actions, self.possible_agents, self.action_spaces)  # raises, naming the agent
-        joint.clip(self._low, self._high, out=joint)  # measured: np.maximum/minimum slow the next MuJoCo step
+        # measured: np.maximum/minimum slow the next MuJoCo step
+        joint.clip(self.layout.action_low, self.layout.action_high, out=joint)
         if joint.dot(joint) != square_norm:
             self.clipped_steps += 1
         return joint
 
     def _agent(self, agent: str) -> str:
-        if agent not in self._act_index:
+        if agent not in self.layout.act_index:
             raise ValueError(f"unknown agent {agent!r}; agents: {self.possible_agents}")
         return agent
 

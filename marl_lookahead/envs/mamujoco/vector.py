@@ -62,6 +62,7 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         check_positive("n_threads", n_threads, integer=True)  # 1: step the copies in this thread
         self.envs = [MaMuJoCoEnv(scenario, agent_conf, **env_kwargs) for _ in range(int(n_envs))]
         probe = self.envs[0]
+        self.layout = layout = probe.layout  # the same robot in every copy: one model, one split
         self.robot = batched_robot(probe.single_agent_env)
         self.possible_agents = list(probe.possible_agents)
         self._observation_spaces = dict(probe.observation_spaces)
@@ -70,19 +71,15 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         self.num_envs, self.on_non_finite, self.non_finite_count = int(n_envs), on_non_finite, 0
         self.max_episode_steps, self._seed = probe.max_episode_steps, seed
         self.clipped_steps = np.zeros(self.num_envs, dtype=np.int64)
-        self._model, self._frame_skip = probe._model, probe.single_agent_env.frame_skip
         self._state_reader = QuantityReader(probe.state_quantities)
         names = list(dict.fromkeys(self._state_reader.fields + list(self.robot.fields)))
-        datas = [env._data for env in self.envs]
+        datas = [env.single_agent_env.data for env in self.envs]
         # views of every copy's MjData fields (MuJoCo keeps their memory for the data's lifetime)
         self._views_by_field = {n: [getattr(d, n).reshape(-1) for d in datas] for n in names if n != "ten_J"}
         self._dense_tendon_jacobian = "ten_J" in names
         self._fields = {n: np.zeros((self.num_envs, self._field_size(n))) for n in names}
         self._datas, self._ctrls = datas, [d.ctrl for d in datas]
-        self._low, self._high = probe._low, probe._high
-        self._act_index = {agent: as_slice(probe.act_indices(agent).tolist()) for agent in self.possible_agents}
-        self._obs_index = probe._obs_index if probe._onehots is None else None
-        self._onehots = probe._onehots
+        self._act_index = {agent: as_slice(index.tolist()) for agent, index in layout.act_index.items()}
         self._t = np.zeros(self.num_envs, dtype=np.int64)
         self._state: np.ndarray | None = None
         self.n_threads = int(n_threads)
@@ -165,9 +162,10 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         if self._state is None:
             raise ValueError("MaMuJoCoVecEnv.get_env_states called before reset()")
         snapshots = []
-        for i, env in enumerate(self.envs):
-            env._state, env._t = self._state[i].copy(), int(self._t[i])
-            snapshots.append(env.get_env_state())
+        for i, env in enumerate(self.envs):  # the copy's physics and RNG; its state and clock are here
+            snapshot = env.get_env_state()
+            snapshot.update(state=self._state[i].tolist(), t=int(self._t[i]))
+            snapshots.append(snapshot)
         return snapshots
 
     def set_env_states(self, snapshots: list[dict[str, Any]]) -> None:
@@ -184,7 +182,7 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
             self._state = np.zeros((self.num_envs, *self.state_space.shape))
         for i, (env, snapshot) in enumerate(zip(self.envs, snapshots)):
             env.set_env_state(snapshot)
-            self._state[i], self._t[i] = env._state, env._t
+            self._state[i], self._t[i] = env.state(), int(snapshot["t"])
             self._read_copy(i)
 
     def render(self) -> tuple:
@@ -206,17 +204,18 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
     # ------------------------------------------------------------------ internals
     def _field_size(self, name: str) -> int:
         if name == "ten_J":
-            return self._model.ntendon * self._model.nv
+            return self.layout.model.ntendon * self.layout.model.nv
         return self._views_by_field[name][0].size
 
     def _joint_actions(self, actions: Any) -> np.ndarray:
         """``(B, nu)`` float64 single-agent actions, clipped to the actuator ranges, as
         :meth:`MaMuJoCoEnv.step` makes them (``ValueError`` for malformed or non-finite actions)."""
         checked = batch_actions(actions, self.possible_agents, self._action_spaces, self.num_envs)
-        joint = np.empty((self.num_envs, self._low.size))  # C order: row sums round as the single env's
+        low, high = self.layout.action_low, self.layout.action_high
+        joint = np.empty((self.num_envs, low.size))  # C order: row sums round as the single env's
         for agent, columns in self._act_index.items():
             joint[:, columns] = checked[agent]
-        clipped = np.minimum(np.maximum(joint, self._low), self._high)  # np.clip's values, fewer calls
+        clipped = np.minimum(np.maximum(joint, low), high)  # np.clip's values, fewer calls
         self.clipped_steps += (clipped != joint).any(axis=1)
         return clipped
 
@@ -233,7 +232,7 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
                 self._read_tendon_jacobian(i)
 
     def _step_copies(self, copies: slice, joint: np.ndarray) -> None:
-        model, n = self._model, self._frame_skip
+        model, n = self.layout.model, self.layout.frame_skip
         for ctrl, data, row in zip(self._ctrls[copies], self._datas[copies], joint[copies]):
             ctrl[:] = row
             mujoco.mj_step(model, data, nstep=n)
@@ -246,7 +245,7 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
             self._read_tendon_jacobian(i)
 
     def _read_tendon_jacobian(self, i: int) -> None:
-        self._fields["ten_J"][i] = dense_tendon_jacobian(self._model, self._datas[i]).reshape(-1)
+        self._fields["ten_J"][i] = dense_tendon_jacobian(self.layout.model, self._datas[i]).reshape(-1)
 
     def _reset_copy(self, i: int, seed: int | None = None) -> dict[str, Any]:
         """Gymnasium's reset of copy ``i`` (its own RNG unless ``seed``); its state goes into the batch."""
@@ -254,17 +253,17 @@ class MaMuJoCoVecEnv(NonFiniteChecks):
         _, infos = env.reset(seed=seed)
         if self._state is None:
             self._state = np.zeros((self.num_envs, *self.state_space.shape))
-        self._state[i], self._t[i] = env._state, 0
+        self._state[i], self._t[i] = env.state(), 0
         self._read_copy(i)
         return infos[self.possible_agents[0]]
 
     def _observations(self, state: np.ndarray) -> dict[str, np.ndarray]:
-        if self._onehots is not None:
+        if self.layout.onehots is not None:
             return {
                 a: np.concatenate((state, np.broadcast_to(h, (len(state), h.size))), axis=1)
-                for a, h in self._onehots.items()
+                for a, h in self.layout.onehots.items()
             }
-        return {agent: state.take(index, axis=1) for agent, index in self._obs_index.items()}  # C order
+        return {agent: state.take(index, axis=1) for agent, index in self.layout.obs_index.items()}  # C order
 
 
 def _masked(values: dict[str, np.ndarray], rows: np.ndarray) -> dict[str, np.ndarray]:
