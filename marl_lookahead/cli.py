@@ -303,7 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
         "settings too",
     )
     train.add_argument(
-        "--config", help="YAML run config: env, steps, seed, checkpoint_every, ppo, any Trainer argument (see runs.py)"
+        "--config",
+        help="YAML run config: env, steps, seed, checkpoint_every, ppo, vec, any Trainer argument (see run_config.py)",
     )
     train.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config key (repeatable)")
     train.add_argument("--out", help="run group directory; seeds go to OUT/seed-S")
@@ -322,7 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.set_defaults(func=cmd_train)
 
     sweep = sub.add_parser(
-        "sweep", parents=[common], help="run a sweep spec (see marl_lookahead/sweep.py for its keys)"
+        "sweep", parents=[common], help="run a sweep spec (see marl_lookahead/sweep_spec.py for its keys)"
     )
     sweep.add_argument("spec", nargs="?", help="YAML sweep spec")
     sweep.add_argument("--resume", metavar="SWEEP_DIR", help="finish a sweep whose driver stopped")

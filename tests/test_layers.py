@@ -23,8 +23,8 @@ LAYERS: list[tuple[str, ...]] = [
     ("model",),
     ("algos",),
     ("video", "figure3", "pretrained"),
-    ("run_folder", "run_checks", "runs"),
-    ("sweep", "demo"),
+    ("run_folder", "run_checks", "run_config", "runs"),
+    ("sweep_spec", "sweep_summary", "sweep", "demo"),
     ("cli", "cli_errors"),
     ("__main__",),
 ]
