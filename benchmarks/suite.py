@@ -234,7 +234,7 @@ def suite_rows(seeds: list[dict], arms: dict[str, dict] = ARMS) -> list[dict]:
 def table(rows: list[dict], metric: str = "final", arms_order: dict[str, dict] = ARMS) -> str:
     """The Table 1 form of ``rows`` (``SUITE_COLUMNS``, one budget): a column per task (``TASKS`` order, those
     present), a row per arm (``ARMS`` order, then others), ``mean (SE)`` of ``<metric>_mean``, the best mean of
-    each task in bold (SE n/a: one seed), and each arm's average rank over the tasks it has (1 = best; ties
+    each task in bold (SE n/a: one seed or NaN), and each arm's average rank over the tasks it has (1 = best; ties
     share the mean rank)."""
     envs = [env for env, _ in TASKS.values() if any(r["env"] == env for r in rows)]
     envs += sorted({r["env"] for r in rows} - set(envs))
@@ -261,7 +261,8 @@ def table(rows: list[dict], metric: str = "final", arms_order: dict[str, dict] =
                 cells.append("-")
                 continue
             se = r[f"{metric}_se"]
-            text = f"{r[f'{metric}_mean']:.0f} ({'n/a' if math.isnan(se) else f'{se:.0f}'})"
+            one_seed = math.isnan(se) or r.get("seeds", 2) < 2
+            text = f"{r[f'{metric}_mean']:.0f} ({'n/a' if one_seed else f'{se:.0f}'})"
             cells.append(f"**{text}**" if r[f"{metric}_mean"] == best[env] else text)
         rank = f"{np.mean(ranks[arm]):.2f}" if ranks[arm] else "-"
         lines.append(f"| {arm} | " + " | ".join(cells) + f" | {rank} |")

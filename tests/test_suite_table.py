@@ -72,15 +72,17 @@ def test_table_has_tasks_as_columns_arms_as_rows_best_in_bold_and_average_ranks(
         dict(env=CHEETAH, arm="sb3-ppo", final_mean=300.0, final_se=0.0),
         dict(env=WALKER, arm="happo", final_mean=900.0, final_se=10.0),
         dict(env=WALKER, arm="lookahead", final_mean=300.0, final_se=math.nan),
+        dict(env=WALKER, arm="mappo", final_mean=200.0, final_se=0.0, seeds=1),
     ]
     lines = suite.table(rows, "final").splitlines()
     assert lines[0] == "| arm | HalfCheetah-2x3 | Walker2d-2x3 | average rank |"
     assert lines[1] == "|---|---|---|---|"
     # ranks: cheetah lookahead 1, happo and sb3 tie at 2.5; walker happo 1, lookahead 2
     assert lines[2] == "| happo | 300 (100) | **900 (10)** | 1.75 |"
-    assert lines[3] == "| lookahead | **600 (100)** | 300 (n/a) | 1.50 |"
-    assert lines[4] == "| sb3-ppo | 300 (0) | - | 2.50 |"
-    assert len(lines) == 5
+    assert lines[3] == "| mappo | - | 200 (n/a) | 3.00 |"  # one seed: no SE
+    assert lines[4] == "| lookahead | **600 (100)** | 300 (n/a) | 1.50 |"
+    assert lines[5] == "| sb3-ppo | 300 (0) | - | 2.50 |"
+    assert len(lines) == 6
 
 
 def test_write_outputs_writes_the_csvs_figure_and_table_and_keeps_other_machines_rows(tmp_path):
@@ -100,7 +102,7 @@ def test_write_outputs_writes_the_csvs_figure_and_table_and_keeps_other_machines
     assert (results / "suite.png").stat().st_size > 0
     text = (results / "suite_table.md").read_text()
     assert text == suite.table_file(rows)
-    assert "| lookahead | **600 (100)** | 300 (0) | 1.50 |" in text  # cheetah's lookahead is kept from run 1
+    assert "| lookahead | **600 (100)** | 300 (n/a) | 1.50 |" in text  # cheetah's lookahead is kept from run 1
     assert np.isclose(suite.read_rows(results / "suite.csv")[0]["final_mean"], 300.0)
 
 
@@ -113,3 +115,19 @@ def test_every_arm_has_a_valid_config_on_every_task(task):
         cfg = presets(env, arm.get("algo", "happo"))
         config = LookaheadConfig(**{**cfg["lookahead"], **arm["config"]})
         assert config.forecast == arm["config"].get("forecast", "twin"), name
+
+
+def test_screen_candidates_set_what_they_name_and_the_learning_rate_ones_run_on_walker2d_only():
+    import lookahead_study as study
+    import screen
+
+    trainer = study.build_trainer(screen.CANDIDATES["happo-grl2-lr5e-4-norm"], WALKER, seed=0, diagnostic_every=0)
+    try:
+        critic = trainer._config()["critic_kwargs"]
+        assert critic["learning_rate"] == 5e-4 and critic["batch_size"] == 100  # merged into grl2's, not replacing
+        assert all(model.learning_rate == 5e-4 and model.batch_size == 100 for model in trainer.models.values())
+        assert trainer.normalizer is not None and trainer.normalizer.reward
+    finally:
+        trainer.close()
+    assert set(screen.ONLY) == {name for name in screen.CANDIDATES if "lr" in name}
+    assert all(tasks == ("Walker2d-2x3",) for tasks in screen.ONLY.values())
