@@ -11,13 +11,16 @@ normalization plus return-based reward scaling (``-norm``: ``normalize_observati
 with HARL's default 5e-4 for actors and critic (``-lr5e-4``), since 1e-3 with 40 minibatch steps per epoch
 is 2x the step size of the other tasks' grl2 runs. Each run: the study's protocol (``lookahead_study.
 run_one``; a deterministic evaluation of 5 episodes every steps/10, no diagnostics), resumable, seed-major,
-two at a time, on one commit's code. Writes ``benchmarks/results/screen/screen{,-seeds,-curves}.csv``,
-``screen.png`` and ``screen_table.md`` (the suite's formats; time per step relative to ``happo``).
+two at a time, on one commit's code; ``--top K`` runs the later seeds only for each task's K best
+candidates by seed 0's final return (a successive-halving cut when the budget does not fit every candidate
+twice). Writes ``benchmarks/results/screen/screen{,-seeds,-curves}.csv``, ``screen.png`` and
+``screen_table.md`` (the suite's formats; time per step relative to ``happo``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -41,6 +44,17 @@ CANDIDATES: dict[str, dict] = {
 ONLY = {"happo-grl2-lr5e-4": ("Walker2d-2x3",), "happo-grl2-lr5e-4-norm": ("Walker2d-2x3",)}
 
 
+def best_candidates(out: Path, env: str, steps: int, names: list[str], k: int) -> list[str]:
+    """The ``k`` of ``names`` with the best seed-0 final return on ``env`` (all seed-0 runs must be finished)."""
+    finals = {}
+    for name in names:
+        result = study.run_dir(out, env, steps, name, 0) / "result.json"
+        if not result.is_file():
+            raise SystemExit(f"--top: {env}'s {name} seed 0 is not finished; run seed 0 first (--seeds 1)")
+        finals[name] = json.loads(result.read_text())["curve"][-1]["eval_return"]
+    return sorted(names, key=lambda name: -finals[name])[:k]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", default=",".join(suite.TASKS), help=f"comma-separated, from {list(suite.TASKS)}")
@@ -52,6 +66,12 @@ def main() -> None:
     parser.add_argument("--commit", default="HEAD", help="git commit whose marl_lookahead the runs use")
     parser.add_argument("--out", default="benchmarks/out/screen")
     parser.add_argument("--results", default="benchmarks/results/screen")
+    parser.add_argument(
+        "--top",
+        type=int,
+        default=None,
+        help="seeds >= 1 only for the K best candidates of each task by seed 0's final return (seed 0 must be done)",
+    )
     parser.add_argument("--summarize-only", action="store_true", help="rewrite the outputs, print the table")
     args = parser.parse_args()
     tasks, arms = args.tasks.split(","), args.arms.split(",")
@@ -71,9 +91,11 @@ def main() -> None:
         for seed in range(args.seeds):
             for task in tasks:
                 env = suite.TASKS[task][0]
-                for name in arms:
-                    done = (study.run_dir(out, env, args.steps, name, seed) / "result.json").is_file()
-                    if done or task not in ONLY.get(name, (task,)):
+                candidates = [name for name in arms if task in ONLY.get(name, (task,))]
+                if seed > 0 and args.top is not None:
+                    candidates = best_candidates(out, env, args.steps, candidates, args.top)
+                for name in candidates:
+                    if (study.run_dir(out, env, args.steps, name, seed) / "result.json").is_file():
                         continue
                     jobs.append((study.run_one, name, CANDIDATES[name], env, seed, args.steps, args.steps // 10,
                                  args.eval_episodes, 0, str(out), commit, str(code)))  # fmt: skip

@@ -131,3 +131,21 @@ def test_screen_candidates_set_what_they_name_and_the_learning_rate_ones_run_on_
         trainer.close()
     assert set(screen.ONLY) == {name for name in screen.CANDIDATES if "lr" in name}
     assert all(tasks == ("Walker2d-2x3",) for tasks in screen.ONLY.values())
+
+
+def test_screen_top_keeps_the_best_seed_0_candidates_and_refuses_before_seed_0_is_done(tmp_path):
+    import json
+
+    import lookahead_study as study
+    import screen
+
+    for name, final in (("happo", 100.0), ("happo-norm", 300.0), ("happo-grl2", 200.0)):
+        folder = study.run_dir(tmp_path, WALKER, 1000, name, 0)
+        folder.mkdir(parents=True)
+        (folder / "result.json").write_text(json.dumps({"curve": [{"eval_return": 0.0}, {"eval_return": final}]}))
+    assert screen.best_candidates(tmp_path, WALKER, 1000, ["happo", "happo-norm", "happo-grl2"], 2) == [
+        "happo-norm",
+        "happo-grl2",
+    ]
+    with pytest.raises(SystemExit, match="happo-grl2-norm seed 0 is not finished"):
+        screen.best_candidates(tmp_path, WALKER, 1000, ["happo", "happo-grl2-norm"], 1)
