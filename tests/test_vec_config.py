@@ -117,3 +117,15 @@ def test_run_configs_hold_the_transport_under_vec_and_check_it_at_once():
         runs.validate({"env": ENV, "vec": {"workers": 2}})
     with pytest.raises(runs.ConfigError, match="set the same transport option"):
         runs.validate({"env": ENV, "vec": {"backend": "sync"}, "vec_backend": "ray"})
+
+
+def test_a_sweep_grid_reaches_into_the_transport():
+    from marl_lookahead import sweep
+
+    spec = {"envs": [ENV], "algos": ["mappo"], "steps": 100, "backend": "local"}
+    spec.update(grid={"vec.backend": ["sync", "async"]}, config={"vec": {"on_non_finite": "reset"}})
+    vecs = [trial.config["vec"] for trial in sweep.trials(sweep.check_spec(spec))]
+    assert vecs == [{"on_non_finite": "reset", "backend": "sync"}, {"on_non_finite": "reset", "backend": "async"}]
+    spec["config"] = {"vec_backend": "sync"}  # an older spec's flat key, and the grid's vec.backend
+    with pytest.raises(sweep.SweepSpecError, match="set the same transport option"):
+        sweep.check_spec(spec)
