@@ -13,7 +13,9 @@ to SB3's ``train()``.
     python benchmarks/update_profile.py /tmp/snapshot         # a `git archive` snapshot of another commit
     python benchmarks/update_profile.py --env mamujoco/Walker2d-2x3-v0 --sb3-env Walker2d-v5 --regime grl2 --algo mappo
     python benchmarks/update_profile.py --adam loop --sb3-distributions   # levers off, one at a time
+    python benchmarks/update_profile.py --algo mappo --no-stack             # MAPPO's agents one by one
 
+``--no-stack`` trains MAPPO's agents one after another instead of as one stacked network.
 ``--adam`` switches the actors' and the critic's Adam to another implementation (``fused`` is the
 default since the update-speed change, ``loop`` the one before); ``--sb3-distributions`` evaluates the
 actors' log-probs through SB3's distribution objects instead of the lean Gaussian path.
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import statistics
 import sys
 import time
@@ -53,6 +56,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--adam", choices=("fused", "foreach", "loop"), help="default: the code's own")
     parser.add_argument("--sb3-distributions", action="store_true", help="log-probs via SB3's distributions")
+    parser.add_argument("--no-stack", action="store_true", help="MAPPO: train the agents one by one")
     args = parser.parse_args()
     if args.code_dir:
         sys.path.insert(0, args.code_dir)
@@ -82,11 +86,14 @@ def main() -> None:
     trainer._set_progress(10**6)
     batch, _, _ = trainer.collector.collect(trainer.models, trainer.n_steps)
     times: dict[str, float] = {}
-    for name in ("_train_actor", "train_actor"):  # the actors' minibatch epochs, under either name
+    for name in ("_train_actor", "train_actor", "train_stacked_actors"):  # the actors' minibatch epochs
         if hasattr(update, name):
             setattr(update, name, timing(times, "actors", getattr(update, name)))
     critic_module.CentralCritic.fit = timing(times, "critic fit", critic_module.CentralCritic.fit)
 
+    config = trainer.on_policy_config
+    if args.no_stack:
+        config = dataclasses.replace(config, stack_agents=False)
     n_envs = cfg["trainer"]["n_envs"]
     ppo = PPO("MlpPolicy", make_vec_env(args.sb3_env, n_envs=n_envs, seed=0), seed=0, device="cpu", **cfg["ppo"])
     ppo.set_logger(Logger(None, []))
@@ -110,7 +117,7 @@ def main() -> None:
                     group.update(fused=args.adam == "fused", foreach=args.adam == "foreach")
         times.clear()
         start = time.process_time()
-        update.update_in_place(models, critic, batch, trainer.on_policy_config, np.random.default_rng(repeat))
+        update.update_in_place(models, critic, batch, config, np.random.default_rng(repeat))
         total = time.process_time() - start
         if repeat == 0:
             continue

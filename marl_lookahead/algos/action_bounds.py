@@ -25,7 +25,8 @@ from marl_lookahead.algos.rollout import RolloutBatch, flatten
 
 
 def mean_excess(mean: th.Tensor, low: np.ndarray, high: np.ndarray) -> th.Tensor:
-    """``(N, D)`` distance of each mean component outside ``[low, high]`` (``(D,)`` bounds; 0 inside)."""
+    """``(N, D)`` distance of each mean component outside ``[low, high]`` (``(D,)`` bounds, or any shape
+    broadcastable to ``mean``; 0 inside)."""
     low_t = th.as_tensor(low, dtype=mean.dtype, device=mean.device)
     high_t = th.as_tensor(high, dtype=mean.dtype, device=mean.device)
     return th.relu(mean - high_t) + th.relu(low_t - mean)
@@ -39,9 +40,13 @@ def mean_bound_penalty(model: Agent, obs: th.Tensor, dist: object | None = None)
     if not isinstance(space, spaces.Box):
         return th.zeros((), device=obs.device)
     dist = action_distribution(model, obs) if dist is None else dist
-    mean = dist.distribution.loc.reshape(len(obs), -1)
-    excess = mean_excess(mean, space.low.reshape(-1), space.high.reshape(-1))
-    return 0.5 * excess.square().sum(-1).mean()
+    return bound_penalty(dist.distribution.loc.reshape(len(obs), -1), space.low.reshape(-1), space.high.reshape(-1))
+
+
+def bound_penalty(mean: th.Tensor, low: np.ndarray, high: np.ndarray) -> th.Tensor:
+    """``0.5 mean_n sum_d e_d^2`` of Gaussian means ``(..., N, D)`` outside ``[low, high]`` (bounds
+    broadcastable to the means, e.g. ``(D,)``): a scalar, or ``(...)`` for stacked agents."""
+    return 0.5 * mean_excess(mean, low, high).square().sum(-1).mean(-1)
 
 
 @th.no_grad()

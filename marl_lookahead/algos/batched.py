@@ -1,12 +1,13 @@
 """Batched actor forward passes: agents whose policy networks have the same shapes run as one call.
 
 Each agent's SB3 policy stays the source of truth: :meth:`BatchedActors.refresh` copies the current
-weights of every group into stacked ``(A, ...)`` tensors (a few ``torch.stack`` calls; the rollout calls
-it once per collection, after every update), the actor MLP and action head then run as one
-``torch.baddbmm`` per layer on ``(A, n, features)``, and each agent's own SB3 distribution object turns
-its slice into actions and log-probs (sampled in agent order, so the torch RNG is drawn exactly as by
-the per-agent path). Agents that fit no group (other shapes, masks, other policy or distribution
-classes) run their own ``get_distribution`` call.
+weights of every group into stacked ``(A, ...)`` tensors (:func:`stack_layers`, a few ``torch.stack``
+calls; the rollout calls it once per collection, after every update), the actor MLP and action head then
+run as one ``torch.baddbmm`` per layer on ``(A, n, features)`` (:func:`stacked_forward`, also the
+forward of MAPPO's stacked update, :mod:`~marl_lookahead.algos.stacked_update`), and each agent's own
+SB3 distribution object turns its slice into actions and log-probs (sampled in agent order, so the torch
+RNG is drawn exactly as by the per-agent path). Agents that fit no group (other shapes, masks, other
+policy or distribution classes) run their own ``get_distribution`` call.
 
 Not bit-identical: ``baddbmm`` and SB3's ``nn.Linear`` (``addmm``) round differently for some shapes
 (e.g. a layer with one output unit), by a few float32 ulps; so the batched path is opt-in
@@ -27,8 +28,11 @@ from torch import nn
 
 from marl_lookahead.algos.policies import Agent, action_distribution, draw_actions
 
+# a stacked linear layer (weights (A, out, in), biases (A, 1, out)), or an activation module
+StackedLayer = tuple[th.Tensor, th.Tensor] | nn.Module
 
-def _layers(policy: ActorCriticPolicy) -> list[nn.Module] | None:
+
+def actor_layers(policy: ActorCriticPolicy) -> list[nn.Module] | None:
     """The actor's modules (MLP then action head), or None when it is not a plain MLP on flat obs."""
     if type(policy) is not ActorCriticPolicy or not isinstance(policy.pi_features_extractor, FlattenExtractor):
         return None
@@ -42,13 +46,37 @@ def _layers(policy: ActorCriticPolicy) -> list[nn.Module] | None:
     return layers
 
 
-def _signature(policy: ActorCriticPolicy, layers: list[nn.Module]) -> tuple:
+def layer_signature(policy: ActorCriticPolicy, layers: list[nn.Module]) -> tuple:
+    """What must agree for two actors to run as one stacked network: distribution class, observation
+    shape, device and every layer's type and parameter shapes."""
     return (
         type(policy.action_dist),
         policy.observation_space.shape,
         policy.device,
         tuple((type(layer), tuple(p.shape for p in layer.parameters())) for layer in layers),
     )
+
+
+def stack_layers(layer_lists: list[list[nn.Module]]) -> list[StackedLayer]:
+    """The layers of same-shaped actors (one :func:`actor_layers` list per agent) as stacked tensors:
+    per linear layer ``(weights (A, out, in), biases (A, 1, out))``, new tensors (no autograd history);
+    activations are shared."""
+    stacked: list[StackedLayer] = []
+    for position, layer in enumerate(layer_lists[0]):
+        if isinstance(layer, nn.Linear):
+            weights = th.stack([layers[position].weight.detach() for layers in layer_lists])
+            biases = th.stack([layers[position].bias.detach() for layers in layer_lists]).unsqueeze(1)
+            stacked.append((weights, biases))
+        else:
+            stacked.append(layer)  # an activation: no parameters, the same for every agent
+    return stacked
+
+
+def stacked_forward(stacked: list[StackedLayer], x: th.Tensor) -> th.Tensor:
+    """The stacked network on ``x`` ``(A, n, in)`` -> ``(A, n, out)``: one ``baddbmm`` per linear layer."""
+    for layer in stacked:
+        x = th.baddbmm(layer[1], x, layer[0].transpose(1, 2)) if isinstance(layer, tuple) else layer(x)
+    return x
 
 
 class BatchedActors:
@@ -60,29 +88,19 @@ class BatchedActors:
         by_signature: dict[tuple, list[str]] = {}
         self._layers = {}
         for agent, model in self.models.items():
-            layers = _layers(model.policy)
+            layers = actor_layers(model.policy)
             if layers is not None:
                 self._layers[agent] = layers
-                by_signature.setdefault(_signature(model.policy, layers), []).append(agent)
+                by_signature.setdefault(layer_signature(model.policy, layers), []).append(agent)
         self.groups = [group for group in by_signature.values() if len(group) > 1]
         self._group_of = {agent: i for i, group in enumerate(self.groups) for agent in group}
-        self._stacked: list[list[tuple[th.Tensor, th.Tensor] | nn.Module]] = []
+        self._stacked: list[list[StackedLayer]] = []
         self.refresh()
 
     @th.no_grad()
     def refresh(self) -> None:
         """Copy the agents' current actor weights into the stacked tensors (call after every update)."""
-        self._stacked = []
-        for group in self.groups:
-            stacked = []
-            for position, layer in enumerate(self._layers[group[0]]):
-                if isinstance(layer, nn.Linear):
-                    weights = th.stack([self._layers[a][position].weight for a in group]).transpose(1, 2)
-                    biases = th.stack([self._layers[a][position].bias for a in group]).unsqueeze(1)
-                    stacked.append((weights, biases))
-                else:
-                    stacked.append(layer)  # an activation: no parameters, the same for every agent
-            self._stacked.append(stacked)
+        self._stacked = [stack_layers([self._layers[agent] for agent in group]) for group in self.groups]
 
     @th.no_grad()
     def sample(
@@ -113,6 +131,4 @@ class BatchedActors:
         """The group's action-head outputs ``(A, n, out)`` (Gaussian means or logits)."""
         device = self.models[self.groups[group][0]].policy.device
         x = th.as_tensor(np.stack([obs[agent] for agent in self.groups[group]]), device=device).float()
-        for layer in self._stacked[group]:
-            x = th.baddbmm(layer[1], x, layer[0]) if isinstance(layer, tuple) else layer(x)
-        return x
+        return stacked_forward(self._stacked[group], x)

@@ -293,12 +293,24 @@ def log_prob_and_entropy(
     policy = model.policy
     if mask is None and type(policy) is ActorCriticPolicy and type(policy.action_dist) is DiagGaussianDistribution:
         features = policy.pi_features_extractor(preprocess_obs(obs, policy.observation_space, policy.normalize_images))
-        mean, log_std = policy.action_net(policy.mlp_extractor.forward_actor(features)), policy.log_std
-        log_prob = (-((actions - mean) ** 2) / (2 * th.exp(log_std) ** 2) - log_std - LOG_SQRT_2PI).sum(-1)
-        return log_prob, (0.5 + LOG_SQRT_2PI + log_std).sum()
+        mean = policy.action_net(policy.mlp_extractor.forward_actor(features))
+        return gaussian_log_prob_and_entropy(mean, policy.log_std, actions)
     dist = action_distribution(model, obs, mask)
     log_prob, entropy = dist.log_prob(actions), dist.entropy()
     return log_prob, entropy.mean() if entropy is not None else -log_prob.mean()
+
+
+def gaussian_log_prob_and_entropy(
+    mean: th.Tensor, log_std: th.Tensor, actions: th.Tensor
+) -> tuple[th.Tensor, th.Tensor]:
+    """The diagonal Gaussian's log-probabilities ``sum_d -(a_d - m_d)^2 / (2 sigma_d^2) - log sigma_d -
+    log sqrt(2 pi)`` of ``actions`` and its entropy ``sum_d 1/2 + log sqrt(2 pi) + log sigma_d``.
+
+    ``mean``, ``actions``: ``(..., N, D)``; ``log_std``: ``(D,)`` or broadcastable ``(..., 1, D)`` (sigma =
+    exp(log_std)). Returns ``(..., N)`` log-probabilities and the entropy of shape ``log_std.shape[:-1]``.
+    """
+    log_prob = (-((actions - mean) ** 2) / (2 * th.exp(log_std) ** 2) - log_std - LOG_SQRT_2PI).sum(-1)
+    return log_prob, (0.5 + LOG_SQRT_2PI + log_std).sum(-1)
 
 
 def draw_actions(model: Agent, dist: Any, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:

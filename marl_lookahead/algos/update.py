@@ -32,9 +32,8 @@ start_i and, at sampling time, mu_i) is the masked one, under the mask stored wi
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field, fields, replace
-from typing import Any
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch as th
@@ -43,32 +42,16 @@ from sb3_contrib import MaskablePPO
 from stable_baselines3.common.utils import explained_variance, update_learning_rate
 
 from marl_lookahead.algos.action_bounds import mean_bound_penalty
+from marl_lookahead.algos.actor_loss import ACTOR_STATS, AgentSamples, clipped_surrogate, normalized_advantages
 from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.policies import Agent, evaluate_actions, log_prob_and_entropy
 from marl_lookahead.algos.returns import ADVANTAGE_MODES, vtrace
 from marl_lookahead.algos.rollout import RolloutBatch, flatten
-from marl_lookahead.algos.utils import EpochShuffles, check_fraction, check_positive
+from marl_lookahead.algos.stacked_update import stackable_groups, train_stacked_actors
+from marl_lookahead.algos.utils import EpochShuffles, NonFiniteError, check_finite, check_fraction, check_positive
 
 ALGOS = ("ippo", "mappo", "happo")
-MAX_LOG_RATIO = 50.0  # cap of log r_i before exp, see the module docstring
 CLIP_AROUND = ("start", "behaviour")
-ACTOR_STATS = ("loss", "policy_loss", "entropy", "clip_fraction", "value_loss")  # summed over minibatches
-
-
-class NonFiniteError(FloatingPointError):
-    """A loss or parameter became NaN/inf.
-
-    :param agent: where (``"critic"`` for the centralized critic, ``"env <index>"`` for an env copy);
-        defaults to "" so that the error pickles (process pools).
-    :param iteration: the trainer iteration, when raised by the trainer.
-    :param checkpoint: the directory holding the last good state, when the trainer saved one.
-    """
-
-    def __init__(
-        self, message: str, agent: str = "", iteration: int | None = None, checkpoint: str | None = None
-    ) -> None:
-        super().__init__(message)
-        self.agent, self.iteration, self.checkpoint = agent, iteration, checkpoint
 
 
 @dataclass(frozen=True)
@@ -91,6 +74,10 @@ class UpdateConfig:
     :param mean_bound_coef: weight c_b >= 0 of the penalty ``c_b * 0.5 mean_n sum_d e_d^2`` added to each
         Box-action agent's loss, e the distance of its Gaussian mean outside the action bounds
         (:mod:`~marl_lookahead.algos.action_bounds`; zero inside the box); 0 (default): no penalty.
+    :param stack_agents: MAPPO trains each group of agents whose Gaussian MLP policies have the same
+        shapes and hyperparameters as one stacked network (one batched matmul per layer,
+        :mod:`~marl_lookahead.algos.stacked_update`; the same update up to float rounding); False: one
+        agent after another. HAPPO and IPPO always train one agent at a time.
     """
 
     algo: str = "mappo"
@@ -104,6 +91,7 @@ class UpdateConfig:
     clip_around: str = "start"
     factor_clip: float | None = None
     mean_bound_coef: float = 0.0
+    stack_agents: bool = True
 
     def __post_init__(self) -> None:
         for name, allowed in (("algo", ALGOS), ("advantage", ADVANTAGE_MODES), ("clip_around", CLIP_AROUND)):
@@ -117,6 +105,8 @@ class UpdateConfig:
             check_positive("is_clip", self.is_clip)
         if self.factor_clip is not None and not (isinstance(self.factor_clip, (int, float)) and self.factor_clip > 1):
             raise ValueError(f"factor_clip={self.factor_clip!r} is not allowed; use None or a number > 1")
+        if not isinstance(self.stack_agents, bool):
+            raise ValueError(f"stack_agents={self.stack_agents!r} is not allowed; use True or False")
         coef = self.mean_bound_coef
         if isinstance(coef, bool) or not isinstance(coef, (int, float)) or not (0 <= coef < float("inf")):
             raise ValueError(f"mean_bound_coef={coef!r} is not allowed; use a finite number >= 0 (0: no penalty)")
@@ -177,7 +167,9 @@ def update_in_place(
     stats.order = list(order)
     shuffles = EpochShuffles(rng)
     factor = th.ones(batch.size, dtype=th.float64)  # M: prod over agents updated so far of new_j / mu_j
-    for agent in order:
+
+    def actor_rows(agent: str) -> tuple[AgentSamples, th.Tensor, th.Tensor]:
+        """The agent's training rows at the current factor, with M and w_i over the whole batch."""
         model = start_policies[agent]
         obs, actions, logp_mu, mask = data[agent]
         if config.clip_around == "start":  # r_i = pi_i / start_i,  w_i = start_i / mu_i (<= is_clip)
@@ -197,7 +189,24 @@ def update_in_place(
             samples = replace(
                 samples, value_targets=rows(_flat(targets, model)), old_values=rows(_flat(values[agent], model))
             )
-        stats.agents[agent] = _train_actor(agent, model, samples, shuffles, config.mean_bound_coef)
+        return samples, m, weight
+
+    # MAPPO's agents are independent (M = 1): same-shaped ones train as one stacked network
+    groups = stackable_groups(start_policies) if config.algo == "mappo" and config.stack_agents else []
+    stacked: dict[str, dict[str, float]] = {}  # the stats of the agents trained in a stack
+    for agent in order:
+        model = start_policies[agent]
+        obs, actions, logp_mu, mask = data[agent]
+        samples, m, weight = actor_rows(agent)
+        group = next((group for group in groups if agent in group), None)
+        if group is None:
+            stats.agents[agent] = _train_actor(agent, model, samples, shuffles, config.mean_bound_coef)
+        else:
+            if agent not in stacked:
+                rows_of = {a: samples if a == agent else actor_rows(a)[0] for a in group}
+                group_models = {a: start_policies[a] for a in group}
+                stacked.update(train_stacked_actors(group_models, rows_of, shuffles, config.mean_bound_coef))
+            stats.agents[agent] = stacked[agent]
         new_logp = _log_prob(model, obs, actions, mask)
         d = (new_logp - start_logp[agent]).double()
         stats.agents[agent].update(
@@ -339,50 +348,8 @@ def _fit_values(
     targets = next(iter(estimates.values()))[0]
     v = next(iter(values.values()))  # V(s_t) before the fit, computed for the advantages
     result = critic.fit(flatten(batch.state)[valid], flatten(targets)[valid], shuffles, values=flatten(v)[valid])
-    _check_finite("critic", critic.parameters(), "parameters")
+    check_finite("critic", critic.parameters(), "parameters")
     return result
-
-
-@dataclass(frozen=True)
-class AgentSamples:
-    """One agent's training rows of psi: flat ``(N, ...)`` tensors over the batch's valid steps.
-
-    :param obs: observations.
-    :param actions: the sampled actions.
-    :param ref_logp: the log-probs the ratio r_i is measured against (pi^k's; mu's with
-        ``clip_around="behaviour"``).
-    :param weight: the behaviour weight w_i.
-    :param factor: HAPPO's factor M (1 for MAPPO / IPPO).
-    :param advantages: the V-trace advantages.
-    :param mask: ``(N, A)`` bool action masks (envs with masks), else None.
-    :param value_targets: IPPO: the value head's V-trace targets (None: the value head is not trained).
-    :param old_values: IPPO: its values before the update (for ``clip_range_vf``).
-    """
-
-    obs: th.Tensor
-    actions: th.Tensor
-    ref_logp: th.Tensor
-    weight: th.Tensor
-    factor: th.Tensor
-    advantages: th.Tensor
-    mask: th.Tensor | None = None
-    value_targets: th.Tensor | None = None
-    old_values: th.Tensor | None = None
-
-    def __len__(self) -> int:
-        return len(self.advantages)
-
-    def minibatches(self, batch_size: int, order: th.Tensor) -> Iterator[AgentSamples]:
-        """The rows in ``order`` (a permutation of ``range(len(self))``) as consecutive minibatches of
-        ``batch_size`` (the last may be smaller): one gather per column, then views of it."""
-        shuffled = self._map(lambda column: column[order])
-        for start in range(0, len(self), batch_size):
-            rows = slice(start, start + batch_size)
-            yield shuffled._map(lambda column, rows=rows: column[rows])
-
-    def _map(self, fn: Any) -> AgentSamples:
-        columns = {f.name: getattr(self, f.name) for f in fields(self)}
-        return AgentSamples(**{name: None if column is None else fn(column) for name, column in columns.items()})
 
 
 def _train_actor(
@@ -403,7 +370,7 @@ def _train_actor(
     eps_vf = model.clip_range_vf(progress) if model.clip_range_vf is not None else None
     advantages = samples.advantages
     if model.normalize_advantage and len(advantages) > 1:  # over the batch, see the module docstring
-        samples = replace(samples, advantages=(advantages - advantages.mean()) / (advantages.std() + 1e-8))
+        samples = normalized_advantages(samples)
     parameters = list(policy.parameters())
     totals = th.zeros(len(ACTOR_STATS), device=advantages.device)  # ACTOR_STATS summed over minibatches
     value_loss = th.zeros((), device=advantages.device)
@@ -415,11 +382,7 @@ def _train_actor(
             else:
                 values, logp, entropy = evaluate_actions(model, rows.obs, rows.actions, rows.mask)
                 entropy = entropy.mean() if entropy is not None else -logp.mean()
-            log_ratio = logp - rows.ref_logp
-            ratio = th.exp(log_ratio.clamp(max=MAX_LOG_RATIO))  # w_i r_i = 0 * inf would be NaN
-            adv = rows.advantages
-            surrogate = th.min(ratio * adv, th.clamp(ratio, 1 - eps, 1 + eps) * adv)
-            policy_loss = -(rows.factor * rows.weight * surrogate).mean()
+            policy_loss, ratio, log_ratio = clipped_surrogate(logp, rows, eps)
             loss = policy_loss - model.ent_coef * entropy
             if mean_bound_coef > 0:
                 loss = loss + mean_bound_coef * mean_bound_penalty(model, rows.obs)
@@ -447,7 +410,7 @@ def _train_actor(
             raise NonFiniteError(f"{agent}: the actor loss is {totals[0].item()} in epoch {epoch}", agent)
         if stop:
             break
-    _check_finite(agent, parameters, "policy parameters")
+    check_finite(agent, parameters, "policy parameters")
     policy.set_training_mode(False)
     means = dict(zip(ACTOR_STATS, (totals / steps).tolist()))
     stats = {name: means[name] for name in ("policy_loss", "entropy", "clip_fraction")}
@@ -488,8 +451,3 @@ def _predict_values(model: Agent, obs: np.ndarray) -> np.ndarray:
 
 def _flat(array: np.ndarray, model: Agent) -> th.Tensor:
     return th.as_tensor(flatten(array), dtype=th.float32, device=model.policy.device)
-
-
-def _check_finite(agent: str, parameters: Any, what: str) -> None:
-    if not all(th.isfinite(p).all() for p in parameters):
-        raise NonFiniteError(f"{agent}: non-finite {what} after the update", agent)

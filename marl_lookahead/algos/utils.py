@@ -1,5 +1,5 @@
-"""Small helpers shared by the algos modules: argument checks, minibatching, phase timers, torch's
-thread count and a JSON encoding of nested env snapshots."""
+"""Small helpers shared by the algos modules: argument checks, the non-finite error, minibatching, phase
+timers, torch's thread count and a JSON encoding of nested env snapshots."""
 
 from __future__ import annotations
 
@@ -13,13 +13,38 @@ import torch as th
 
 from marl_lookahead.validation import check_positive
 
-__all__ = ["check_positive", "check_fraction", "EpochShuffles", "timed", "torch_threads", "to_json", "from_json"]
+__all__ = [
+    "check_positive", "check_fraction", "NonFiniteError", "check_finite", "EpochShuffles", "timed", "torch_threads",
+    "to_json", "from_json",
+]  # fmt: skip
 
 
 def check_fraction(name: str, value: float) -> None:
     """Raise ``ValueError`` naming ``name`` unless ``0 <= value <= 1``."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not 0 <= value <= 1:
         raise ValueError(f"{name}={value!r} is not allowed; it must be a number in [0, 1]")
+
+
+class NonFiniteError(FloatingPointError):
+    """A loss or parameter became NaN/inf.
+
+    :param agent: where (``"critic"`` for the centralized critic, ``"env <index>"`` for an env copy);
+        defaults to "" so that the error pickles (process pools).
+    :param iteration: the trainer iteration, when raised by the trainer.
+    :param checkpoint: the directory holding the last good state, when the trainer saved one.
+    """
+
+    def __init__(
+        self, message: str, agent: str = "", iteration: int | None = None, checkpoint: str | None = None
+    ) -> None:
+        super().__init__(message)
+        self.agent, self.iteration, self.checkpoint = agent, iteration, checkpoint
+
+
+def check_finite(agent: str, parameters: Any, what: str) -> None:
+    """Raise :class:`NonFiniteError` naming ``agent`` and ``what`` if a tensor of ``parameters`` holds NaN/inf."""
+    if not all(th.isfinite(p).all() for p in parameters):
+        raise NonFiniteError(f"{agent}: non-finite {what} after the update", agent)
 
 
 class EpochShuffles:
