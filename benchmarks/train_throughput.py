@@ -8,7 +8,12 @@ with the split between rollout and update time of that run. Sides: ``happo`` (de
 native for MA-MuJoCo), ``ppo`` (SB3), ``--mappo`` adds ``mappo``, ``--batched`` adds ``happo-batched``
 (``batched_actors=True``), ``--sync`` adds ``happo-sync`` (``vec_backend="sync"``), ``--ppo-fused`` adds
 ``ppo-fused`` (SB3 PPO with the fused Adam our default models use; plain ``ppo`` is SB3's default Adam).
+``--mappo-unstacked`` adds ``mappo-unstacked`` (MAPPO's agents one after another, ``stack_agents=False``),
+``--twin-free`` adds ``twin-free`` (lookahead-HAPPO with ``forecast="last_step"``, no model).
 Targets: HAPPO >= 1.0x SB3 PPO, MAPPO >= 1.1x. The grl2 settings are ``--epochs 5 --minibatches 40``.
+``--cpu-time`` times every run by this process's CPU time (``time.process_time``: every side, the
+native vector env's threads included, runs in this process), which holds under other load on the
+machine; the default is wall time.
 
 ``--scaling`` instead measures how cost grows (HAPPO, HAPPO with batched actors and SB3 PPO, each
 env's steps/s): against ``n_envs`` in ``--scaling-envs`` (HalfCheetah 2x3 vs HalfCheetah-v5) and
@@ -35,6 +40,7 @@ The last line is machine-readable: ``happo_sps=<x> ppo_sps=<y> ratio=<x/y>``, fo
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import statistics
@@ -50,6 +56,8 @@ from torch import nn
 
 from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models
 
+CLOCK = [time.perf_counter]  # the clock of every timed run: wall time, or with --cpu-time this process's CPU time
+
 
 class PhaseTimer(BaseCallback):
     """Wall time spent collecting rollouts (the rest of ``learn`` is the update), and the sums of a
@@ -61,10 +69,10 @@ class PhaseTimer(BaseCallback):
         self.phases: dict[str, float] = {}
 
     def _on_rollout_start(self) -> None:
-        self._start = time.perf_counter()
+        self._start = CLOCK[0]()
 
     def _on_rollout_end(self) -> None:
-        self.rollout_s += time.perf_counter() - self._start
+        self.rollout_s += CLOCK[0]() - self._start
 
     def _on_step(self) -> bool:
         for phase, seconds in getattr(self.model, "times", {}).items():
@@ -90,9 +98,9 @@ def shared_kwargs(args: argparse.Namespace, n_envs: int) -> dict:
 
 def time_learn(learn, steps: int, timer: PhaseTimer) -> tuple[float, float, float, dict[str, float]]:
     timer.rollout_s, timer.phases = 0.0, {}
-    start = time.perf_counter()
+    start = CLOCK[0]()
     learn(steps, timer)
-    total = time.perf_counter() - start
+    total = CLOCK[0]() - start
     return steps / total, timer.rollout_s, total - timer.rollout_s, dict(timer.phases)
 
 
@@ -217,6 +225,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="alternating runs of each side")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--mappo", action="store_true", help="add a MAPPO side")
+    parser.add_argument("--mappo-unstacked", action="store_true", help="add MAPPO with stack_agents=False")
+    parser.add_argument("--twin-free", action="store_true", help="add lookahead-HAPPO with forecast='last_step'")
+    parser.add_argument(
+        "--cpu-time", action="store_true", help="time by this process's CPU time (all sides run in it), not wall"
+    )
     parser.add_argument("--batched", action="store_true", help="add HAPPO with batched_actors=True")
     parser.add_argument("--sync", action="store_true", help="add HAPPO on the sync vector env")
     parser.add_argument("--ppo-fused", action="store_true", help="add SB3 PPO with fused Adam")
@@ -229,6 +242,8 @@ def main() -> None:
     parser.add_argument("--scaling-png", default="benchmarks/results/train-scaling.png")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
+    if args.cpu_time:
+        CLOCK[0] = time.process_time
     if args.scaling:
         scaling(args)
         return
@@ -239,6 +254,10 @@ def main() -> None:
     others = []
     if args.mappo:
         others.append(("mappo", make_trainer(args.env, args, "mappo")))
+    if args.mappo_unstacked:
+        unstacked = make_trainer(args.env, args, "mappo")
+        unstacked.on_policy_config = dataclasses.replace(unstacked.on_policy_config, stack_agents=False)
+        others.append(("mappo-unstacked", unstacked))
     if args.batched:
         others.append(("happo-batched", make_trainer(args.env, args, batched_actors=True)))
     if args.sync:
@@ -254,6 +273,10 @@ def main() -> None:
         lookahead = make_trainer(args.env, args, lookahead=config)
         sides["lookahead"] = learner(lookahead)
         untimed["lookahead"] = warmup + 1  # plain warm-up, then the iteration with the first (full) fit
+    if args.twin_free:
+        free = make_trainer(args.env, args, lookahead=LookaheadConfig(forecast="last_step"))
+        others.append(("twin-free", free))
+        sides["twin-free"] = learner(free)
     results = run_sides(sides, untimed, dict.fromkeys(sides, batch), args)
 
     print(
@@ -284,6 +307,8 @@ def main() -> None:
         overhead = best["happo"] / best["lookahead"]
         print(f"lookahead-HAPPO wall time per real step: {overhead:.2f}x HAPPO's (target <= 2x)")
         line += f" lookahead_sps={best['lookahead']:.0f} overhead={overhead:.3f}"
+    if args.twin_free:
+        line += f" twin_free_overhead={best['happo'] / best['twin-free']:.3f}"
     print(line)
 
 
