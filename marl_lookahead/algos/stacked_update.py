@@ -189,7 +189,7 @@ def _clip_grad_norms(stacked: list[th.Tensor], max_norm: float) -> None:
     """Scale each agent's slice of the gradients to norm at most ``max_norm`` (its own
     ``clip_grad_norm_`` over all its actor parameters)."""
     grads = [p.grad for p in stacked if p.grad is not None]
-    norms = th.stack([g.square().flatten(1).sum(1) for g in grads]).sum(0).sqrt()  # (A,)
-    coefficient = (max_norm / (norms + MAX_GRAD_NORM_EPS)).clamp(max=1.0)
+    norms = th.linalg.vector_norm(th.stack([th.linalg.vector_norm(g.flatten(1), dim=1) for g in grads]), dim=0)
+    coefficient = (max_norm / (norms + MAX_GRAD_NORM_EPS)).clamp(max=1.0)  # (A,)
     for g in grads:
         g.mul_(coefficient.view(-1, *([1] * (g.dim() - 1))))
