@@ -45,7 +45,9 @@ def optimizer_states(model):
 @pytest.mark.parametrize("mean_bound_coef", [0.0, 10.0])
 def test_stacked_mappo_update_equals_the_per_agent_one(monkeypatch, mean_bound_coef):
     calls = counting_stacked_calls(monkeypatch)
-    stacked_models = same_shaped_models()
+    stacked_models = same_shaped_models(learning_rate=lambda progress: 3e-2 * progress)
+    for model in stacked_models.values():
+        model._current_progress_remaining = 0.5  # halfway through training: the rate is 1.5e-2
     per_agent_models = copy.deepcopy(stacked_models)
     batch = make_batch(stacked_models, behaviour_noise=0.1)
     results = {}
@@ -60,6 +62,7 @@ def test_stacked_mappo_update_equals_the_per_agent_one(monkeypatch, mean_bound_c
         for (key, value), other in zip(ours.state_dict().items(), theirs.state_dict().values()):
             th.testing.assert_close(value, other, rtol=1e-5, atol=1e-6, msg=key)
         assert not th.equal(ours.log_std, same_shaped_models()[agent].policy.log_std)  # it trained
+        assert ours.optimizer.param_groups[0]["lr"] == theirs.optimizer.param_groups[0]["lr"] == 1.5e-2
         for mine, reference in zip(optimizer_states(stacked_models[agent]), optimizer_states(per_agent_models[agent])):
             assert mine[0] == reference[0] == 2 * 3 * 4  # 2 updates x 3 epochs x 4 minibatches
             th.testing.assert_close(mine[1:], reference[1:], rtol=1e-4, atol=1e-7)

@@ -26,6 +26,7 @@ from collections.abc import Mapping
 import numpy as np
 import torch as th
 from stable_baselines3.common.distributions import DiagGaussianDistribution
+from stable_baselines3.common.utils import update_learning_rate
 
 from marl_lookahead.algos.action_bounds import bound_penalty
 from marl_lookahead.algos.actor_loss import ACTOR_STATS, AgentSamples, clipped_surrogate, normalized_advantages
@@ -68,6 +69,8 @@ def train_stacked_actors(
     first = models[agents[0]]
     progress = first._current_progress_remaining
     learning_rate, eps = float(first.lr_schedule(progress)), float(first.clip_range(progress))
+    for agent in agents:  # the agents' own optimizers carry the scheduled rate, as after a per-agent update
+        update_learning_rate(models[agent].policy.optimizer, learning_rate)
     own = [_actor_parameters(models[agent]) for agent in agents]  # per agent, in the order of `stacked`
     layers = stack_layers([actor_layers(models[agent].policy) for agent in agents])
     log_std = th.stack([models[agent].policy.log_std.detach() for agent in agents])  # (A, D)
