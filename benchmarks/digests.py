@@ -81,9 +81,10 @@ def parts(trainer: Any) -> dict[str, str]:
     }
     if trainer.critic is not None:  # weights and value-norm statistics (module buffers), optimizer
         out["critic"] = digest(trainer.critic.state_dict(), trainer.critic.optimizer.state_dict())
-    twin = None if trainer.lookahead is None else trainer.lookahead.twin
+    look = getattr(trainer, "forecast", None) or getattr(trainer, "lookahead", None)  # from / before issue 25
+    twin = getattr(look, "twin", None)
     learned = hasattr(twin, "model_env")  # a LearnedTwin (issue 15)
-    owner = twin if learned else trainer.lookahead  # before issue 15 the Lookahead held its parts
+    owner = twin if learned else look  # before issue 15 the Lookahead held its parts
     if getattr(owner, "dynamics", None) is not None:
         model_env = owner.model_env if learned else owner.twin
         out["twin"] = digest(owner.dynamics.state_dict(), model_env.generator.get_state())

@@ -98,6 +98,6 @@ if __name__ == "__main__":
     trainer.learn(args.steps, progress_bar=True)
     after = trainer.evaluate(n_episodes=5)["mean_return"]
     print(f"mean return before {before:.2f}, after {after:.2f} ({args.steps} real steps, lookahead-HAPPO)")
-    learned = trainer.lookahead.twin.dynamics.projection is not None
+    learned = trainer.forecast.twin.dynamics.projection is not None
     print(f"the twin's observations come from a learned projection net: {learned}")
     trainer.close()

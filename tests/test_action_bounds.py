@@ -126,7 +126,7 @@ def test_actions_metrics_are_logged_for_the_real_policies_and_pi_tilde(tmp_path)
     lookahead = dict(forecast="last_step", warmup_steps=0)  # pi~ = pi^k + (pi^k - pi^{k-1}), no RNG
     with biased_trainer(0.0, lookahead=lookahead, log_dir=str(tmp_path), log_formats=("csv",)) as trainer:
         trainer.learn(16 * 3)
-        pi_tilde = trainer.lookahead.last_step.extrapolate(trainer.models)  # the next iteration's pi~ (copies)
+        pi_tilde = trainer.forecast.extrapolate(trainer.models)  # the next iteration's pi~ (copies)
         trainer.learn(16)
         assert trainer.lookahead_logs["active"] == 1.0
         logged, batch = trainer.last_iteration.actions, trainer.last_iteration.batch

@@ -12,6 +12,7 @@ import pytest
 import torch as th
 
 from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, gae, presets
+from marl_lookahead.algos.forecast import NoForecast
 from stubs import assert_same_state, chain_trainer, hetero_trainer, resume_state, state_of, toy_trainer
 
 trainer_module = importlib.import_module("marl_lookahead.algos.trainer")
@@ -100,7 +101,7 @@ def test_lookahead_off_or_in_warmup_is_bit_identical_to_plain(algo):
         with toy_trainer(env, algo, lookahead=lookahead) as trainer:
             trainer.learn(4 * trainer.n_envs)
             runs[name] = state_of(trainer)
-            assert (trainer.lookahead is None) == (name != "warmup")
+            assert isinstance(trainer.forecast, NoForecast) == (name != "warmup")
     assert_same_state(runs["zero_steps"], runs["plain"])
     assert_same_state(runs["warmup"], runs["plain"])
 
@@ -202,7 +203,7 @@ def test_resume_with_lookahead_equals_uninterrupted_training(tmp_path, model):
     with toy_trainer(env, "happo", lookahead=lookahead) as one_run:
         one_run.learn(6 * one_run.n_envs)
         expected = state_of(one_run)
-        expected_model = one_run.lookahead.twin.state_dict()
+        expected_model = one_run.forecast.twin.state_dict()
     with toy_trainer(env, "happo", lookahead=lookahead) as first:
         first.learn(3 * first.n_envs)
         path = first.save(tmp_path / "ckpt")
@@ -211,11 +212,11 @@ def test_resume_with_lookahead_equals_uninterrupted_training(tmp_path, model):
     with Trainer.load(path, verbose=0) as resumed:
         assert resumed.lookahead_config == lookahead
         if model == "learned":
-            assert len(resumed.lookahead.twin.buffer) == 3 * resumed.n_envs
+            assert len(resumed.forecast.twin.buffer) == 3 * resumed.n_envs
         resumed.learn(3 * resumed.n_envs)
         assert_same_state(state_of(resumed), expected)
         if model == "learned":
-            got = resumed.lookahead.twin.state_dict()
+            got = resumed.forecast.twin.state_dict()
             assert th.equal(got["generator"], expected_model["generator"])
             for key, value in expected_model["dynamics"]["net"].items():
                 assert th.equal(got["dynamics"]["net"][key], value), key
@@ -235,8 +236,7 @@ def test_resume_mid_episode_with_a_learned_twin_with_projection_and_termination_
         one_run.learn(64)
         expected = resume_state(one_run)
         assert (
-            one_run.lookahead.twin.dynamics.projection is not None
-            and one_run.lookahead.twin.dynamics.learns_termination
+            one_run.forecast.twin.dynamics.projection is not None and one_run.forecast.twin.dynamics.learns_termination
         )
     with hetero_trainer("happo", env="test/HeteroSnapshots-v0", lookahead=lookahead) as first:
         first.learn(32)
@@ -249,7 +249,7 @@ def test_resume_mid_episode_with_a_learned_twin_with_projection_and_termination_
 def test_buffer_stores_the_clipped_actions_the_env_received():
     with toy_trainer("toy/TwoVariable-v0", "mappo", lookahead=True) as trainer:
         trainer.learn(trainer.n_envs)
-        stored = trainer.lookahead.twin.buffer.all().actions["agent_0"]
+        stored = trainer.forecast.twin.buffer.all().actions["agent_0"]
     assert stored.min() >= 0.0 and stored.max() <= 1.0 and len(np.unique(stored)) > 2
     assert ((stored == 0.0) | (stored == 1.0)).any()  # std 1 around 0.1: many samples were clipped
 

@@ -95,7 +95,7 @@ def flat(state, keys):
 def stepped(memory, models, scale):
     """Record ``models`` as pi^{k-1}, move every actor parameter by ``scale`` times a fixed pattern, record
     them as pi^k; returns ``{agent: last step}`` over the actor keys."""
-    memory.add(None, models)
+    memory.observe(None, models)
     steps = {}
     with th.no_grad():
         for i, (agent, model) in enumerate(models.items()):
@@ -103,13 +103,13 @@ def stepped(memory, models, scale):
                 p.add_(scale * (i + 1) * th.linspace(-1, 1, p.numel()).reshape(p.shape))
             keys = actor_keys(model)
             steps[agent] = flat(model.policy.state_dict(), keys) - flat(memory.last[agent], keys)
-    memory.add(None, models)
+    memory.observe(None, models)
     return steps
 
 
 def test_random_direction_has_the_last_steps_norm_per_agent_a_random_direction_and_leaves_the_value_branch():
     models = two_models()
-    memory = RandomDirection(seed=3)
+    memory = RandomDirection(LookaheadConfig(forecast="random_direction"), seed=3)
     last = stepped(memory, models, 0.01)
     ahead = memory.extrapolate(models)
     for agent, model in models.items():
@@ -128,7 +128,7 @@ def test_random_direction_has_the_last_steps_norm_per_agent_a_random_direction_a
 def test_random_direction_is_deterministic_under_a_seed_and_fresh_each_iteration():
     def directions(seed):
         models = two_models()
-        memory = RandomDirection(seed)
+        memory = RandomDirection(LookaheadConfig(forecast="random_direction"), seed)
         stepped(memory, models, 0.01)
         keys = actor_keys(models["a"])
         start = flat(models["a"].policy.state_dict(), keys)
@@ -141,7 +141,7 @@ def test_random_direction_is_deterministic_under_a_seed_and_fresh_each_iteration
 
 def test_random_direction_forecast_trains_builds_no_twin_and_resumes_bit_for_bit(tmp_path):
     with chain_trainer("happo", forecast="random_direction", model="learned") as trainer:
-        assert trainer.lookahead.twin is None
+        assert isinstance(trainer.forecast, RandomDirection) and not hasattr(trainer.forecast, "twin")
         trainer.learn(8 * 3)
         assert trainer.lookahead_logs["active"] == 1.0
         path = trainer.save(tmp_path / "ckpt")

@@ -13,8 +13,8 @@ import pytest
 import torch as th
 
 from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, presets
+from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.diagnostics import (
-    Diagnostics,
     best_scale,
     cosine,
     floor_logs,
@@ -24,15 +24,19 @@ from marl_lookahead.algos.diagnostics import (
     step_rows,
     steps,
 )
-from marl_lookahead.algos.lookahead import Lookahead, average_policies, interpolate_policies
+from marl_lookahead.algos.forecast import interpolate_policies
+from marl_lookahead.algos.lookahead import average_policies
 from marl_lookahead.algos.policies import clone_models
 from marl_lookahead.algos.presets import default_regime, preset_regimes
+from marl_lookahead.algos.probes import floor_policies
 from marl_lookahead.algos.rollout import RolloutBatch
+from marl_lookahead.algos.twin_free import LastStep
 from marl_lookahead.algos.update import _agent_tensors, _log_prob
 from stubs import assert_same_state, chain_trainer, state_of, toy_trainer
 
 trainer_module = importlib.import_module("marl_lookahead.algos.trainer")
 lookahead_module = importlib.import_module("marl_lookahead.algos.lookahead")
+diagnostics_module = importlib.import_module("marl_lookahead.algos.diagnostics")
 
 
 def record(monkeypatch):
@@ -172,9 +176,8 @@ def test_behaviour_is_the_ensemble_mean_scaled_toward_pi_k(monkeypatch, override
 
 
 def test_auto_scale_is_the_clipped_bias_corrected_ema_of_alpha_star():
-    config = LookaheadConfig(model="oracle", lookahead_scale="auto", scale_ema=0.5)
-    la = Lookahead.__new__(Lookahead)
-    la.config, la.scale_state = config, {"ema": 0.0, "count": 0}
+    config = LookaheadConfig(forecast="last_step", lookahead_scale="auto", scale_ema=0.5)
+    la = LastStep(config)
     assert la.scale == 1.0  # the paper's value until the first measurement
     la.observe_scale(0.2)
     assert la.scale == pytest.approx(0.2)  # bias-corrected: the first measurement itself
@@ -199,14 +202,14 @@ def test_negative_scale_reflects_the_lookahead_step_through_pi_k():
 def test_auto_scale_is_used_for_the_next_behaviour_and_resumes(tmp_path, monkeypatch):
     with chain_trainer("happo", lookahead_scale="auto") as trainer:
         trainer.learn(16)
-        used = trainer.lookahead.scale
-        assert trainer.lookahead.scale_state["count"] >= 1 and 0.0 <= used <= 1.0
+        used = trainer.forecast.scale
+        assert trainer.forecast.scale_state["count"] >= 1 and 0.0 <= used <= 1.0
         path = trainer.save(tmp_path / "ckpt")
         trainer.learn(8)
         assert trainer.lookahead_logs["scale"] == pytest.approx(used)
         expected = state_of(trainer)
     with Trainer.load(path, verbose=0) as resumed:
-        assert resumed.lookahead.scale == pytest.approx(used)
+        assert resumed.forecast.scale == pytest.approx(used)
         resumed.learn(8)
         assert_same_state(state_of(resumed), expected)
 
@@ -245,13 +248,13 @@ def test_lookahead_critic_copy_is_fitted_on_twin_data_and_the_real_critic_untouc
 @pytest.mark.parametrize("epochs", [None, 1])
 def test_lookahead_critic_epochs_set_the_copys_fit_only(monkeypatch, epochs):
     fits = []
-    original_fit = lookahead_module.CentralCritic.fit
+    original_fit = CentralCritic.fit
 
     def fit(self, *args, **kwargs):
         fits.append((self, self.config["n_epochs"]))
         return original_fit(self, *args, **kwargs)
 
-    monkeypatch.setattr(lookahead_module.CentralCritic, "fit", fit)
+    monkeypatch.setattr(CentralCritic, "fit", fit)
     with chain_trainer("happo", lookahead_critic="copy", lookahead_critic_epochs=epochs) as trainer:
         trainer.learn(24)
         real = trainer.critic
@@ -334,7 +337,7 @@ def extrapolated(previous, current):
 def test_last_step_forecast_acts_with_pi_k_plus_the_last_real_step_and_builds_no_twin(monkeypatch, algo):
     calls = record(monkeypatch)
     with chain_trainer(algo, forecast="last_step", model="learned") as trainer:
-        assert trainer.lookahead.twin is None
+        assert isinstance(trainer.forecast, LastStep) and not hasattr(trainer.forecast, "twin")
         trainer.learn(8 * 5)  # iterations 0-4
         actives = trainer.lookahead_logs["active"]
     assert all(not call["lookahead"] for call in calls) and len(calls) == 5  # no psi pass on model data
@@ -368,7 +371,7 @@ def test_last_step_forecast_takes_the_scale_and_resumes_bit_for_bit(tmp_path, mo
             behaviour_log_prob(calls[-2]["start"][agent], last["batch"], agent), atol=1e-5,
         )  # fmt: skip
     with Trainer.load(path, verbose=0) as resumed:
-        assert resumed.lookahead.last_step.has_data()
+        assert resumed.forecast.has_data()
         resumed.learn(8 * 2)
         assert_same_state(state_of(resumed), expected)
 
@@ -416,17 +419,16 @@ def test_noise_floor_of_two_identical_halves_is_perfect_alignment():
         )  # fmt: skip
         first, second = split_by_env(twins)
         np.testing.assert_array_equal(first.agents["agent_0"].actions, second.agents["agent_0"].actions)
-        diagnostics = Diagnostics(1, seed=0)
         for model in trainer.models.values():  # one full-batch minibatch: both halves take the same step
             model.batch_size = twins.size
         order = ["agent_0", "agent_1"]
         config = trainer.on_policy_config
-        halves = diagnostics.floor_policies(trainer.models, trainer.critic, twins, config, order)
-        start = lookahead_module.action_distributions(trainer.models, twins)
+        halves = floor_policies(trainer.models, trainer.critic, twins, config, order, np.random.default_rng(0))
+        start = diagnostics_module.action_distributions(trainer.models, twins)
         logs = floor_logs(start, halves, twins)
     assert logs["step_cosine_floor"] == pytest.approx(1.0, abs=1e-4)
-    new = lookahead_module.action_distributions(halves[0], twins)
-    to_start = np.mean([lookahead_module.mean_kl(new[a], start[a]) for a in new])
+    new = diagnostics_module.action_distributions(halves[0], twins)
+    to_start = np.mean([diagnostics_module.mean_kl(new[a], start[a]) for a in new])
     assert to_start > 0 and logs["kl_gain_floor"] == pytest.approx(to_start, rel=1e-3)
 
 
@@ -436,12 +438,12 @@ def test_shared_distributions_run_each_distinct_model_once():
         models = trainer.models
         clones = clone_models(models)
         mixed = {"agent_0": models["agent_0"], "agent_1": clones["agent_1"]}
-        own, both, other = lookahead_module.shared_distributions(batch, models, mixed, clones)
+        own, both, other = diagnostics_module.shared_distributions(batch, models, mixed, clones)
         assert both["agent_0"] is own["agent_0"] and both["agent_1"] is other["agent_1"]
         for models_set, shared in ((models, own), (mixed, both), (clones, other)):
-            alone = lookahead_module.action_distributions(models_set, batch)
+            alone = diagnostics_module.action_distributions(models_set, batch)
             for agent in alone:
-                assert lookahead_module.mean_kl(alone[agent], shared[agent]) == 0.0
+                assert diagnostics_module.mean_kl(alone[agent], shared[agent]) == 0.0
 
 
 def test_kl_gain_lookahead_is_pi_tildes_own_gain_over_every_agent():

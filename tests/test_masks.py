@@ -302,7 +302,7 @@ def test_resume_with_masks_equals_uninterrupted_training(tmp_path, env, lookahea
         first.save(tmp_path / "ckpt")
     with Trainer.load(tmp_path / "ckpt", verbose=0) as resumed:
         assert type(resumed.models["agent_0"]).__name__ == "MaskablePPO"
-        assert (resumed.lookahead is not None and resumed.lookahead.twin.mask_model is not None) == lookahead
+        assert (resumed.lookahead_config is not None and resumed.forecast.twin.mask_model is not None) == lookahead
         resumed.learn(2 * 3 * N_ENVS)
         assert_same_state(resume_state(resumed), expected)
         assert list(resumed.successes) == list(one_run.successes)

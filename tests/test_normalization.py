@@ -187,7 +187,7 @@ def test_the_twin_models_raw_transitions_and_its_rollouts_are_normalized(monkeyp
         trainer.learn(4 * trainer.n_envs)
         assert seen and all(seen), seen  # the twin's rollouts, as the lookahead's update saw them
         normalizer = trainer.normalizer
-        buffer = trainer.lookahead.twin.buffer.all()
+        buffer = trainer.forecast.twin.buffer.all()
         real = trainer.last_iteration.batch.raw  # the newest real steps are the buffer's last rows
         np.testing.assert_array_equal(buffer.state[-real.size :], flatten(real.state))
         # fitted on the real steps only (4 iterations), never on the twin's rollouts

@@ -1,5 +1,8 @@
-"""Noise-floor diagnostics of the lookahead: policy steps in pi^k's local KL metric, and the same
-diagnostics between two independent real updates on the halves of one real batch.
+"""The lookahead's measurements of policy steps: the KL gain, steps in pi^k's local KL metric, and the
+noise floor (the same measurements between two independent real updates on the halves of one batch).
+
+The KL gain of a predictor pi' of pi^{k+1} is ``KL(pi^{k+1} || pi^k) - KL(pi^{k+1} || pi')`` on the real
+batch (positive: pi' lies nearer pi^{k+1} than pi^k does; the paper's Figure 5).
 
 A step from pi^k to a policy pi is represented, on each batch state, by its displacement in pi^k's
 local KL (Fisher) metric, so that ``<Delta, Delta> ~= 2 KL(pi^k || pi)`` to second order:
@@ -19,18 +22,76 @@ a lookahead step predicts pi^{k+1} only where its gain and cosine beat the floor
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 
 import numpy as np
 import torch as th
 
-from marl_lookahead.algos.critic import CentralCritic
-from marl_lookahead.algos.lookahead import action_distributions, mean_kl
-from marl_lookahead.algos.policies import Agent, clone_models
-from marl_lookahead.algos.rollout import AgentBatch, RolloutBatch
-from marl_lookahead.algos.update import UpdateConfig, update_in_place
+from marl_lookahead.algos.policies import Agent, action_distribution
+from marl_lookahead.algos.rollout import AgentBatch, RolloutBatch, flatten
 
 Steps = dict[str, th.Tensor]  # {agent: (N, D) displacement rows}
+Distributions = Mapping[str, th.distributions.Distribution]  # {agent: torch action distribution on a batch}
+
+
+@th.no_grad()
+def action_distributions(models: Mapping[str, Agent], batch: RolloutBatch) -> dict[str, th.distributions.Distribution]:
+    """Each agent's torch action distribution on the batch's observations, flattened to ``(T * n,)``
+    (masked by the batch's action masks, where it has them)."""
+    out = {}
+    for agent, model in models.items():
+        part, device = batch.agents[agent], model.policy.device
+        flat = th.as_tensor(flatten(part.obs), device=device)
+        mask = None
+        if part.action_mask is not None:
+            mask = th.as_tensor(flatten(part.action_mask), device=device)
+        out[agent] = action_distribution(model, flat, mask).distribution
+    return out
+
+
+def shared_distributions(
+    batch: RolloutBatch, *model_sets: Mapping[str, Agent]
+) -> list[dict[str, th.distributions.Distribution]]:
+    """:func:`action_distributions` of each ``{agent: model}`` set on ``batch``, with one forward pass per
+    distinct model object (sets often share models, e.g. the behaviour and pi~); call it only when none
+    of the models changes between the sets."""
+    known: dict[int, th.distributions.Distribution] = {}
+    out = []
+    for models in model_sets:
+        for agent, model in models.items():
+            if id(model) not in known:
+                known[id(model)] = action_distributions({agent: model}, batch)[agent]
+        out.append({agent: known[id(model)] for agent, model in models.items()})
+    return out
+
+
+def mean_kl(p: th.distributions.Distribution, q: th.distributions.Distribution) -> float:
+    """``KL(p || q)`` summed over action dimensions, averaged over the batch."""
+    kl = th.distributions.kl_divergence(p, q)
+    return float((kl.sum(-1) if kl.dim() > 1 else kl).mean())
+
+
+def kl_gain_logs(start: Distributions, new: Distributions, predictor: Distributions) -> dict[str, float]:
+    """The KL gain of ``predictor`` as a predictor of ``new`` from ``start``, per agent
+    (``<agent>/kl_gain``, with its two terms ``<agent>/kl_new_start`` and ``<agent>/kl_new_lookahead``)
+    and averaged over agents (``kl_gain``)."""
+    logs, gains = {}, []
+    for agent in new:
+        to_start = mean_kl(new[agent], start[agent])
+        to_predictor = mean_kl(new[agent], predictor[agent])
+        gains.append(to_start - to_predictor)
+        logs.update({
+            f"{agent}/kl_gain": gains[-1],
+            f"{agent}/kl_new_start": to_start,
+            f"{agent}/kl_new_lookahead": to_predictor,
+        })  # fmt: skip
+    logs["kl_gain"] = float(np.mean(gains))
+    return logs
+
+
+def kl_gain(start: Distributions, new: Distributions, predictor: Distributions) -> float:
+    """:func:`kl_gain_logs`' ``kl_gain``: the gain averaged over agents."""
+    return kl_gain_logs(start, new, predictor)["kl_gain"]
 
 
 def step_rows(start: th.distributions.Distribution, other: th.distributions.Distribution) -> th.Tensor:
@@ -46,9 +107,7 @@ def step_rows(start: th.distributions.Distribution, other: th.distributions.Dist
     raise TypeError(f"step_rows supports Normal and Categorical distributions, got {type(start).__name__}")
 
 
-def steps(
-    start: Mapping[str, th.distributions.Distribution], other: Mapping[str, th.distributions.Distribution]
-) -> Steps:
+def steps(start: Distributions, other: Distributions) -> Steps:
     """:func:`step_rows` of every agent."""
     return {agent: step_rows(start[agent], other[agent]) for agent in start}
 
@@ -68,15 +127,6 @@ def best_scale(real: Steps, lookahead: Steps) -> float:
     """alpha* = <real, lookahead> / |lookahead|^2 (NaN if the lookahead step is zero)."""
     norm = inner(lookahead, lookahead)
     return inner(real, lookahead) / norm if norm > 0 else math.nan
-
-
-def kl_gain(
-    new: Mapping[str, th.distributions.Distribution],
-    start: Mapping[str, th.distributions.Distribution],
-    predictor: Mapping[str, th.distributions.Distribution],
-) -> float:
-    """``KL(new || start) - KL(new || predictor)`` averaged over agents (the paper's Figure 5)."""
-    return float(np.mean([mean_kl(new[a], start[a]) - mean_kl(new[a], predictor[a]) for a in new]))
 
 
 def split_by_env(batch: RolloutBatch) -> tuple[RolloutBatch, RolloutBatch]:
@@ -99,68 +149,28 @@ def split_by_env(batch: RolloutBatch) -> tuple[RolloutBatch, RolloutBatch]:
     return part(slice(0, half)), part(slice(half, None))
 
 
-class Diagnostics:
-    """When the noise floor is measured (every ``every`` iterations) and the RNG of its updates
-    (:func:`step_logs` and :func:`floor_logs` compute the values).
-
-    :param every: iterations between noise-floor measurements (0: never).
-    :param seed: seeds the floor updates' own RNG (minibatches, HAPPO order), so that measuring the
-        floor does not change training.
-    """
-
-    def __init__(self, every: int, seed: int | None) -> None:
-        self.every = every
-        self.rng = np.random.default_rng(None if seed is None else seed + 7919)
-
-    def due(self, iteration: int) -> bool:
-        """Whether iteration ``iteration`` (0-based) measures the floor."""
-        return self.every > 0 and iteration % self.every == 0
-
-    def floor_policies(
-        self,
-        start: Mapping[str, Agent],
-        critic: CentralCritic | None,
-        batch: RolloutBatch,
-        config: UpdateConfig,
-        order: Sequence[str] | None,
-    ) -> tuple[dict[str, Agent], dict[str, Agent]]:
-        """Two throw-away copies of the real update psi(mu, pi^k) (``config``), one on each half of
-        ``batch``; call before the real update (they read the critic, never fit it)."""
-        halves = split_by_env(batch)
-        return tuple(
-            update_in_place(clone_models(start), critic, half, config, self.rng, train_critic=False, order=order)[0]
-            for half in halves
-        )  # type: ignore[return-value]
-
-
 def floor_logs(
-    start: Mapping[str, th.distributions.Distribution],
-    halves: tuple[Mapping[str, Agent], Mapping[str, Agent]],
-    batch: RolloutBatch,
+    start: Distributions, halves: tuple[Mapping[str, Agent], Mapping[str, Agent]], batch: RolloutBatch
 ) -> dict[str, float]:
     """``kl_gain_floor`` (the gain of one half's step as a predictor of the other's, both ways,
     averaged) and ``step_cosine_floor`` (the cosine of the two halves' steps), on ``batch``'s states."""
     a, b = (action_distributions(models, batch) for models in halves)
     return {
-        "kl_gain_floor": 0.5 * (kl_gain(a, start, b) + kl_gain(b, start, a)),
+        "kl_gain_floor": 0.5 * (kl_gain(start, a, b) + kl_gain(start, b, a)),
         "step_cosine_floor": cosine(steps(start, a), steps(start, b)),
     }
 
 
-def step_logs(
-    start: Mapping[str, th.distributions.Distribution],
-    new: Mapping[str, th.distributions.Distribution],
-    lookahead: Mapping[str, th.distributions.Distribution],
-) -> dict[str, float]:
+def step_logs(start: Distributions, new: Distributions, lookahead: Distributions) -> dict[str, float]:
     """``step_cosine`` of the real step (pi^k -> ``new``) with the lookahead step (pi^k ->
     ``lookahead``, pi~ before any scaling), ``scale_star`` = alpha*, and ``kl_gain_lookahead``: the
     :func:`kl_gain` of pi~ itself as a predictor of ``new``, over every agent. Unlike ``kl_gain`` (of the
     behaviour mu, after ``lookahead_scale`` and ``first_agent``: an agent acting with pi^k has gain 0
     there) this is what ``kl_gain_floor`` measures for a half-batch step, so the two compare directly.
-    All from the :func:`~marl_lookahead.algos.lookahead.action_distributions` of the three on the real batch."""
+    All from the :func:`action_distributions` of the three on the real batch."""
     real, ahead = steps(start, new), steps(start, lookahead)
     return {
         "step_cosine": cosine(real, ahead),
         "scale_star": best_scale(real, ahead),
-        "kl_gain_lookahead": kl_gain(new, start, lookahead),
+        "kl_gain_lookahead": kl_gain(start, new, lookahead),
     }

@@ -1,22 +1,21 @@
-"""Teammate lookahead (paper Algorithm 1; Algorithm 2 with HAPPO): its settings, pi~ and mu.
+"""Teammate lookahead (paper Algorithm 1; Algorithm 2 with HAPPO): its settings and the twin forecasts.
 
-A lookahead iteration calls the update operator psi twice (``Trainer._lookahead_phase`` and
-``Trainer._real_phase``): ``pi~ = psi(pi^k, pi^k)`` on twin data, on a throw-away copy of the actors
-with the real critic only read, then ``pi^{k+1} = psi(pi~, pi^k)`` on real data sampled by
-``mu = pi~``. This module holds :class:`LookaheadConfig`, :class:`Lookahead` (pi~ from the twin's
-data, the levers that denoise it, mu) and the ``lookahead/`` measurements such as the paper's
-``KL(pi^{k+1} || pi^k) - KL(pi^{k+1} || pi~)``; the twin itself (learned or oracle) is
-:mod:`~marl_lookahead.algos.twin`, the twin-free forecasts (``"last_step"``, ``"random_direction"``)
-:mod:`~marl_lookahead.algos.twin_free`.
+A lookahead iteration calls the update operator psi twice: ``pi~ = psi(pi^k, pi^k)`` on twin data, on a
+throw-away copy of the actors with the real critic only read (:meth:`TwinForecast.lookahead_round`),
+then ``pi^{k+1} = psi(mu, pi^k)`` on real data sampled by ``mu = pi~`` (``Trainer._iteration``). This
+module holds :class:`LookaheadConfig`, the forecasts that make pi~ on a twin's data
+(:class:`LearnedTwinForecast`, :class:`OracleTwinForecast`) and :func:`make_forecast`, which builds the
+forecast of a config; the twin itself is :mod:`~marl_lookahead.algos.twin`, the twin-free forecasts
+(``"last_step"``, ``"random_direction"``) :mod:`~marl_lookahead.algos.twin_free`, the protocol and mu
+:mod:`~marl_lookahead.algos.forecast`, the ``lookahead/`` measurements :mod:`~marl_lookahead.algos.probes`.
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
-import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,13 +24,20 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.utils import ConstantSchedule
 
-from marl_lookahead.algos.critic import CentralCritic
-from marl_lookahead.algos.normalization import Normalizer
-from marl_lookahead.algos.policies import Agent, action_distribution, clone_models
+from marl_lookahead.algos.forecast import (
+    Clock,
+    Forecast,
+    ForecastSetting,
+    LookaheadForecast,
+    NoForecast,
+    Proposal,
+    PsiContext,
+)
+from marl_lookahead.algos.policies import Agent, clone_models
 from marl_lookahead.algos.returns import ADVANTAGE_MODES
-from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, flatten
+from marl_lookahead.algos.rollout import RolloutBatch
 from marl_lookahead.algos.twin import LearnedTwin, Logs, OracleTwin, Twin
-from marl_lookahead.algos.twin_free import LastStep, RandomDirection, lerp_states
+from marl_lookahead.algos.twin_free import LastStep, RandomDirection
 from marl_lookahead.algos.update import CLIP_AROUND, UpdateConfig, UpdateStats, fit_critic, update_in_place
 from marl_lookahead.algos.utils import check_positive, timed
 
@@ -40,7 +46,6 @@ FORECASTS = ("twin", "last_step", "random_direction")
 TWIN_FREE = ("last_step", "random_direction")  # the forecasts that need no twin
 FIRST_AGENT = ("lookahead", "start")
 LOOKAHEAD_CRITIC = ("real", "copy")
-SCALE_FILE = "lookahead_scale.json"
 RANDOM_DIRECTION_SEED_OFFSET = 104_729  # forecast="random_direction" draws from seed + this
 # the settings of pi~'s psi pass on twin data: with a twin-free forecast, which runs none, only their class defaults
 _TWIN_PASS_LEVERS = (
@@ -308,120 +313,62 @@ class LookaheadConfig:
         return dataclasses.asdict(self)
 
 
-class Lookahead:
-    """pi~ and mu for one trainer: the twin (:class:`~marl_lookahead.algos.twin.LearnedTwin` or
-    :class:`~marl_lookahead.algos.twin.OracleTwin`), pi~ = psi(pi^k, pi^k) on its data (or, with
-    a twin-free forecast, no twin and pi~ from :mod:`~marl_lookahead.algos.twin_free`) and the behaviour
-    mu = pi^k + alpha (pi~ - pi^k). Methods that measure something return their ``lookahead/`` values.
+class TwinForecast(LookaheadForecast):
+    """pi~ = psi(pi^k, pi^k) on a twin's data, on throw-away copies of pi^k with the real critic only
+    read (``lookahead_epochs``, ``_learning_rate``, ``_clip_range``, ``_target_kl`` and the minibatch size
+    set on the copies); with ``lookahead_ensemble=K`` K copies, each on its own twin batch, averaged in
+    parameter space; with ``lookahead_critic="copy"`` each reads a critic copy first fitted on its batch.
+    :class:`LearnedTwinForecast` and :class:`OracleTwinForecast` build the twin.
 
     :param config: the settings.
-    :param env_id: the trainer's env (the twin's template, or what the oracle copies).
-    :param env_kwargs: its keyword arguments.
-    :param seed: seeds the dynamics ensemble, the twin's sampling and the oracle copies (and, with
-        ``forecast="random_direction"``, the directions: ``seed + RANDOM_DIRECTION_SEED_OFFSET``).
+    :param twin: the twin (:class:`~marl_lookahead.algos.twin.Twin`).
+    :param psi: what the psi passes on twin data read: the trainer's critic, its RNG and its on-policy
+        :class:`UpdateConfig`.
     :param real_batch_size: real steps per iteration (``n_envs * n_steps``), the unit of
         ``lookahead_rollouts``.
-    :param real: the trainer's real collector (``model="oracle"`` starts its copies in its envs' states).
-    :param normalizer: the trainer's observation / reward normalization: the twin models raw
-        transitions, and its rollouts are normalized with these statistics for the policies (None: none).
     """
 
-    def __init__(
-        self,
-        config: LookaheadConfig,
-        env_id: str,
-        env_kwargs: dict[str, Any],
-        seed: int | None,
-        real_batch_size: int | None = None,
-        real: RolloutCollector | None = None,
-        normalizer: Normalizer | None = None,
-    ) -> None:
-        self.config = config
-        self.n_rollouts = config.model_rollouts  # model trajectories per twin batch
-        if config.lookahead_rollouts is not None:
-            if real_batch_size is None:
-                raise ValueError("lookahead_rollouts needs the real batch size (real_batch_size=)")
-            self.n_rollouts = math.ceil(config.lookahead_rollouts * real_batch_size / config.model_horizon)
-        self.real_batch_size = real_batch_size
-        self.scale_state = {"ema": 0.0, "count": 0}  # lookahead_scale="auto": EMA of the measured alpha*
-        base_seed = 0 if seed is None else seed
-        self.twin: Twin | None = None  # None with a twin-free forecast
-        self.last_step: LastStep | None = None  # the twin-free forecasts only
-        if config.forecast == "last_step":
-            self.last_step = LastStep()
-        elif config.forecast == "random_direction":
-            self.last_step = RandomDirection(None if seed is None else seed + RANDOM_DIRECTION_SEED_OFFSET)
-        elif config.model == "oracle":
-            if real is None:
-                raise ValueError("model='oracle' needs the real collector (real=) to copy its envs' states")
-            self.twin = OracleTwin(
-                env_id, env_kwargs, base_seed, self.n_rollouts, config.model_horizon, real, normalizer
-            )
-        else:
-            self.twin = LearnedTwin(env_id, env_kwargs, base_seed, self.n_rollouts, config, normalizer)
+    def __init__(self, config: LookaheadConfig, twin: Twin, psi: PsiContext, real_batch_size: int) -> None:
+        super().__init__(config)
+        self.twin, self.psi, self.real_batch_size = twin, psi, real_batch_size
 
-    @property
-    def _memory(self) -> Twin | LastStep:
-        """What takes in the real batches: the twin, or the last real step's memory."""
-        return self.last_step if self.twin is None else self.twin
+    def has_data(self) -> bool:
+        return self.twin.has_data()
 
-    def ready(self, num_timesteps: int) -> bool:
-        """Whether warm-up is over: ``warmup_steps`` real steps done and the twin has data (with
-        a twin-free forecast: two real updates are behind)."""
-        return num_timesteps >= max(1, self.config.warmup_steps) and self._memory.has_data()
+    def prepare(self, clock: Clock, proposal: Proposal) -> None:
+        """Algorithm 1, line 4: refit the twin on the buffer, unless ``fit_every`` skips the iteration
+        (never the first fit). Logs ``model_refit`` (1 or 0) and the fit's own values."""
+        with clock.phase("model fit"), timed(proposal.times, "model_fit"):
+            if clock.iteration % self.config.fit_every and self.twin.is_fitted:
+                proposal.logs["model_refit"] = 0.0
+            else:
+                proposal.logs.update({**self.twin.fit(), "model_refit": 1.0})
 
-    def fit_twin(self, iteration: int) -> Logs:
-        """Algorithm 1, line 4: refit the twin on the buffer, unless ``fit_every`` skips ``iteration``
-        (never the first fit; no twin, no fit). Logs ``model_refit`` (1 or 0) and the fit's own values."""
-        if self.twin is None:
-            return {}
-        if iteration % self.config.fit_every and self.twin.is_fitted:
-            return {"model_refit": 0.0}
-        return {**self.twin.fit(), "model_refit": 1.0}
-
-    def add(self, batch: RolloutBatch, models: Mapping[str, Agent]) -> Logs:
-        """Algorithm 1, line 7: the twin takes in the real batch (with a twin-free forecast the
-        memory records ``models``, the policies after the real update)."""
-        return self._memory.add(batch, models)
-
-    def lookahead_policies(
-        self,
-        start: Mapping[str, Agent],
-        critic: CentralCritic | None,
-        rng: np.random.Generator,
-        config: UpdateConfig,
-        order: Sequence[str] | None,
-        times: dict[str, float],
-    ) -> tuple[dict[str, Agent], UpdateStats | None, Logs]:
-        """One round of pi~ = psi(start, start) on twin data, on throw-away copies of ``start``
-        (``lookahead_epochs``, ``_learning_rate``, ``_clip_range`` and the minibatch size set on the
-        copies); with ``lookahead_ensemble=K`` K copies, each on its own twin batch, averaged in
-        parameter space; with ``lookahead_critic="copy"`` each reads a critic copy first fitted on
-        its batch. ``order``: HAPPO's shared order (None: psi draws one). Returns ``(pi~, the first
-        member's stats, the last member's rollout logs)``; adds the phases' wall times to ``times``.
-        With a twin-free forecast: ``(copies of start at its pi~, None, {})``."""
-        if self.last_step is not None:
-            return self.last_step.extrapolate(start), None, {}
-        cfg = self.config
-        members, stats, logs = [], None, {}
+    def lookahead_round(
+        self, start: Mapping[str, Agent], order: Sequence[str] | None, clock: Clock, proposal: Proposal
+    ) -> tuple[dict[str, Agent], UpdateStats | None]:
+        """One round of pi~ = psi(start, start) on twin data (the class); returns ``(pi~, the first
+        member's stats)``, the members' rollout logs (the last member's) in ``proposal.logs``."""
+        cfg, (critic, rng, config), times = self.config, self.psi, proposal.times
+        members, stats = [], None
         for _ in range(cfg.lookahead_ensemble):
             with timed(times, "model_rollout"):
                 batch, rollout_logs = self.twin.rollout(start, rng)
-            logs.update(rollout_logs)
+            proposal.logs.update(rollout_logs)
             with timed(times, "lookahead_update"):
                 reader = critic
                 if cfg.lookahead_critic == "copy":
                     reader = copy.deepcopy(critic)
                     if cfg.lookahead_critic_epochs is not None:
                         reader.config["n_epochs"] = cfg.lookahead_critic_epochs
-                    logs["lookahead_critic_loss"] = fit_critic(start, reader, batch, config, rng)["loss"]
+                    proposal.logs["lookahead_critic_loss"] = fit_critic(start, reader, batch, config, rng)["loss"]
                 clones = self._clones(start, batch.size)
                 member, member_stats = update_in_place(
                     clones, reader, batch, config, rng, train_critic=False, order=order
                 )
             members.append(member)
             stats = stats or member_stats
-        return average_policies(members), stats, logs
+        return average_policies(members), stats
 
     def _clones(self, start: Mapping[str, Agent], model_batch_size: int) -> dict[str, Agent]:
         """Throw-away copies of ``start`` with the lookahead update's hyperparameters."""
@@ -440,98 +387,85 @@ class Lookahead:
                 model.batch_size = math.ceil(model.batch_size * model_batch_size / self.real_batch_size)
         return clones
 
-    @property
-    def scale(self) -> float:
-        """alpha of mu = pi^k + alpha (pi~ - pi^k): ``lookahead_scale``, or its "auto" estimate."""
-        if self.config.lookahead_scale != "auto":
-            return float(self.config.lookahead_scale)
-        ema, count = self.scale_state["ema"], self.scale_state["count"]
-        return 1.0 if count == 0 else ema / (1 - self.config.scale_ema**count)
+    def take_in(self, batch: RolloutBatch, pi_k1: Mapping[str, Agent]) -> Logs:
+        """Algorithm 1, line 7: the twin takes in the real batch (the env's own numbers)."""
+        return self.twin.add(batch.env_batch, pi_k1)
 
-    def observe_scale(self, alpha_star: float) -> None:
-        """Record one measurement of alpha* (clipped to [0, 1]; NaN ignored) in the "auto" EMA."""
-        if math.isnan(alpha_star):
-            return
-        beta = self.config.scale_ema
-        self.scale_state["ema"] = beta * self.scale_state["ema"] + (1 - beta) * min(1.0, max(0.0, alpha_star))
-        self.scale_state["count"] += 1
+    def memory_state(self) -> dict[str, Any]:
+        return self.twin.state_dict()
 
-    def behaviour(
-        self, start: Mapping[str, Agent], lookahead: Mapping[str, Agent], order: Sequence[str] | None
-    ) -> tuple[dict[str, Agent], Logs]:
-        """mu for the real rollout: pi^k + alpha (pi~ - pi^k) (pi~ itself at alpha = 1); with
-        ``first_agent="start"`` the order's first agent acts with a copy of pi^k (a copy, so that mu stays
-        pi^k after the real update changes the start policies in place). Returns ``(mu, {"scale": alpha})``."""
-        alpha = self.scale
-        mu = dict(lookahead) if alpha == 1.0 else interpolate_policies(start, lookahead, alpha)
-        if self.config.first_agent == "start":
-            first = order[0]
-            mu[first] = clone_models({first: start[first]})[first]
-        return mu, {"scale": alpha}
+    def load_memory_state(self, state: dict[str, Any]) -> None:
+        self.twin.load_state_dict(state)
 
-    # ------------------------------------------------------------------ checkpoints
-    def write(self, folder: Path) -> None:
-        """Write the "auto" scale's EMA (JSON) and the twin's files (or the last step's) into a
-        checkpoint folder."""
-        (folder / SCALE_FILE).write_text(json.dumps(self.scale_state))
-        self._memory.write(folder)
+    def write_memory(self, folder: Path) -> None:
+        self.twin.write(folder)
 
-    def read(self, folder: Path) -> None:
-        """Restore :meth:`write`'s files into this (freshly built) lookahead (a checkpoint from before
-        the "auto" scale existed has no scale file: the EMA starts afresh)."""
-        if (folder / SCALE_FILE).is_file():
-            self.scale_state = json.loads((folder / SCALE_FILE).read_text())
-        self._memory.read(folder)
-
-    def state_dict(self) -> dict[str, Any]:
-        """In-memory copy of the parts an iteration changes before its real update (the twin's model
-        and RNG, or the last step's policies; the "auto" scale's EMA)."""
-        return {"scale": dict(self.scale_state), "twin": self._memory.state_dict()}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a :meth:`state_dict`."""
-        self.scale_state = dict(state["scale"])
-        self._memory.load_state_dict(state["twin"])
+    def read_memory(self, folder: Path) -> None:
+        self.twin.read(folder)
 
     def close(self) -> None:
-        """Close the twin's envs (the oracle's copies)."""
-        if self.twin is not None:
-            self.twin.close()
+        self.twin.close()
 
 
-def update_logs(lookahead_stats: UpdateStats | None, real_stats: UpdateStats) -> Logs:
-    """How far pi~ moved from pi^k in the twin (None: no twin pass, a twin-free forecast), the
-    joint ratio and the behaviour weights."""
-    logs = {}
-    if lookahead_stats is not None:
-        logs = {f"{agent}/lookahead_kl": values["approx_kl"] for agent, values in lookahead_stats.agents.items()}
-    logs.update({f"rho_{key}": value for key, value in real_stats.rho.items()})
-    for agent, values in real_stats.agents.items():
-        logs[f"{agent}/weight_mean"] = values["weight_mean"]
-        logs[f"{agent}/weight_max"] = values["weight_max"]
-    return logs
+class LearnedTwinForecast(TwinForecast):
+    """``model="learned"``: the twin is a :class:`~marl_lookahead.algos.twin.LearnedTwin`, a dynamics
+    ensemble fitted on a replay buffer of the real transitions (seeded by ``seed``)."""
+
+    def __init__(self, config: LookaheadConfig, setting: ForecastSetting) -> None:
+        n_rollouts = twin_rollouts(config, setting.real_batch_size)
+        twin = LearnedTwin(
+            setting.env_id, setting.env_kwargs, setting.base_seed, n_rollouts, config, setting.normalizer
+        )
+        super().__init__(config, twin, setting.psi, setting.real_batch_size)
 
 
-def kl_gain_logs(
-    start: Mapping[str, th.distributions.Distribution],
-    after: Mapping[str, th.distributions.Distribution],
-    predicted: Mapping[str, th.distributions.Distribution],
-) -> Logs:
-    """``KL(pi^{k+1} || pi^k) - KL(pi^{k+1} || pi~)`` per agent and averaged over agents, from the
-    :func:`action_distributions` of pi^k (``start``), pi^{k+1} (``after``) and the behaviour
-    (``predicted``) on the real batch (positive: pi~ pointed where the agents went)."""
-    logs, gains = {}, []
-    for agent in after:
-        to_start = mean_kl(after[agent], start[agent])
-        to_lookahead = mean_kl(after[agent], predicted[agent])
-        gains.append(to_start - to_lookahead)
-        logs.update({
-            f"{agent}/kl_gain": gains[-1],
-            f"{agent}/kl_new_start": to_start,
-            f"{agent}/kl_new_lookahead": to_lookahead,
-        })  # fmt: skip
-    logs["kl_gain"] = float(np.mean(gains))
-    return logs
+class OracleTwinForecast(TwinForecast):
+    """``model="oracle"``: the twin is an :class:`~marl_lookahead.algos.twin.OracleTwin`, copies of the real
+    env started from the real envs' current states (an upper bound on what a perfect model gives)."""
+
+    def __init__(self, config: LookaheadConfig, setting: ForecastSetting) -> None:
+        n_rollouts = twin_rollouts(config, setting.real_batch_size)
+        twin = OracleTwin(
+            setting.env_id, setting.env_kwargs, setting.base_seed, n_rollouts, config.model_horizon, setting.real,
+            setting.normalizer,
+        )  # fmt: skip
+        super().__init__(config, twin, setting.psi, setting.real_batch_size)
+
+
+def twin_rollouts(config: LookaheadConfig, real_batch_size: int) -> int:
+    """Model trajectories per twin batch: ``model_rollouts``, or ``ceil(lookahead_rollouts * real batch /
+    model_horizon)``."""
+    if config.lookahead_rollouts is None:
+        return config.model_rollouts
+    return math.ceil(config.lookahead_rollouts * real_batch_size / config.model_horizon)
+
+
+def _last_step(config: LookaheadConfig, setting: ForecastSetting) -> LastStep:
+    return LastStep(config)
+
+
+def _random_direction(config: LookaheadConfig, setting: ForecastSetting) -> RandomDirection:
+    return RandomDirection(config, None if setting.seed is None else setting.seed + RANDOM_DIRECTION_SEED_OFFSET)
+
+
+def _kind(config: LookaheadConfig) -> str:
+    return config.model if config.forecast == "twin" else config.forecast
+
+
+FORECAST_KINDS: dict[str, Callable[[LookaheadConfig, ForecastSetting], Forecast]] = {
+    "learned": LearnedTwinForecast,
+    "oracle": OracleTwinForecast,
+    "last_step": _last_step,
+    "random_direction": _random_direction,
+}  # the Forecast class of each kind
+
+
+def make_forecast(config: LookaheadConfig | None, setting: ForecastSetting) -> Forecast:
+    """The trainer's forecast: :class:`~marl_lookahead.algos.forecast.NoForecast` without a lookahead
+    (``config`` None or ``lookahead_steps=0``), else the kind's class from :data:`FORECAST_KINDS`."""
+    if config is None or config.lookahead_steps == 0:
+        return NoForecast()
+    return FORECAST_KINDS[_kind(config)](config, setting)
 
 
 @th.no_grad()
@@ -549,51 +483,3 @@ def average_policies(members: Sequence[Mapping[str, Agent]]) -> dict[str, Agent]
         }
         model.policy.load_state_dict(mean)
     return first
-
-
-@th.no_grad()
-def interpolate_policies(start: Mapping[str, Agent], lookahead: Mapping[str, Agent], alpha: float) -> dict[str, Agent]:
-    """Copies of ``lookahead`` whose policy parameters are ``start + alpha (lookahead - start)``."""
-    out = clone_models(lookahead)
-    for agent, model in out.items():
-        model.policy.load_state_dict(
-            lerp_states(start[agent].policy.state_dict(), lookahead[agent].policy.state_dict(), alpha)
-        )
-    return out
-
-
-@th.no_grad()
-def action_distributions(models: Mapping[str, Agent], batch: RolloutBatch) -> dict[str, th.distributions.Distribution]:
-    """Each agent's torch action distribution on the batch's observations, flattened to ``(T * n,)``
-    (masked by the batch's action masks, where it has them)."""
-    out = {}
-    for agent, model in models.items():
-        part, device = batch.agents[agent], model.policy.device
-        flat = th.as_tensor(flatten(part.obs), device=device)
-        mask = None
-        if part.action_mask is not None:
-            mask = th.as_tensor(flatten(part.action_mask), device=device)
-        out[agent] = action_distribution(model, flat, mask).distribution
-    return out
-
-
-def shared_distributions(
-    batch: RolloutBatch, *model_sets: Mapping[str, Agent]
-) -> list[dict[str, th.distributions.Distribution]]:
-    """:func:`action_distributions` of each ``{agent: model}`` set on ``batch``, with one forward pass per
-    distinct model object (sets often share models, e.g. the behaviour and pi~); call it only when none
-    of the models changes between the sets."""
-    known: dict[int, th.distributions.Distribution] = {}
-    out = []
-    for models in model_sets:
-        for agent, model in models.items():
-            if id(model) not in known:
-                known[id(model)] = action_distributions({agent: model}, batch)[agent]
-        out.append({agent: known[id(model)] for agent, model in models.items()})
-    return out
-
-
-def mean_kl(p: th.distributions.Distribution, q: th.distributions.Distribution) -> float:
-    """``KL(p || q)`` summed over action dimensions, averaged over the batch."""
-    kl = th.distributions.kl_divergence(p, q)
-    return float((kl.sum(-1) if kl.dim() > 1 else kl).mean())

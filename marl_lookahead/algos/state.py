@@ -83,9 +83,10 @@ def trainer_parts(trainer: Trainer) -> list[Part]:
         ))  # fmt: skip
     if trainer.normalizer is not None:
         parts.append(_normalizer(trainer))
-    if trainer.lookahead is not None:
-        look = trainer.lookahead
-        parts.append(Part("lookahead", look.state_dict, look.load_state_dict, write=look.write, read=look.read))
+    forecast = trainer.forecast
+    parts.append(
+        Part("forecast", forecast.state_dict, forecast.load_state_dict, write=forecast.write, read=forecast.read)
+    )
     parts += [_counters(trainer), _envs(trainer), _rngs(trainer)]
     return parts
 
@@ -224,18 +225,19 @@ def _resume_envs(trainer: Trainer, state: dict[str, Any]) -> None:
 
 def _rngs(trainer: Trainer) -> Part:
     """The torch global RNG (action sampling), the trainer's numpy RNG (HAPPO order, minibatches) and
-    the diagnostics' own RNG."""
+    the probes' own RNG (the noise floor's updates; saved as ``"diagnostics"``)."""
 
     def state_dict() -> dict[str, Any]:
-        rngs = {"torch": th.get_rng_state(), "numpy": trainer.rng.bit_generator.state}
-        if trainer.diagnostics is not None:
-            rngs["diagnostics"] = trainer.diagnostics.rng.bit_generator.state
-        return rngs
+        return {
+            "torch": th.get_rng_state(),
+            "numpy": trainer.rng.bit_generator.state,
+            "diagnostics": trainer.probes.rng.bit_generator.state,
+        }
 
     def load_state_dict(state: dict[str, Any]) -> None:
         trainer.rng.bit_generator.state = state["numpy"]
-        if trainer.diagnostics is not None and "diagnostics" in state:
-            trainer.diagnostics.rng.bit_generator.state = state["diagnostics"]
+        if "diagnostics" in state:  # a checkpoint of a run without a lookahead config may lack it
+            trainer.probes.rng.bit_generator.state = state["diagnostics"]
         th.set_rng_state(state["torch"])
 
     def write(folder: Path) -> None:
@@ -249,7 +251,7 @@ def _rngs(trainer: Trainer) -> Part:
 
 def snapshot(parts: Sequence[Part]) -> dict[str, Any]:
     """An in-memory copy of every part (the lookahead's buffer is only added to after the update, so
-    the lookahead part leaves it out)."""
+    the forecast part leaves it out)."""
     return copy.deepcopy({part.name: part.state_dict() for part in parts})
 
 

@@ -1,9 +1,11 @@
 """The Trainer: SB3 PPO agents trained jointly as IPPO / MAPPO / HAPPO, optionally with the paper's
 teammate lookahead (Algorithm 1; Algorithm 2 with HAPPO).
 
-Each iteration k collects a real rollout with a behaviour policy mu and applies the update operator
-``pi^{k+1} = psi(mu, pi^k)``. Plain: mu = pi^k. Lookahead: mu = pi~ = psi(pi^k, pi^k) computed on
-data of the learned twin, so psi runs twice.
+Each iteration k (:meth:`Trainer._iteration`) asks its forecast (:mod:`~marl_lookahead.algos.forecast`)
+for the behaviour policies mu, collects a real rollout with them and applies the update operator
+``pi^{k+1} = psi(mu, pi^k)``; the forecast then takes in the real batch and the probes
+(:mod:`~marl_lookahead.algos.probes`) measure the step. Plain: mu = pi^k. Lookahead: mu = pi~ =
+psi(pi^k, pi^k) computed on data of the learned twin, so psi runs twice.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -26,17 +28,9 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList, Conve
 from stable_baselines3.common.logger import HumanOutputFormat, Logger, make_output_format
 
 from marl_lookahead.algos import state
-from marl_lookahead.algos.action_bounds import bound_logs
 from marl_lookahead.algos.critic import CentralCritic
-from marl_lookahead.algos.diagnostics import Diagnostics, floor_logs, step_logs
-from marl_lookahead.algos.lookahead import (
-    Lookahead,
-    LookaheadConfig,
-    action_distributions,
-    kl_gain_logs,
-    shared_distributions,
-    update_logs,
-)
+from marl_lookahead.algos.forecast import Clock, Forecast, ForecastSetting, Proposal, PsiContext
+from marl_lookahead.algos.lookahead import LookaheadConfig, make_forecast
 from marl_lookahead.algos.normalization import Normalizer, make_normalizer
 from marl_lookahead.algos.policies import (
     Agent,
@@ -46,6 +40,7 @@ from marl_lookahead.algos.policies import (
     env_has_action_masks,
     shared_hyperparameters,
 )
+from marl_lookahead.algos.probes import Probes
 from marl_lookahead.algos.progress import NO_PROGRESS, TrainingProgress
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
 from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update_in_place, update_order
@@ -84,15 +79,6 @@ class IterationStats:
     def lookahead_logs(self) -> dict[str, float]:
         """``lookahead`` and ``diagnostics`` together (what is logged under ``lookahead/``)."""
         return {**self.lookahead, **self.diagnostics}
-
-
-class LookaheadStep(NamedTuple):
-    """What the lookahead phase hands the real phase: mu, pi~ (before scaling) and pi~'s update stats
-    (None with a twin-free forecast: no psi pass)."""
-
-    behaviour: dict[str, Agent]
-    policies: dict[str, Agent]
-    update: UpdateStats | None
 
 
 class Trainer:
@@ -264,19 +250,19 @@ class Trainer:
             self.collector = RolloutCollector(
                 self.vec_env, seed=seed, batched_actors=self.batched_actors, normalizer=self.normalizer
             )
-            self.lookahead: Lookahead | None = None
-            self.diagnostics: Diagnostics | None = None  # step diagnostics and the noise floor
-            if self.lookahead_config is not None:
+            look = self.lookahead_config
+            if look is not None:
                 self._check_lookahead_algo()
-                if self.lookahead_config.lookahead_steps > 0:
-                    self.lookahead = Lookahead(
-                        self.lookahead_config, env, self.env_kwargs, seed, self.n_envs * self.n_steps,
-                        real=self.collector, normalizer=self.normalizer,
-                    )  # fmt: skip
-                    # psi(mu, pi^k) with mu = pi~: the real update of a lookahead iteration
-                    self.off_policy_config = self.lookahead_config.off_policy_config(self.on_policy_config)
-                if self.lookahead is not None or self.lookahead_config.diagnostic_every > 0:
-                    self.diagnostics = Diagnostics(self.lookahead_config.diagnostic_every, seed)
+            # where mu comes from (NoForecast: mu = pi^k) and the measurements beside the step
+            self.forecast: Forecast = make_forecast(look, ForecastSetting(
+                env, self.env_kwargs, seed, self.n_envs * self.n_steps, self.collector, self.normalizer,
+                PsiContext(self.critic, self.rng, self.on_policy_config),
+            ))  # fmt: skip
+            self.probes = Probes(0 if look is None else look.diagnostic_every, seed, self.critic)
+            # psi(mu, pi^k) with mu != pi^k: the real update of a lookahead iteration
+            self.off_policy_config = (
+                self.on_policy_config if look is None else look.off_policy_config(self.on_policy_config)
+            )
         except Exception:
             self.vec_env.close()
             raise
@@ -381,83 +367,66 @@ class Trainer:
         return self
 
     def _iteration(self, callback: BaseCallback) -> IterationStats:
-        """Iteration k of the paper's Algorithm 1 (Algorithm 2 with HAPPO): the lookahead phase makes the
-        behaviour policy mu, the real phase collects with mu and updates pi^{k+1} = psi(mu, pi^k).
-
-        Plain (also during warm-up): mu = pi^k. Lookahead: mu = pi~ = psi(pi^k, pi^k) on twin data.
-        """
-        stats = IterationStats()
-        active = self.lookahead is not None and self.lookahead.ready(self.num_timesteps)
-        if self.lookahead is not None:
-            stats.lookahead["active"] = float(active)
-        order = None  # HAPPO's order, drawn here when the lookahead and the real pass share it
-        if active and self.lookahead_config.shared_order:
-            order = update_order(list(self.models), self.on_policy_config, self.rng)
-        lookahead = self._lookahead_phase(order, stats) if active else None
-        self._real_phase(lookahead, order, callback, stats)
+        """Iteration k of the paper's Algorithm 1 (Algorithm 2 with HAPPO). Plain training and warm-up
+        have mu = pi^k; a lookahead iteration has mu = pi^k + alpha (pi~ - pi^k), pi~ from the forecast
+        (the twin's psi(pi^k, pi^k), or a twin-free control)."""
+        stats, pi_k = IterationStats(), self.models
+        order = self._shared_order()  # HAPPO: one agent order for both psi passes (Algorithm 2), or None
+        mu = self.forecast.propose(pi_k, order, self._clock())  # lines 4-5: refit the twin, pi~, mu
+        batch = self._collect(mu, callback, stats)  # line 6: roll out mu in the real env
+        self.probes.before_update(pi_k, batch, mu, order, self._update_config(mu), self.iteration, stats.times)
+        pi_k1 = self._psi(mu, pi_k, batch, order, stats)  # line 6: pi^{k+1} = psi(mu, pi^k)
+        stats.lookahead.update(self.forecast.observe(batch, pi_k1))  # line 7: the twin takes in the real data
+        self.probes.after_update(pi_k1, batch, mu, stats.update, stats)
         self.iteration += 1
         return stats
 
-    def _lookahead_phase(self, order: Sequence[str] | None, stats: IterationStats) -> LookaheadStep:
-        """Lines 4-5: fit the twin on the buffer, then pi~ = psi(pi^k, pi^k) on its data (L rounds, each
-        from the newest pi~; paper C.2) and mu from pi~. The levers of :class:`LookaheadConfig` change
-        only how pi~ is made (K members, their data and hyperparameters, a critic copy) and mu
-        (pi^k + alpha (pi~ - pi^k), the shared order's first agent at pi^k)."""
-        look = self.lookahead
-        with self._progress.phase("model fit"), timed(stats.times, "model_fit"):
-            stats.lookahead.update(look.fit_twin(self.iteration))
-        policies = self.models
-        with self._progress.phase("lookahead"):
-            for _ in range(self.lookahead_config.lookahead_steps):
-                policies, update_stats, logs = look.lookahead_policies(
-                    policies, self.critic, self.rng, self.on_policy_config, order, stats.times
-                )
-                stats.lookahead.update(logs)
-        behaviour, logs = look.behaviour(self.models, policies, order)
-        stats.lookahead.update(logs)
-        return LookaheadStep(behaviour, policies, update_stats)
+    def _clock(self) -> Clock:
+        return Clock(self.num_timesteps, self.iteration, self._progress.phase)
 
-    def _real_phase(
-        self, lookahead: LookaheadStep | None, order: Sequence[str] | None, callback: BaseCallback,
-        stats: IterationStats,
-    ) -> None:  # fmt: skip
-        """Lines 6-7: collect with mu (pi^k without a lookahead step), pi^{k+1} = psi(mu, pi^k), add the
-        real data to the twin; then the lookahead's measurements (on copies, with their own RNG)."""
-        behaviour = self.models if lookahead is None else lookahead.behaviour
-        config = self.on_policy_config if lookahead is None else self.off_policy_config
+    def _update_config(self, mu: Proposal) -> UpdateConfig:
+        """psi's settings for data of ``mu``: on-policy when mu = pi^k, else the lookahead's V-trace and
+        trust-region settings."""
+        return self.on_policy_config if mu.lookahead is None else self.off_policy_config
+
+    def _shared_order(self) -> list[str] | None:
+        """HAPPO's agent order drawn before the lookahead, when the forecast shares one between the two
+        psi passes this iteration (the paper's Algorithm 2); else None (each pass draws its own)."""
+        if not self.forecast.shares_order(self.num_timesteps):
+            return None
+        return update_order(list(self.models), self.on_policy_config, self.rng)
+
+    def _collect(self, mu: Proposal, callback: BaseCallback, stats: IterationStats) -> RolloutBatch:
+        """The real rollout of ``n_steps`` per env copy with the behaviour policies mu (counted in
+        ``num_timesteps`` and the episode statistics); ``stats`` records it and the proposal's logs."""
+        stats.lookahead.update(mu.logs)
+        stats.times.update(mu.times)
         callback.on_rollout_start()
         with self._progress.phase("rollout"), timed(stats.times, "real_rollout"):
-            batch, episodes, successes = self.collector.collect(behaviour, self.n_steps, on_step=self._progress.advance)
-        stats.batch = batch
+            batch, episodes, successes = self.collector.collect(
+                mu.behaviour, self.n_steps, on_step=self._progress.advance
+            )
         self.num_timesteps += batch.size
         self.episodes.extend(episodes)
         self.successes.extend(successes)
         callback.update_locals(locals())
         callback.on_rollout_end()
-        diagnostics = self.diagnostics
-        floor = diagnostics is not None and diagnostics.due(self.iteration)
-        start = action_distributions(self.models, batch) if lookahead is not None or floor else None
-        if floor:
-            with timed(stats.times, "diagnostics"):  # throw-away updates on the two halves, own RNG
-                halves = diagnostics.floor_policies(self.models, self.critic, batch, config, order)
-        with self._progress.phase("update"), timed(stats.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
-            self.models, stats.update = update_in_place(self.models, self.critic, batch, config, self.rng, order=order)
-        stats.actions.update(bound_logs(self.models, batch))
-        if self.lookahead is not None:
-            stats.lookahead.update(self.lookahead.add(batch.env_batch, self.models))
-        if self.normalizer is not None:  # the next iteration's statistics
+        stats.batch = batch
+        return batch
+
+    def _psi(
+        self, mu: Proposal, pi_k: dict[str, Agent], batch: RolloutBatch, order: Sequence[str] | None,
+        stats: IterationStats,
+    ) -> dict[str, Agent]:  # fmt: skip
+        """pi^{k+1} = psi(mu, pi^k) on the real batch (``pi_k`` updated in place, the critic fitted), then
+        the normalization statistics of the next iteration."""
+        with self._progress.phase("update"), timed(stats.times, "real_update"):
+            self.models, stats.update = update_in_place(
+                pi_k, self.critic, batch, self._update_config(mu), self.rng, order=order
+            )
+        if self.normalizer is not None:
             self.normalizer.update(batch.env_batch)
-        if lookahead is not None:
-            stats.lookahead.update(update_logs(lookahead.update, stats.update))
-            stats.actions.update(bound_logs(lookahead.policies, batch, name="lookahead_mean"))  # pi~'s
-            # one forward pass per distinct model: mu is pi~ itself for every agent at alpha = 1
-            after, predicted, ahead = shared_distributions(batch, self.models, behaviour, lookahead.policies)
-            stats.lookahead.update(kl_gain_logs(start, after, predicted))
-            stats.diagnostics.update(step_logs(start, after, ahead))
-            self.lookahead.observe_scale(stats.diagnostics["scale_star"])  # lookahead_scale="auto"
-        if floor:
-            with timed(stats.times, "diagnostics"):
-                stats.diagnostics.update(floor_logs(start, halves, batch))
+        return self.models
 
     @property
     def lookahead_logs(self) -> dict[str, float]:
@@ -530,7 +499,8 @@ class Trainer:
             log(f"lookahead/{key}", value)
         for key, value in iteration.actions.items():
             log(f"actions/{key}", value)
-        if self.lookahead is not None or self.diagnostics is not None:
+        look = self.lookahead_config
+        if look is not None and (look.lookahead_steps > 0 or look.diagnostic_every > 0):
             for phase, seconds in iteration.times.items():
                 log(f"lookahead/time_{phase}", seconds)
 
@@ -632,8 +602,7 @@ class Trainer:
     def close(self) -> None:
         """Close the envs (the oracle's copies too)."""
         self.vec_env.close()
-        if self.lookahead is not None:
-            self.lookahead.close()
+        self.forecast.close()
 
     def __enter__(self) -> Trainer:
         return self

@@ -7,33 +7,43 @@ last real step repeated. ``forecast="random_direction"`` (:class:`RandomDirectio
 
 over the agent's actor parameters (every policy parameter that shapes the action distribution; the
 SB3 value branch is left as it is), so that pi~ is one step of the last real step's size in a uniformly
-random direction. Each takes the twin's place in the trainer's calls (``has_data``, ``add``, the state
-methods, ``write`` / ``read`` of ``last_step.pt``).
+random direction. Both are :class:`~marl_lookahead.algos.forecast.Forecast` kinds: no twin to build,
+fit or roll out and no psi pass, so a lookahead iteration costs about a plain one; they remember the
+policies of the last two real updates (``last_step.pt`` in checkpoints).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
 
+from marl_lookahead.algos.forecast import Clock, LookaheadForecast, Proposal, lerp_states
 from marl_lookahead.algos.policies import Agent, clone_models
 from marl_lookahead.algos.rollout import RolloutBatch
+from marl_lookahead.algos.update import UpdateStats
+
+if TYPE_CHECKING:
+    from marl_lookahead.algos.lookahead import LookaheadConfig
 
 LAST_STEP_FILE = "last_step.pt"
 VALUE_PREFIXES = ("value_net.", "mlp_extractor.value_net.", "vf_features_extractor.")  # SB3's value branch
 PolicyStates = dict[str, dict[str, th.Tensor]]  # {agent: policy state_dict}
 
 
-class LastStep:
+class LastStep(LookaheadForecast):
     """``forecast="last_step"``: the policies after the last two real updates, pi^{k-1} and pi^k, so
-    that pi~ = pi^k + (pi^k - pi^{k-1}) (the last real step repeated, in parameter space) needs no twin."""
+    that pi~ = pi^k + (pi^k - pi^{k-1}) (the last real step repeated, in parameter space) needs no twin.
 
-    def __init__(self) -> None:
+    :param config: the lookahead's settings (warm-up, scale, first agent).
+    """
+
+    def __init__(self, config: LookaheadConfig) -> None:
+        super().__init__(config)
         self.previous: PolicyStates | None = None  # pi^{k-1}
         self.last: PolicyStates | None = None  # pi^k
 
@@ -41,11 +51,16 @@ class LastStep:
         """Whether two real updates are recorded (the step pi^k - pi^{k-1} exists)."""
         return self.previous is not None
 
-    def add(self, batch: RolloutBatch, models: Mapping[str, Agent]) -> dict[str, float]:
-        """Record ``models`` (the policies right after a real update; ``batch`` is not needed)."""
+    def take_in(self, batch: RolloutBatch, pi_k1: Mapping[str, Agent]) -> dict[str, float]:
+        """Record ``pi_k1`` (the policies right after a real update; ``batch`` is not needed)."""
         self.previous = self.last
-        self.last = {agent: cloned_state(model) for agent, model in models.items()}
+        self.last = {agent: cloned_state(model) for agent, model in pi_k1.items()}
         return {}
+
+    def lookahead_round(
+        self, start: Mapping[str, Agent], order: Sequence[str] | None, clock: Clock, proposal: Proposal
+    ) -> tuple[dict[str, Agent], UpdateStats | None]:
+        return self.extrapolate(start), None
 
     @th.no_grad()
     def extrapolate(self, start: Mapping[str, Agent]) -> dict[str, Agent]:
@@ -55,17 +70,17 @@ class LastStep:
             model.policy.load_state_dict(lerp_states(self.previous[agent], start[agent].policy.state_dict(), 2.0))
         return out
 
-    def state_dict(self) -> dict[str, Any]:
+    def memory_state(self) -> dict[str, Any]:
         return {"previous": self.previous, "last": self.last}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def load_memory_state(self, state: dict[str, Any]) -> None:
         self.previous, self.last = state["previous"], state["last"]
 
-    def write(self, folder: Path) -> None:
-        th.save(self.state_dict(), folder / LAST_STEP_FILE)
+    def write_memory(self, folder: Path) -> None:
+        th.save(self.memory_state(), folder / LAST_STEP_FILE)
 
-    def read(self, folder: Path) -> None:
-        self.load_state_dict(th.load(folder / LAST_STEP_FILE, weights_only=True))
+    def read_memory(self, folder: Path) -> None:
+        self.load_memory_state(th.load(folder / LAST_STEP_FILE, weights_only=True))
 
 
 class RandomDirection(LastStep):
@@ -73,11 +88,12 @@ class RandomDirection(LastStep):
     step ``|pi^k - pi^{k-1}|`` (over its actor parameters, :func:`actor_keys`) in a uniformly random
     direction of those parameters (a standard Gaussian draw from this object's own RNG, normalized).
 
+    :param config: the lookahead's settings (warm-up, scale, first agent).
     :param seed: seeds the directions' RNG (None: unseeded); its state is checkpointed with the policies.
     """
 
-    def __init__(self, seed: int | None) -> None:
-        super().__init__()
+    def __init__(self, config: LookaheadConfig, seed: int | None) -> None:
+        super().__init__(config)
         self.rng = np.random.default_rng(seed)
 
     @th.no_grad()
@@ -94,11 +110,11 @@ class RandomDirection(LastStep):
             model.policy.load_state_dict(moved)
         return out
 
-    def state_dict(self) -> dict[str, Any]:
-        return {**super().state_dict(), "rng": self.rng.bit_generator.state}
+    def memory_state(self) -> dict[str, Any]:
+        return {**super().memory_state(), "rng": self.rng.bit_generator.state}
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        super().load_state_dict(state)
+    def load_memory_state(self, state: dict[str, Any]) -> None:
+        super().load_memory_state(state)
         self.rng.bit_generator.state = state["rng"]
 
 
@@ -111,10 +127,3 @@ def actor_keys(model: Agent) -> list[str]:
 def cloned_state(model: Agent) -> dict[str, th.Tensor]:
     """A copy of ``model``'s policy state_dict (the live one changes in place with every update)."""
     return {key: value.detach().clone() for key, value in model.policy.state_dict().items()}
-
-
-def lerp_states(begin: Mapping[str, th.Tensor], end: Mapping[str, th.Tensor], alpha: float) -> dict[str, th.Tensor]:
-    """``begin + alpha (end - begin)`` for every floating tensor of two state_dicts (others: ``end``'s)."""
-    return {
-        key: begin[key] + alpha * (end[key] - begin[key]) if end[key].is_floating_point() else end[key] for key in end
-    }
