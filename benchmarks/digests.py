@@ -115,7 +115,9 @@ def run(case: str) -> dict[str, str]:
         if "critic_kwargs" in cfg["trainer"]:
             cfg["trainer"]["critic_kwargs"].update(n_epochs=2, batch_size=200)
         settings = LOOKAHEAD["learned" if case == "resume" else case] if case in (*LOOKAHEAD, "resume") else None
-        lookahead = LookaheadConfig(**settings) if settings else False
+        # flat settings: from_dict from issue 25 on (nested config groups), the constructor before
+        build = getattr(LookaheadConfig, "from_dict", None) or (lambda flat: LookaheadConfig(**flat))
+        lookahead = build(settings) if settings else False
         trainer = Trainer(
             ENV, agent_models(ENV, seed=3, **cfg["ppo"]), seed=3, verbose=0, lookahead=lookahead, **cfg["trainer"]
         )

@@ -100,7 +100,7 @@ def run_one(
             agent_models(env, seed=seed, **cfg["ppo"]),
             seed=seed,
             verbose=0,
-            lookahead=LookaheadConfig(**cfg["lookahead"]) if lookahead else False,
+            lookahead=LookaheadConfig.from_dict(cfg["lookahead"]) if lookahead else False,
             **cfg["trainer"],
         )
         recorder = lookahead_recorder(kind, seed, lookahead_rows) if lookahead else None

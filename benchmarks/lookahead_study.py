@@ -181,7 +181,9 @@ def missing_fields(arm: dict, code: Path) -> list[str]:
     probe = (
         "import dataclasses, json, sys; sys.path.insert(0, sys.argv[1]);"
         "from marl_lookahead.algos import LookaheadConfig, presets;"
-        "names = {f.name for f in dataclasses.fields(LookaheadConfig)};"
+        "import importlib, importlib.util as util; grouped = 'marl_lookahead.algos.lookahead_config';"
+        "names = set(importlib.import_module(grouped).KEYS) if util.find_spec(grouped) else "
+        "{f.name for f in dataclasses.fields(LookaheadConfig)};"
         "arm = json.loads(sys.argv[2]); miss = [k for k in arm['config'] if k not in names];"
         "miss += [] if arm['regime'] in (None, 'harl') or 'regime' in presets.__code__.co_varnames else ['regime'];"
         "miss += [] if 'diagnostic_every' in names else ['diagnostic_every'];"
@@ -217,12 +219,14 @@ def build_trainer(arm: dict, env: str, seed: int, diagnostic_every: int):
     lookahead = {**cfg["lookahead"], **arm["config"], "diagnostic_every": diagnostic_every}
     if not arm["lookahead"]:
         lookahead.update(PLAIN)
+    # flat keys: LookaheadConfig.from_dict on code with the config's groups, the constructor before them
+    build_config = getattr(LookaheadConfig, "from_dict", None) or (lambda flat: LookaheadConfig(**flat))
     return Trainer(
         env,
         agent_models(env, seed=seed, **cfg["ppo"]),
         seed=seed,
         verbose=0,
-        lookahead=LookaheadConfig(**lookahead),
+        lookahead=build_config(lookahead),
         **cfg["trainer"],
     )
 

@@ -250,7 +250,7 @@ def main() -> None:
     untimed = {}
     if args.lookahead:
         warmup = math.ceil((args.lookahead_warmup or batch) / batch)  # iterations
-        config = LookaheadConfig(**{"warmup_steps": warmup * batch, **args.lookahead_kwargs})
+        config = LookaheadConfig.from_dict({"warmup_steps": warmup * batch, **args.lookahead_kwargs})
         lookahead = make_trainer(args.env, args, lookahead=config)
         sides["lookahead"] = learner(lookahead)
         untimed["lookahead"] = warmup + 1  # plain warm-up, then the iteration with the first (full) fit

@@ -151,7 +151,7 @@ def quality(twin: LearnedTwin, holdout: Transitions) -> tuple[float, float]:
 
 
 def build(variant: Variant, seed: int) -> LearnedTwin:
-    base = LookaheadConfig.for_env(ENV)
+    base = LookaheadConfig.for_env(ENV).twin  # the twin's TwinConfig
     config = dataclasses.replace(base, **{**variant.overrides, "model_kwargs": {**base.model_kwargs, **variant.model}})
     return LearnedTwin(ENV, {}, seed, config.model_rollouts, config)
 

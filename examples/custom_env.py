@@ -84,13 +84,13 @@ if __name__ == "__main__":
         learning_rate=1e-3,
         policy_kwargs=dict(net_arch=[32, 32], log_std_init=-0.5),
     )
-    lookahead = ml.LookaheadConfig(
-        warmup_steps=400,
+    twin = ml.TwinConfig(
         model_rollouts=64,
         model_horizon=10,
         first_fit_epochs=20,
         model_kwargs=dict(members=3, elites=2, hidden=(64, 64)),
     )
+    lookahead = ml.LookaheadConfig(warmup_steps=400, twin=twin)
     trainer = ml.Trainer(
         "examples/Rendezvous-v0", models, algo="happo", n_envs=2, seed=0, verbose=0, lookahead=lookahead
     )

@@ -21,6 +21,11 @@ __version__ = "0.1.0"
 _LAZY = {
     "Trainer": "marl_lookahead.algos",
     "LookaheadConfig": "marl_lookahead.algos",
+    "AutoScale": "marl_lookahead.algos",
+    "TwinConfig": "marl_lookahead.algos",
+    "ProbeConfig": "marl_lookahead.algos",
+    "ExperimentalLevers": "marl_lookahead.algos",
+    "OffPolicyConfig": "marl_lookahead.algos",
     "agent_models": "marl_lookahead.algos",
     "presets": "marl_lookahead.algos",
     "preset_envs": "marl_lookahead.algos",

@@ -87,9 +87,14 @@ def check_values(config: Mapping[str, Any]) -> None:
         if key in policy_kwargs and not ok(policy_kwargs[key]):
             raise ValueCheckError(f"ppo.policy_kwargs.{key} must be {allowed}, got {policy_kwargs[key]!r}")
     if isinstance(config.get("lookahead"), Mapping):
-        from marl_lookahead.algos import LookaheadConfig
+        from marl_lookahead.algos.lookahead_config import GROUPS, KEYS
 
-        _check_keys("lookahead", config["lookahead"], [f.name for f in dataclasses.fields(LookaheadConfig)])
+        _check_keys("lookahead", config["lookahead"], list(KEYS))  # flat or nested (LookaheadConfig.from_dict)
+        for group, kind in GROUPS.items():
+            if isinstance(config["lookahead"].get(group), Mapping):
+                _check_keys(
+                    f"lookahead.{group}", config["lookahead"][group], [f.name for f in dataclasses.fields(kind)]
+                )
     if isinstance(config.get("critic_kwargs"), Mapping):
         from marl_lookahead.algos.critic import CentralCritic
 

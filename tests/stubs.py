@@ -250,8 +250,8 @@ def chain_trainer(algo="mappo", **lookahead):
     models = agent_models(
         "test/Chain-v0", seed=0, n_steps=4, batch_size=8, n_epochs=2, policy_kwargs=dict(net_arch=[8])
     )
-    config = LookaheadConfig(
-        **{"model": "oracle", "warmup_steps": 0, "model_rollouts": 8, "model_horizon": 2, **lookahead}
+    config = LookaheadConfig.from_dict(
+        {"model": "oracle", "warmup_steps": 0, "model_rollouts": 8, "model_horizon": 2, **lookahead}
     )
     return Trainer(
         "test/Chain-v0", models, algo, n_envs=2, seed=0, verbose=0, lookahead=config,

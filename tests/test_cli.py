@@ -169,9 +169,9 @@ def test_preset_names_a_regime_and_lookahead_follows_it(preset, epochs, clip, ro
     config = _train_config(args)
     ppo, critic = config["ppo"], config["critic_kwargs"]
     assert (ppo["n_epochs"], ppo["clip_range"], critic["n_epochs"], critic["clip_range_vf"]) == (epochs, clip) * 2
-    assert config["algo"] == "happo" and config["lookahead"]["model_rollouts"] == rollouts
+    assert config["algo"] == "happo" and config["lookahead"]["twin"]["model_rollouts"] == rollouts
     regime = None if preset == "paper" else preset
-    assert LookaheadConfig(**config["lookahead"]) == LookaheadConfig.for_env(env, regime=regime)
+    assert LookaheadConfig.from_dict(config["lookahead"]) == LookaheadConfig.for_env(env, regime=regime)
     plain = _train_config(build_parser().parse_args(["train", env, "--preset", preset, "--out", "x"]))
     assert "lookahead" not in plain and plain["ppo"] == config["ppo"]
     bare = _train_config(build_parser().parse_args(["train", env, "--lookahead", "--out", "x"]))

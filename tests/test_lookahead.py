@@ -13,6 +13,8 @@ import torch as th
 
 from marl_lookahead.algos import LookaheadConfig, Trainer, agent_models, gae, presets
 from marl_lookahead.algos.forecast import NoForecast
+from marl_lookahead.algos.lookahead_config import TwinConfig
+from marl_lookahead.algos.update import OffPolicyConfig
 from stubs import assert_same_state, chain_trainer, hetero_trainer, resume_state, state_of, toy_trainer
 
 trainer_module = importlib.import_module("marl_lookahead.algos.trainer")
@@ -226,11 +228,7 @@ def test_resume_mid_episode_with_a_learned_twin_with_projection_and_termination_
     model_kwargs = dict(members=2, elites=1, hidden=[8], termination_hidden=[4], projection_hidden=[4])
     lookahead = LookaheadConfig(
         warmup_steps=16,
-        model_rollouts=4,
-        model_horizon=3,
-        fit_steps=5,
-        first_fit_epochs=5,
-        model_kwargs=model_kwargs,
+        twin=TwinConfig(model_rollouts=4, model_horizon=3, fit_steps=5, first_fit_epochs=5, model_kwargs=model_kwargs),
     )
     with hetero_trainer("happo", env="test/HeteroSnapshots-v0", lookahead=lookahead) as one_run:
         one_run.learn(64)
@@ -285,7 +283,7 @@ def test_mamujoco_oracle_starts_in_the_real_physics_states(monkeypatch):
     calls = record_updates(monkeypatch)
     env = "mamujoco/HalfCheetah-2x3-v0"
     models = agent_models(env, seed=0, n_steps=5, batch_size=10, n_epochs=1, policy_kwargs=dict(net_arch=[8]))
-    config = LookaheadConfig(model="oracle", warmup_steps=0, model_rollouts=4, model_horizon=3)
+    config = LookaheadConfig("oracle", warmup_steps=0, twin=TwinConfig(model_rollouts=4, model_horizon=3))
     with Trainer(env, models, "happo", n_envs=2, seed=0, verbose=0, lookahead=config,
                  critic_kwargs=dict(net_arch=[8], batch_size=10)) as trainer:  # fmt: skip
         trainer.learn(20)
@@ -309,7 +307,7 @@ def test_oracle_without_env_snapshots_warns_and_starts_fresh_episodes():
     models = agent_models(
         "test/Hetero-v0", seed=0, n_steps=4, batch_size=8, n_epochs=1, policy_kwargs=dict(net_arch=[8])
     )
-    config = LookaheadConfig(model="oracle", warmup_steps=0, model_rollouts=4, model_horizon=2)
+    config = LookaheadConfig("oracle", warmup_steps=0, twin=TwinConfig(model_rollouts=4, model_horizon=2))
     with Trainer(
         "test/Hetero-v0",
         models,
@@ -324,18 +322,18 @@ def test_oracle_without_env_snapshots_warns_and_starts_fresh_episodes():
 
 
 def test_bad_lookahead_settings_are_named():
-    with pytest.raises(ValueError, match="model='perfect' is not allowed"):
-        LookaheadConfig(model="perfect")
+    with pytest.raises(ValueError, match="forecast='perfect' is not allowed"):
+        LookaheadConfig.from_dict({"model": "perfect"})
     with pytest.raises(ValueError, match="lookahead_steps=-1 is not allowed"):
         LookaheadConfig(lookahead_steps=-1)
     with pytest.raises(ValueError, match="model_rollouts=0 is not allowed"):
-        LookaheadConfig(model_rollouts=0)
+        LookaheadConfig.from_dict({"model_rollouts": 0})
     with pytest.raises(ValueError, match="clip_around='mu' is not allowed"):
-        LookaheadConfig(clip_around="mu")
+        LookaheadConfig.from_dict({"clip_around": "mu"})
     with pytest.raises(ValueError, match="factor_clip=0.5 is not allowed"):
-        LookaheadConfig(factor_clip=0.5)
+        LookaheadConfig(real_update=OffPolicyConfig(factor_clip=0.5))
     with pytest.raises(ValueError, match="max_disagreement=0 is not allowed"):
-        LookaheadConfig(max_disagreement=0)
+        LookaheadConfig.from_dict({"twin": {"max_disagreement": 0}})
     with pytest.raises(TypeError, match="lookahead='yes' is not allowed"):
         toy_trainer("toy/TwoVariable-v0", "mappo", lookahead="yes")
     assert presets("toy/TwoVariable-v0")["lookahead"]["warmup_steps"] == 1

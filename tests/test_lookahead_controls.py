@@ -67,18 +67,19 @@ def test_lookahead_target_kl_stops_the_lookahead_epochs_early_and_leaves_the_rea
             dict(forecast="random_direction", lookahead_epochs=5),
             "lookahead_epochs=5 is not allowed with forecast='random_direction': it sets pi~'s psi pass",
         ),
-        (dict(forecast="random"), "forecast='random' is not allowed; use one of ('twin', 'last_step', 'random_"),
+        (dict(forecast="random"), "forecast='random' is not allowed; use one of ('learned', 'oracle', 'last_step', 'r"),
     ],
 )
 def test_config_rejects_bad_trust_region_and_random_direction_settings(kwargs, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
-        LookaheadConfig(**kwargs)
+        LookaheadConfig.from_dict(kwargs)
 
 
-def test_paper_config_drops_the_trust_region():
-    assert LookaheadConfig.paper(lookahead_target_kl=None).lookahead_target_kl is None
-    cfg = LookaheadConfig(lookahead_target_kl=0.02)
-    assert cfg.lookahead_target_kl == 0.02 and LookaheadConfig.paper().lookahead_target_kl is None
+def test_the_config_without_levers_drops_the_trust_region():
+    assert LookaheadConfig.without_levers(lookahead_target_kl=None).experimental.lookahead_target_kl is None
+    cfg = LookaheadConfig.from_dict({"lookahead_target_kl": 0.02})
+    assert cfg.experimental.lookahead_target_kl == 0.02
+    assert LookaheadConfig.without_levers().experimental.lookahead_target_kl is None
 
 
 # ------------------------------------------------------------------------------ random direction

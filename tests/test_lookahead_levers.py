@@ -1,7 +1,7 @@
 """The lookahead's denoising levers and noise-floor diagnostics (issue 14): shared HAPPO order, first
 agent at pi^k, K-averaging and the scale alpha, the lookahead critic copy, alpha*, the floor, the
 lookahead hyperparameters, the twin-free ``forecast="last_step"`` control, validation,
-``LookaheadConfig.paper()`` and the grl2 regime."""
+``LookaheadConfig.without_levers()`` and the grl2 regime."""
 
 import copy
 import importlib
@@ -26,6 +26,7 @@ from marl_lookahead.algos.diagnostics import (
 )
 from marl_lookahead.algos.forecast import interpolate_policies
 from marl_lookahead.algos.lookahead import average_policies
+from marl_lookahead.algos.lookahead_config import AutoScale, ExperimentalLevers, ProbeConfig, TwinConfig
 from marl_lookahead.algos.policies import clone_models
 from marl_lookahead.algos.presets import default_regime, preset_regimes
 from marl_lookahead.algos.probes import floor_policies
@@ -176,7 +177,8 @@ def test_behaviour_is_the_ensemble_mean_scaled_toward_pi_k(monkeypatch, override
 
 
 def test_auto_scale_is_the_clipped_bias_corrected_ema_of_alpha_star():
-    config = LookaheadConfig(forecast="last_step", lookahead_scale="auto", scale_ema=0.5)
+    config = LookaheadConfig(forecast="last_step", lookahead_scale=AutoScale(ema=0.5))
+    assert LookaheadConfig.from_dict({"forecast": "last_step", "lookahead_scale": "auto", "scale_ema": 0.5}) == config
     la = LastStep(config)
     assert la.scale == 1.0  # the paper's value until the first measurement
     la.observe_scale(0.2)
@@ -492,16 +494,17 @@ def test_lookahead_logs_the_steps_scale_and_floor(tmp_path):
 
 def test_diagnostics_need_two_env_copies():
     models = agent_models("test/Chain-v0", seed=0, n_steps=4, batch_size=8, policy_kwargs=dict(net_arch=[8]))
+    config = LookaheadConfig("oracle", lookahead_steps=0, probes=ProbeConfig(diagnostic_every=1))
     with pytest.raises(ValueError, match="diagnostic_every=1 is not allowed with n_envs=1"):
         Trainer("test/Chain-v0", models, "happo", n_envs=1, verbose=0, critic_kwargs=dict(net_arch=[8]),
-                lookahead=LookaheadConfig(model="oracle", lookahead_steps=0, diagnostic_every=1))  # fmt: skip
+                lookahead=config)  # fmt: skip
 
 
 # ------------------------------------------------------------------------------ config
 def test_bad_lever_settings_are_named():
     bad = {
         "lookahead_scale=0 is not allowed": dict(lookahead_scale=0),
-        "lookahead_scale='best' is not allowed; use a nonzero number or 'auto'": dict(lookahead_scale="best"),
+        "lookahead_scale='best' is not allowed; use a finite nonzero number or 'auto'": dict(lookahead_scale="best"),
         "lookahead_scale=nan is not allowed": dict(lookahead_scale=math.nan),
         "lookahead_scale=True is not allowed": dict(lookahead_scale=True),
         "lookahead_critic_epochs=0 is not allowed": dict(lookahead_critic="copy", lookahead_critic_epochs=0),
@@ -518,7 +521,13 @@ def test_bad_lever_settings_are_named():
         "lookahead_critic='model' is not allowed": dict(lookahead_critic="model"),
         "diagnostic_every=-1 is not allowed": dict(diagnostic_every=-1),
         "fit_every=0 is not allowed": dict(fit_every=0),
-        "forecast='model' is not allowed; use one of ('twin', 'last_step', 'random_direction')": dict(forecast="model"),
+        "forecast='model' is not allowed; use one of ('learned', 'oracle', 'last_step', 'random_direction')": dict(
+            forecast="model"
+        ),
+        "scale_ema=0.5 is not allowed with lookahead_scale=1.0: only 'auto' uses it": dict(scale_ema=0.5),
+        "model='oracle' is not allowed with forecast='learned'": dict(forecast="learned", model="oracle"),
+        "lookahead key 'lookahead_scales' is not allowed": dict(lookahead_scales=1.0),
+        "lookahead twin keys ['lookahead_epochs'] are not allowed": dict(twin={"lookahead_epochs": 1}),
         "lookahead_steps=2 is not allowed with forecast='last_step'": dict(forecast="last_step", lookahead_steps=2),
         "lookahead_epochs=5 is not allowed with forecast='last_step': it sets pi~'s psi pass on twin data, which "
         "last_step does not run; set lookahead_epochs=None": dict(forecast="last_step", lookahead_epochs=5),
@@ -528,22 +537,26 @@ def test_bad_lever_settings_are_named():
         ),
     }
     for message, overrides in bad.items():
-        with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
-            LookaheadConfig(**overrides)
+        with pytest.raises(ValueError, match=re.escape(message)):
+            LookaheadConfig.from_dict(overrides)
+    with pytest.raises(ValueError, match=re.escape("lookahead_scale='auto' is not allowed; use a finite nonzero")):
+        LookaheadConfig(lookahead_scale="auto")  # typed: AutoScale(); the string only in mappings
+    with pytest.raises(TypeError, match="twin=3 is not allowed; use a TwinConfig or a mapping of its fields"):
+        LookaheadConfig.from_dict({"twin": 3})
 
 
-def test_paper_config_is_the_faithful_setting_whatever_the_defaults():
+def test_the_config_without_levers_is_the_papers_setting_whatever_the_defaults():
     env = "mamujoco/HalfCheetah-2x3-v0"
-    paper = LookaheadConfig.paper(env)
+    paper = LookaheadConfig.without_levers(env)
     # the twin sizes of the default regime (grl2), its lookahead epochs back to the real update's
     assert paper == LookaheadConfig.for_env(env, lookahead_epochs=None)
-    assert (paper.model_rollouts, paper.model_horizon, paper.lookahead_epochs) == (400, 10, None)
-    assert (paper.lookahead_scale, paper.lookahead_ensemble, paper.shared_order, paper.lookahead_critic) == (
-        1.0, 1, False, "real",
-    )  # fmt: skip
-    assert LookaheadConfig.paper(env, regime="harl") == LookaheadConfig.for_env(env, regime="harl") == LookaheadConfig()
-    assert LookaheadConfig.paper("toy/TwoVariable-v0").warmup_steps == 1  # the env's preset
-    assert LookaheadConfig.paper(model="oracle").model == "oracle"
+    assert (paper.twin.model_rollouts, paper.twin.model_horizon) == (400, 10)
+    assert paper.experimental == ExperimentalLevers() and paper.lookahead_scale == 1.0
+    harl = LookaheadConfig.without_levers(env, regime="harl")
+    assert harl == LookaheadConfig.for_env(env, regime="harl") == LookaheadConfig()
+    assert LookaheadConfig.without_levers("toy/TwoVariable-v0").warmup_steps == 1  # the env's preset
+    assert LookaheadConfig.without_levers(model="oracle").forecast == "oracle"
+    assert LookaheadConfig.without_levers(forecast="last_step", lookahead_scale=-1.0).forecast == "last_step"
 
 
 def test_grl2_regime_applies_to_plain_and_lookahead_presets():
@@ -555,7 +568,7 @@ def test_grl2_regime_applies_to_plain_and_lookahead_presets():
         critic = cfg["trainer"]["critic_kwargs"]
         assert (critic["n_epochs"], critic["batch_size"], critic["clip_range_vf"]) == (5, 100, 0.2)
         assert cfg["lookahead"] == {"model_rollouts": 400, "model_horizon": 10, "lookahead_epochs": 5}
-        LookaheadConfig(**cfg["lookahead"])
+        LookaheadConfig.from_dict(cfg["lookahead"])
         ant = presets("mamujoco/Ant-4x2-v0", algo, regime="grl2")  # on any MA-MuJoCo task, over its values
         assert (ant["ppo"]["batch_size"], ant["ppo"]["clip_range"], ant["ppo"]["ent_coef"]) == (100, 0.2, 0.0)
     message = "regime='fast' is not allowed for 'mamujoco/Ant-4x2-v0'; use None (its default, 'harl') or one of"
@@ -585,10 +598,13 @@ def test_halfcheetah_2x3_defaults_to_grl2_and_keeps_harl_one_argument_away(algo)
 def test_lookahead_true_takes_the_default_regimes_lookahead_part():
     env = "mamujoco/HalfCheetah-2x3-v0"
     grl2 = LookaheadConfig.for_env(env)
-    assert (grl2.model_rollouts, grl2.model_horizon, grl2.lookahead_epochs) == (400, 10, 5)
-    assert grl2 == LookaheadConfig.for_env(env, regime="grl2") == LookaheadConfig(**presets(env)["lookahead"])
+    assert (grl2.twin.model_rollouts, grl2.twin.model_horizon, grl2.experimental.lookahead_epochs) == (400, 10, 5)
+    assert grl2 == LookaheadConfig.for_env(env, regime="grl2") == LookaheadConfig.from_dict(presets(env)["lookahead"])
     assert LookaheadConfig.for_env(env, regime="harl") == LookaheadConfig()
-    assert LookaheadConfig.for_env(env, regime="harl", model_horizon=5).model_horizon == 5
+    assert LookaheadConfig.for_env(env, regime="harl", model_horizon=5).twin.model_horizon == 5
+    # a whole group replaces the preset's entries of it; a flat key beside it wins within one mapping
+    assert LookaheadConfig.for_env(env, twin=TwinConfig()).twin == TwinConfig()
+    assert LookaheadConfig.for_env(env, twin={"model_horizon": 4}, model_horizon=6).twin.model_horizon == 6
     assert LookaheadConfig.for_env("mamujoco/Ant-2x4-v0") == LookaheadConfig()  # harl by default
     assert LookaheadConfig.for_env("mamujoco/Swimmer-2x1-v0") == LookaheadConfig()  # no preset
     with pytest.raises(ValueError, match="regime='fast' is not allowed"):

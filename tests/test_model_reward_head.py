@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from marl_lookahead.algos import LookaheadConfig
+from marl_lookahead.algos.lookahead_config import TwinConfig
 from marl_lookahead.algos.twin import LearnedTwin
 from marl_lookahead.model import ActionSpec, DynamicsEnsemble, EnvSignature, ReplayBuffer
 from marl_lookahead.model.layers import TwoHotEnsemble, symexp, symlog
@@ -167,7 +167,7 @@ def test_two_hot_save_load_and_incremental_refit(tmp_path, sparse):
 
 def test_reward_head_reaches_the_ensemble_through_lookahead_config():
     kwargs = {"members": 2, "elites": 1, "hidden": [8], "termination_hidden": [4], "reward_head": "twohot"}
-    twin = LearnedTwin("toy/CookPurchaser-v0", {}, 0, 8, LookaheadConfig(model_kwargs=kwargs))
+    twin = LearnedTwin("toy/CookPurchaser-v0", {}, 0, 8, TwinConfig(model_kwargs=kwargs))
     dynamics = twin.dynamics
     assert dynamics.config["reward_head"] == "twohot" and dynamics.net.reward is not None
 

@@ -111,5 +111,5 @@ def test_every_arm_has_a_valid_config_on_every_task(task):
     env = suite.TASKS[task][0]
     for name, arm in suite.ARMS.items():
         cfg = presets(env, arm.get("algo", "happo"))
-        config = LookaheadConfig(**{**cfg["lookahead"], **arm["config"]})
-        assert config.forecast == arm["config"].get("forecast", "twin"), name
+        config = LookaheadConfig.from_dict({**cfg["lookahead"], **arm["config"]})
+        assert config.forecast == arm["config"].get("forecast", "learned"), name

@@ -156,7 +156,7 @@ def test_preset_names_a_regime_for_every_trial_and_its_lookahead(tmp_path):
         assert plain.config["ppo"]["n_epochs"] == lookahead.config["ppo"]["n_epochs"] == epochs
         assert "lookahead" not in plain.config
         settings = lookahead.config["lookahead"]  # every LookaheadConfig field, the variant's over the regime's
-        assert (settings["model_rollouts"], settings["lookahead_epochs"]) == (rollouts, 3)
+        assert (settings["twin"]["model_rollouts"], settings["experimental"]["lookahead_epochs"]) == (rollouts, 3)
     (_, lookahead) = sweep.trials(sweep.check_spec(spec))  # no preset: the variant over the Trainer's defaults
     assert lookahead.config["lookahead"] == {"lookahead_epochs": 3} and lookahead.config["ppo"] == {}
     message = "sweep spec 'preset': preset='grl2' is not allowed for toy/TwoVariable-v0; use 'paper' (its reference"

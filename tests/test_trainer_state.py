@@ -23,7 +23,7 @@ from stubs import assert_same_state, chain_trainer, state_of, toy_trainer
 def test_the_state_is_one_list_of_parts_and_a_snapshot_restores_all_of_them():
     with chain_trainer("happo", diagnostic_every=1) as trainer:
         assert [part.name for part in trainer_parts(trainer)] == [
-            "policies", "critic", "forecast", "counters", "envs", "rng",
+            "policies", "critic", "lookahead", "counters", "envs", "rng",
         ]  # fmt: skip
         trainer.learn(8)
         saved, before = snapshot(trainer_parts(trainer)), state_of(trainer)

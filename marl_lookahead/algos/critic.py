@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import copy
+import warnings
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -10,6 +12,7 @@ import torch as th
 from stable_baselines3.common.utils import explained_variance
 from torch import nn
 
+from marl_lookahead.algos.policies import Agent
 from marl_lookahead.algos.utils import EpochShuffles, check_positive
 
 ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}  # also the presets' activation_fn
@@ -216,3 +219,25 @@ def _orthogonal(layer: nn.Linear, gain: float) -> nn.Linear:
     nn.init.orthogonal_(layer.weight, gain=gain)
     nn.init.zeros_(layer.bias)
     return layer
+
+
+CRITIC_FOLLOWS_AGENTS = ("n_epochs", "batch_size")  # CentralCritic fields defaulted to the agents'
+
+
+def critic_defaults_from_agents(models: Mapping[str, Agent], critic_kwargs: Mapping[str, Any]) -> dict[str, int]:
+    """The :class:`CentralCritic` ``n_epochs`` / ``batch_size`` that ``critic_kwargs`` leaves out, taken
+    from the agents (their common value; when they differ, the first agent's, with a warning)."""
+    chosen = {}
+    for name in CRITIC_FOLLOWS_AGENTS:
+        if name in critic_kwargs:
+            continue
+        values = {agent: int(getattr(model, name)) for agent, model in models.items()}
+        first, value = next(iter(values.items()))
+        if len(set(values.values())) > 1:
+            warnings.warn(
+                f"the agents' {name} differ ({values}); the centralized critic uses {first}'s {name}={value} "
+                f"(pass critic_kwargs={{{name!r}: ...}} to choose)",
+                stacklevel=4,
+            )
+        chosen[name] = value
+    return chosen

@@ -10,7 +10,7 @@ One class per kind implements it: :class:`NoForecast` (plain training, mu = pi^k
 oracle twin (:mod:`~marl_lookahead.algos.lookahead`: pi~ = psi(pi^k, pi^k) on twin data) and the
 twin-free controls (:mod:`~marl_lookahead.algos.twin_free`: pi~ from the last real step).
 :class:`LookaheadForecast` holds what the lookahead kinds share: warm-up, the L rounds, the scale alpha
-(fixed or its ``"auto"`` estimate) and the first agent.
+(fixed or :class:`~marl_lookahead.algos.lookahead_config.AutoScale`'s estimate) and the first agent.
 """
 
 from __future__ import annotations
@@ -21,20 +21,18 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NamedTuple, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 import torch as th
 
 from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.diagnostics import action_distributions, best_scale, steps
+from marl_lookahead.algos.lookahead_config import AutoScale, LookaheadConfig
 from marl_lookahead.algos.normalization import Normalizer
 from marl_lookahead.algos.policies import Agent, clone_models
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector
 from marl_lookahead.algos.update import UpdateConfig, UpdateStats
-
-if TYPE_CHECKING:
-    from marl_lookahead.algos.lookahead import LookaheadConfig
 
 Logs = dict[str, float]
 SCALE_FILE = "lookahead_scale.json"
@@ -183,7 +181,7 @@ class LookaheadForecast:
     Iterations before ``warmup_steps`` real steps (and before :meth:`has_data`) are plain. In a lookahead
     iteration pi~ is ``lookahead_steps`` rounds, each from the newest pi~ (paper C.2), and mu = pi^k +
     alpha (pi~ - pi^k) in parameter space (pi~ itself at alpha = 1); with ``first_agent="start"`` the
-    shared order's first agent acts with a copy of pi^k. With ``lookahead_scale="auto"`` alpha is the
+    shared order's first agent acts with a copy of pi^k. With :class:`AutoScale` alpha is the
     bias-corrected EMA of the measured alpha* = <Delta, Delta~> / |Delta~|^2 (Delta the real step, Delta~
     the lookahead step, in pi^k's local KL metric, :mod:`~marl_lookahead.algos.diagnostics`), each
     measurement clipped to [0, 1]; 1 until the first.
@@ -193,8 +191,8 @@ class LookaheadForecast:
 
     def __init__(self, config: LookaheadConfig) -> None:
         self.config = config
-        self.scale_state = {"ema": 0.0, "count": 0}  # "auto" scale: the EMA of the measured alpha*
-        self._step: tuple[dict[str, Agent], dict[str, Agent]] | None = None  # "auto" scale: (pi^k copy, pi~)
+        self.scale_state = {"ema": 0.0, "count": 0}  # AutoScale: the EMA of the measured alpha*
+        self._step: tuple[dict[str, Agent], dict[str, Agent]] | None = None  # AutoScale: (pi^k copy, pi~)
 
     # ------------------------------------------------------------------ what a kind supplies
     def has_data(self) -> bool:
@@ -218,7 +216,7 @@ class LookaheadForecast:
         return num_timesteps >= max(1, self.config.warmup_steps) and self.has_data()
 
     def shares_order(self, num_timesteps: int) -> bool:
-        return self.config.shared_order and self.ready(num_timesteps)
+        return self.config.experimental.shared_order and self.ready(num_timesteps)
 
     def propose(self, pi_k: Mapping[str, Agent], order: Sequence[str] | None, clock: Clock) -> Proposal:
         active = self.ready(clock.num_timesteps)
@@ -234,7 +232,7 @@ class LookaheadForecast:
         proposal.lookahead = policies
         proposal.behaviour = self.behaviour(pi_k, policies, order)
         proposal.logs["scale"] = self.scale
-        if self.config.lookahead_scale == "auto":
+        if isinstance(self.config.lookahead_scale, AutoScale):
             self._step = (clone_models(pi_k), policies)
         return proposal
 
@@ -248,17 +246,18 @@ class LookaheadForecast:
 
     @property
     def scale(self) -> float:
-        """alpha of mu = pi^k + alpha (pi~ - pi^k): ``lookahead_scale``, or its ``"auto"`` estimate."""
-        if self.config.lookahead_scale != "auto":
-            return float(self.config.lookahead_scale)
+        """alpha of mu = pi^k + alpha (pi~ - pi^k): ``lookahead_scale``, or its :class:`AutoScale` estimate."""
+        scale = self.config.lookahead_scale
+        if not isinstance(scale, AutoScale):
+            return float(scale)
         ema, count = self.scale_state["ema"], self.scale_state["count"]
-        return 1.0 if count == 0 else ema / (1 - self.config.scale_ema**count)
+        return 1.0 if count == 0 else ema / (1 - scale.ema**count)
 
     def observe_scale(self, alpha_star: float) -> None:
         """Record one measurement of alpha* (clipped to [0, 1]; NaN ignored) in the EMA."""
         if math.isnan(alpha_star):
             return
-        beta = self.config.scale_ema
+        beta = self.config.lookahead_scale.ema
         self.scale_state["ema"] = beta * self.scale_state["ema"] + (1 - beta) * min(1.0, max(0.0, alpha_star))
         self.scale_state["count"] += 1
 
@@ -270,7 +269,7 @@ class LookaheadForecast:
         update changes the start policies in place)."""
         alpha = self.scale
         mu = dict(lookahead) if alpha == 1.0 else interpolate_policies(start, lookahead, alpha)
-        if self.config.first_agent == "start":
+        if self.config.experimental.first_agent == "start":
             first = order[0]
             mu[first] = clone_models({first: start[first]})[first]
         return mu

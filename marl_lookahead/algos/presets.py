@@ -32,7 +32,7 @@ def presets(env_id: str, algo: str = "happo", regime: str | None = None) -> dict
     >>> cfg = presets("mamujoco/HalfCheetah-2x3-v0", algo="happo")  # grl2; regime="harl" for HARL's
     >>> models = agent_models("mamujoco/HalfCheetah-2x3-v0", **cfg["ppo"])
     >>> trainer = Trainer("mamujoco/HalfCheetah-2x3-v0", models, **cfg["trainer"])
-    >>> lookahead = LookaheadConfig(**cfg["lookahead"])  # Trainer(..., lookahead=lookahead)
+    >>> lookahead = LookaheadConfig.from_dict(cfg["lookahead"])  # Trainer(..., lookahead=lookahead)
     """
     if algo not in ALGOS:
         raise ValueError(f"algo={algo!r} is not allowed; use one of {ALGOS}")

@@ -16,7 +16,6 @@ and :meth:`Probes.after_update`, which logs
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -32,13 +31,11 @@ from marl_lookahead.algos.diagnostics import (
     step_logs,
 )
 from marl_lookahead.algos.forecast import Proposal
+from marl_lookahead.algos.iteration_log import IterationStats
 from marl_lookahead.algos.policies import Agent, clone_models
 from marl_lookahead.algos.rollout import RolloutBatch
 from marl_lookahead.algos.update import UpdateConfig, UpdateStats, update_in_place
 from marl_lookahead.algos.utils import timed
-
-if TYPE_CHECKING:
-    from marl_lookahead.algos.trainer import IterationStats
 
 FLOOR_SEED_OFFSET = 7919  # the noise floor's updates draw from seed + this
 

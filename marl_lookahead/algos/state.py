@@ -32,6 +32,7 @@ import numpy as np
 import torch as th
 
 from marl_lookahead.algos.agent_record import load_agents, write_agents
+from marl_lookahead.algos.lookahead_config import LookaheadConfig
 from marl_lookahead.algos.normalization import raw_observation_models
 from marl_lookahead.algos.update import NonFiniteError
 from marl_lookahead.algos.utils import from_json, to_json
@@ -85,7 +86,7 @@ def trainer_parts(trainer: Trainer) -> list[Part]:
         parts.append(_normalizer(trainer))
     forecast = trainer.forecast
     parts.append(
-        Part("forecast", forecast.state_dict, forecast.load_state_dict, write=forecast.write, read=forecast.read)
+        Part("lookahead", forecast.state_dict, forecast.load_state_dict, write=forecast.write, read=forecast.read)
     )
     parts += [_counters(trainer), _envs(trainer), _rngs(trainer)]
     return parts
@@ -293,7 +294,8 @@ def load_trainer(
     if state.get("version") != CHECKPOINT_VERSION:
         raise ValueError(f"{path}: checkpoint version {state.get('version')} is not {CHECKPOINT_VERSION}")
     config = {**state["config"], **overrides}
-    config["lookahead"] = config.get("lookahead") or False
+    saved = config.get("lookahead")  # flat (written before the config's groups) or nested
+    config["lookahead"] = LookaheadConfig.from_dict(saved) if saved else False
     models = load_agents(path, state["agents"], state.get("agent_classes", {}), device, trust_pickle)
     try:
         trainer = cls(config.pop("env"), models, device=device, **config)

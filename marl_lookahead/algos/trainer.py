@@ -10,27 +10,23 @@ psi(pi^k, pi^k) computed on data of the learned twin, so psi runs twice.
 
 from __future__ import annotations
 
-import importlib.util
 import os
-import sys
 import time
-import warnings
 from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
-from stable_baselines3.common.logger import HumanOutputFormat, Logger, make_output_format
 
 from marl_lookahead.algos import state
-from marl_lookahead.algos.critic import CentralCritic
+from marl_lookahead.algos.critic import CentralCritic, critic_defaults_from_agents
 from marl_lookahead.algos.forecast import Clock, Forecast, ForecastSetting, Proposal, PsiContext
-from marl_lookahead.algos.lookahead import LookaheadConfig, make_forecast
+from marl_lookahead.algos.iteration_log import IterationStats, make_logger, mean_return, record_iteration
+from marl_lookahead.algos.lookahead import make_forecast
+from marl_lookahead.algos.lookahead_config import LookaheadConfig, lookahead_of
 from marl_lookahead.algos.normalization import Normalizer, make_normalizer
 from marl_lookahead.algos.policies import (
     Agent,
@@ -43,42 +39,11 @@ from marl_lookahead.algos.policies import (
 from marl_lookahead.algos.probes import Probes
 from marl_lookahead.algos.progress import NO_PROGRESS, TrainingProgress
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
-from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update_in_place, update_order
+from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, update_in_place, update_order
 from marl_lookahead.algos.utils import check_positive, timed, torch_threads
 from marl_lookahead.envs.contract import VectorEnv
 from marl_lookahead.envs.errors import NonFiniteEnvError
 from marl_lookahead.envs.vector import MAKE_VEC_BACKENDS, make_vec
-
-LOG_FORMATS = ("stdout", "csv", "tensorboard", "json", "log")
-
-
-@dataclass
-class IterationStats:
-    """What one iteration did: returned by :meth:`Trainer._iteration`, logged by :meth:`Trainer._record`.
-
-    :param batch: the real rollout (sampled by mu) as the update saw it (normalized, the env's own as
-        ``batch.raw``, with ``normalize_observations`` / ``normalize_reward``).
-    :param update: the stats of the real update psi(mu, pi^k).
-    :param lookahead: ``lookahead/`` values of the lookahead (twin fit and rollout, scale, buffer,
-        kl_gain, ...), in the order they were measured.
-    :param diagnostics: ``lookahead/`` values of the step diagnostics and the noise floor.
-    :param actions: ``actions/`` values: how far pi^{k+1}'s Gaussian means (and pi~'s, as
-        ``<agent>/lookahead_mean_...``) lie outside the action box on the real batch
-        (:func:`~marl_lookahead.algos.action_bounds.bound_logs`).
-    :param times: wall time of each phase, in seconds.
-    """
-
-    batch: RolloutBatch | None = None
-    update: UpdateStats | None = None
-    lookahead: dict[str, float] = field(default_factory=dict)
-    diagnostics: dict[str, float] = field(default_factory=dict)
-    actions: dict[str, float] = field(default_factory=dict)
-    times: dict[str, float] = field(default_factory=dict)
-
-    @property
-    def lookahead_logs(self) -> dict[str, float]:
-        """``lookahead`` and ``diagnostics`` together (what is logged under ``lookahead/``)."""
-        return {**self.lookahead, **self.diagnostics}
 
 
 class Trainer:
@@ -207,7 +172,7 @@ class Trainer:
         if threads is not None:
             check_positive("threads", threads, integer=True)
         self.threads = threads
-        self.lookahead_config = _lookahead_config(lookahead, env)
+        self.lookahead_config = lookahead_of(lookahead, env)
         self.env_id, self.algo, self.n_envs, self.seed = env, algo, int(n_envs), seed
         self.env_kwargs = dict(env_kwargs or {})
         self.vec_backend, self.fixed_order = vec_backend, bool(fixed_order)
@@ -244,7 +209,7 @@ class Trainer:
                 clip_observations=clip_observations, clip_reward=clip_reward,
             )  # fmt: skip
             self.log_dir, self.log_formats, self.verbose = log_dir, tuple(log_formats), verbose
-            self.logger = self._make_logger()
+            self.logger = make_logger(log_dir, self.log_formats, verbose)
             self.batched_actors = bool(batched_actors)
             self.clip_observations, self.clip_reward = clip_observations, clip_reward
             self.collector = RolloutCollector(
@@ -252,13 +217,13 @@ class Trainer:
             )
             look = self.lookahead_config
             if look is not None:
-                self._check_lookahead_algo()
+                look.check_trainer(algo, self.n_envs)
             # where mu comes from (NoForecast: mu = pi^k) and the measurements beside the step
             self.forecast: Forecast = make_forecast(look, ForecastSetting(
                 env, self.env_kwargs, seed, self.n_envs * self.n_steps, self.collector, self.normalizer,
                 PsiContext(self.critic, self.rng, self.on_policy_config),
             ))  # fmt: skip
-            self.probes = Probes(0 if look is None else look.diagnostic_every, seed, self.critic)
+            self.probes = Probes(0 if look is None else look.probes.diagnostic_every, seed, self.critic)
             # psi(mu, pi^k) with mu != pi^k: the real update of a lookahead iteration
             self.off_policy_config = (
                 self.on_policy_config if look is None else look.off_policy_config(self.on_policy_config)
@@ -273,46 +238,12 @@ class Trainer:
         self.successes: deque[float] = deque(maxlen=stats_window_size)  # of episodes that report one
         self.nan_checkpoint = nan_checkpoint
 
-    def _check_lookahead_algo(self) -> None:
-        """The lookahead's HAPPO-order options need HAPPO; its critic copy needs a centralized critic."""
-        cfg = self.lookahead_config
-        for name, plain in (("shared_order", False), ("first_agent", "lookahead")):
-            if self.algo != "happo" and getattr(cfg, name) != plain:
-                raise ValueError(
-                    f"lookahead {name}={getattr(cfg, name)!r} is not allowed with algo={self.algo!r}: only "
-                    f"HAPPO updates agents in an order; use {name}={plain!r}"
-                )
-        if cfg.diagnostic_every > 0 and self.n_envs < 2:
-            raise ValueError(
-                f"lookahead diagnostic_every={cfg.diagnostic_every} is not allowed with n_envs={self.n_envs}: "
-                "the noise floor splits the real batch by env copy; use n_envs >= 2 or diagnostic_every=0"
-            )
-        if self.algo == "ippo" and cfg.lookahead_critic == "copy":
-            raise ValueError(
-                "lookahead_critic='copy' is not allowed with algo='ippo': it copies the centralized critic, "
-                "which IPPO does not have; use lookahead_critic='real'"
-            )
-
     def _build_critic(self, critic_kwargs: dict[str, Any], device: str) -> CentralCritic:
         shape = self.vec_env.state_space.shape
         if len(shape) != 1:
             raise ValueError(f"the env's state_space must be flat (S,) for the critic, got shape {shape}")
         self.critic_from_agents = critic_defaults_from_agents(self.models, critic_kwargs)
         return CentralCritic(shape[0], device=device, **{**critic_kwargs, **self.critic_from_agents})
-
-    def _make_logger(self) -> Logger:
-        formats = [f for f in self.log_formats if f != "stdout" or self.verbose > 0]
-        unknown = [f for f in formats if f not in LOG_FORMATS]
-        if unknown:
-            raise ValueError(f"log_formats has unknown entries {unknown}; allowed: {LOG_FORMATS}")
-        if self.log_dir is None and any(f != "stdout" for f in formats):
-            raise ValueError(f"log_formats={list(self.log_formats)} write files; pass log_dir= as well")
-        if "tensorboard" in formats and importlib.util.find_spec("tensorboard") is None:
-            raise ImportError("log_formats 'tensorboard' needs the tensorboard package: pip install tensorboard")
-        writers = [
-            HumanOutputFormat(sys.stdout) if f == "stdout" else make_output_format(f, self.log_dir) for f in formats
-        ]
-        return Logger(self.log_dir, writers)
 
     # ------------------------------------------------------------------ training
     def learn(
@@ -351,10 +282,12 @@ class Trainer:
                 except (NonFiniteError, NonFiniteEnvError) as error:
                     state.stop_on_non_finite(self, error, last_good)
                 self.last_iteration = stats
-                self._record(stats, start_steps, start_time)
+                record_iteration(self, stats, start_steps, start_time)
                 if self.iteration % log_interval == 0:
                     self.logger.dump(step=self.num_timesteps)
-                bar.end_iteration(self.num_timesteps - start_steps, self._ep_rew_mean() if self.episodes else None)
+                bar.end_iteration(
+                    self.num_timesteps - start_steps, mean_return(self.episodes) if self.episodes else None
+                )
                 callback.update_locals(locals())
                 if not callback.on_step():
                     break
@@ -458,51 +391,6 @@ class Trainer:
     def get_env(self) -> VectorEnv:
         """The training envs (what SB3 callbacks see as ``training_env``)."""
         return self.vec_env
-
-    def _ep_rew_mean(self) -> float:
-        return float(np.mean([r for r, _ in self.episodes]))
-
-    def _record(self, iteration: IterationStats, start_steps: int, start_time: float) -> None:
-        batch, stats, log = iteration.batch, iteration.update, self.logger.record
-        if self.episodes:
-            log("rollout/ep_rew_mean", self._ep_rew_mean())
-            log("rollout/ep_len_mean", float(np.mean([n for _, n in self.episodes])))
-        if self.successes:
-            log("rollout/success_rate", float(np.mean(self.successes)))
-        for agent, part in batch.agents.items():  # the env receives Box actions clipped to the bounds
-            space = self.models[agent].action_space
-            if isinstance(space, spaces.Box):
-                outside = (part.actions < space.low) | (part.actions > space.high)
-                log(f"rollout/{agent}/clipped_action_fraction", float(outside.mean()))
-        elapsed = max(time.perf_counter() - start_time, 1e-9)
-        if getattr(self.vec_env, "backend", None) == "ray":  # env actors restarted so far (lost steps left out)
-            log("rollout/worker_restarts", self.vec_env.worker_restarts)
-        if self.normalizer is not None:  # normalized entries at the clip bound (export's fold not exact there)
-            for key, value in self.normalizer.clip_logs(batch).items():
-                log(f"rollout/{key}", value)
-        if self.on_non_finite == "reset":  # env copies reset in this rollout for NaN/inf numbers
-            log("rollout/non_finite_resets", int((~batch.valid).sum()))
-        log("time/fps", int((self.num_timesteps - start_steps) / elapsed))
-        log("time/threads", th.get_num_threads(), exclude="tensorboard")
-        log("time/iterations", self.iteration, exclude="tensorboard")
-        log("time/time_elapsed", int(elapsed), exclude="tensorboard")
-        log("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
-        for agent, values in stats.agents.items():
-            for key, value in values.items():
-                log(f"train/{agent}/{key}", value)
-        if stats.critic:
-            log("train/critic_loss", stats.critic["loss"])
-            log("train/explained_variance", stats.critic["explained_variance"])
-        if self.algo == "happo":
-            log("train/order", " ".join(stats.order), exclude=("tensorboard", "csv"))
-        for key, value in iteration.lookahead_logs.items():
-            log(f"lookahead/{key}", value)
-        for key, value in iteration.actions.items():
-            log(f"actions/{key}", value)
-        look = self.lookahead_config
-        if look is not None and (look.lookahead_steps > 0 or look.diagnostic_every > 0):
-            for phase, seconds in iteration.times.items():
-                log(f"lookahead/time_{phase}", seconds)
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, n_episodes: int = 10, deterministic: bool = True, seed: int | None = None) -> dict[str, Any]:
@@ -609,37 +497,3 @@ class Trainer:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
-
-
-CRITIC_FOLLOWS_AGENTS = ("n_epochs", "batch_size")  # CentralCritic fields defaulted to the agents'
-
-
-def critic_defaults_from_agents(models: Mapping[str, Agent], critic_kwargs: Mapping[str, Any]) -> dict[str, int]:
-    """The :class:`CentralCritic` ``n_epochs`` / ``batch_size`` that ``critic_kwargs`` leaves out, taken
-    from the agents (their common value; when they differ, the first agent's, with a warning)."""
-    chosen = {}
-    for name in CRITIC_FOLLOWS_AGENTS:
-        if name in critic_kwargs:
-            continue
-        values = {agent: int(getattr(model, name)) for agent, model in models.items()}
-        first, value = next(iter(values.items()))
-        if len(set(values.values())) > 1:
-            warnings.warn(
-                f"the agents' {name} differ ({values}); the centralized critic uses {first}'s {name}={value} "
-                f"(pass critic_kwargs={{{name!r}: ...}} to choose)",
-                stacklevel=4,
-            )
-        chosen[name] = value
-    return chosen
-
-
-def _lookahead_config(lookahead: bool | LookaheadConfig | Mapping[str, Any], env: str) -> LookaheadConfig | None:
-    if isinstance(lookahead, LookaheadConfig):
-        return lookahead
-    if isinstance(lookahead, bool):
-        return LookaheadConfig.for_env(env) if lookahead else None
-    if isinstance(lookahead, Mapping):
-        return LookaheadConfig.for_env(env, **lookahead)
-    raise TypeError(
-        f"lookahead={lookahead!r} is not allowed; use True, False, a LookaheadConfig or a dict of its fields"
-    )

@@ -80,7 +80,8 @@ class LearnedTwin:
     :param seed: seeds the ensemble (``seed``), the model env's sampling (``seed + 1``) and the mask
         classifier (``seed + 2``).
     :param n_rollouts: model trajectories per rollout.
-    :param config: the :class:`~marl_lookahead.algos.LookaheadConfig` (buffer, model and fit settings).
+    :param config: the :class:`~marl_lookahead.algos.lookahead_config.TwinConfig` (buffer, model and fit
+        settings).
     :param normalizer: what the policies see of the model's raw transitions (None: them as they are).
     """
 

@@ -17,18 +17,16 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch as th
 
 from marl_lookahead.algos.forecast import Clock, LookaheadForecast, Proposal, lerp_states
+from marl_lookahead.algos.lookahead_config import LookaheadConfig
 from marl_lookahead.algos.policies import Agent, clone_models
 from marl_lookahead.algos.rollout import RolloutBatch
 from marl_lookahead.algos.update import UpdateStats
-
-if TYPE_CHECKING:
-    from marl_lookahead.algos.lookahead import LookaheadConfig
 
 LAST_STEP_FILE = "last_step.pt"
 VALUE_PREFIXES = ("value_net.", "mlp_extractor.value_net.", "vf_features_extractor.")  # SB3's value branch

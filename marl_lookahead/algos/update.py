@@ -45,13 +45,15 @@ from stable_baselines3.common.utils import explained_variance, update_learning_r
 from marl_lookahead.algos.action_bounds import mean_bound_penalty
 from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.policies import Agent, evaluate_actions, log_prob_and_entropy
-from marl_lookahead.algos.returns import ADVANTAGE_MODES, vtrace
+from marl_lookahead.algos.returns import vtrace
 from marl_lookahead.algos.rollout import RolloutBatch, flatten
-from marl_lookahead.algos.utils import EpochShuffles, check_fraction, check_positive
+from marl_lookahead.algos.update_config import ALGOS as ALGOS  # re-exported: psi's settings live there
+from marl_lookahead.algos.update_config import CLIP_AROUND as CLIP_AROUND
+from marl_lookahead.algos.update_config import OffPolicyConfig as OffPolicyConfig
+from marl_lookahead.algos.update_config import UpdateConfig
+from marl_lookahead.algos.utils import EpochShuffles
 
-ALGOS = ("ippo", "mappo", "happo")
 MAX_LOG_RATIO = 50.0  # cap of log r_i before exp, see the module docstring
-CLIP_AROUND = ("start", "behaviour")
 ACTOR_STATS = ("loss", "policy_loss", "entropy", "clip_fraction", "value_loss")  # summed over minibatches
 
 
@@ -69,57 +71,6 @@ class NonFiniteError(FloatingPointError):
     ) -> None:
         super().__init__(message)
         self.agent, self.iteration, self.checkpoint = agent, iteration, checkpoint
-
-
-@dataclass(frozen=True)
-class UpdateConfig:
-    """Settings of psi shared by all agents (per-agent PPO hyperparameters live on the models).
-
-    :param algo: ``"ippo"``, ``"mappo"`` or ``"happo"``.
-    :param gamma: discount.
-    :param gae_lambda: lambda of GAE / V-trace.
-    :param fixed_order: HAPPO updates agents in ``possible_agents`` order instead of a fresh random one.
-    :param rho_bar: V-trace truncation of the joint ratio in the TD term.
-    :param c_bar: V-trace truncation of the joint ratio in the trace.
-    :param advantage: ``"action"`` (the advantage of the sampled joint action, no importance weight at
-        its own step: J(pi, mu)'s A_{pi^k}(s, a)) or ``"lambda"`` (v_t - V(s_t)); see ``returns.vtrace``.
-        Both are GAE when mu = start.
-    :param is_clip: upper bound of the behaviour weight w_i; None (default) keeps the exact ratio of
-        J(pi, mu).
-    :param clip_around: trust region around the start policy (``"start"``) or the behaviour (``"behaviour"``).
-    :param factor_clip: if set, HAPPO's factor M is clipped to ``[1 / factor_clip, factor_clip]``.
-    :param mean_bound_coef: weight c_b >= 0 of the penalty ``c_b * 0.5 mean_n sum_d e_d^2`` added to each
-        Box-action agent's loss, e the distance of its Gaussian mean outside the action bounds
-        (:mod:`~marl_lookahead.algos.action_bounds`; zero inside the box); 0 (default): no penalty.
-    """
-
-    algo: str = "mappo"
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    fixed_order: bool = False
-    rho_bar: float = 1.0
-    c_bar: float = 1.0
-    advantage: str = "action"
-    is_clip: float | None = None
-    clip_around: str = "start"
-    factor_clip: float | None = None
-    mean_bound_coef: float = 0.0
-
-    def __post_init__(self) -> None:
-        for name, allowed in (("algo", ALGOS), ("advantage", ADVANTAGE_MODES), ("clip_around", CLIP_AROUND)):
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name}={getattr(self, name)!r} is not allowed; use one of {allowed}")
-        check_fraction("gamma", self.gamma)
-        check_fraction("gae_lambda", self.gae_lambda)
-        check_positive("rho_bar", self.rho_bar)
-        check_positive("c_bar", self.c_bar)
-        if self.is_clip is not None:
-            check_positive("is_clip", self.is_clip)
-        if self.factor_clip is not None and not (isinstance(self.factor_clip, (int, float)) and self.factor_clip > 1):
-            raise ValueError(f"factor_clip={self.factor_clip!r} is not allowed; use None or a number > 1")
-        coef = self.mean_bound_coef
-        if isinstance(coef, bool) or not isinstance(coef, (int, float)) or not (0 <= coef < float("inf")):
-            raise ValueError(f"mean_bound_coef={coef!r} is not allowed; use a finite number >= 0 (0: no penalty)")
 
 
 @dataclass
