@@ -3,7 +3,7 @@
 Both agents start with the deterministic action 0.1 (their action head is set to output 0.1) and all arms
 use identical PPO, critic and trainer hyperparameters (the toy preset plus overrides); the lookahead arm
 adds ``LookaheadConfig.for_env`` (one plain warm-up iteration, then a small twin refitted every iteration)
-and the optional oracle arm runs its lookahead in real env copies (``model="oracle"``, steps not counted).
+and the optional oracle arm runs its lookahead in real env copies (``forecast="oracle"``, steps not counted).
 After every iteration the deterministic joint action (a0, a1) is read off the policies. Reported:
 
 (a) real samples until R(a0, a1) >= 3.8 (runs that never get there count as the budget): medians and a
@@ -60,7 +60,7 @@ def run_arm(
     cfg["trainer"].update(trainer_kwargs or {})
     lookahead: Any = False
     if arm != "mappo":
-        lookahead = LookaheadConfig.for_env(ENV, model="oracle" if arm == "oracle" else "learned")
+        lookahead = LookaheadConfig.for_env(ENV, forecast="oracle" if arm == "oracle" else "learned")
     models = agent_models(ENV, seed=seed, **cfg["ppo"])
     start_at(models, INITIAL_ACTION)
     rows = []

@@ -134,3 +134,15 @@ def test_trainer_dependent_settings_are_checked_by_the_config():
         copy.check_trainer("ippo", 2)
     with pytest.raises(ValueError, match="diagnostic_every=3 is not allowed with n_envs=1"):
         LookaheadConfig(probes=ProbeConfig(3)).check_trainer("happo", 1)
+
+
+def test_a_forecast_override_replaces_the_presets_old_model_key_and_a_model_override_its_forecast(monkeypatch):
+    import marl_lookahead.algos.presets as presets_module
+
+    monkeypatch.setattr(presets_module, "lookahead_preset", lambda env_id, regime=None: {"model": "oracle"})
+    assert LookaheadConfig.for_env("any/Env-v0").forecast == "oracle"
+    assert LookaheadConfig.for_env("any/Env-v0", forecast="last_step").forecast == "last_step"
+    monkeypatch.setattr(presets_module, "lookahead_preset", lambda env_id, regime=None: {"forecast": "last_step"})
+    assert LookaheadConfig.for_env("any/Env-v0", model="oracle").forecast == "oracle"
+    with pytest.raises(ValueError, match="model='oracle' is not allowed with forecast='learned'"):
+        LookaheadConfig.for_env("any/Env-v0", forecast="learned", model="oracle")  # one mapping: a contradiction

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass, field
@@ -170,10 +171,11 @@ class NoForecast:
         pass
 
     def close(self) -> None:
-        pass
+        """Release the kind's envs (none by default)."""
+        return None
 
 
-class LookaheadForecast:
+class LookaheadForecast(ABC):
     """The part every lookahead forecast shares; a kind supplies :meth:`has_data` (whether it can make
     pi~), :meth:`lookahead_round` (one round pi~ from a start), :meth:`take_in` (the real batch) and its
     own state.
@@ -195,20 +197,24 @@ class LookaheadForecast:
         self._step: tuple[dict[str, Agent], dict[str, Agent]] | None = None  # AutoScale: (pi^k copy, pi~)
 
     # ------------------------------------------------------------------ what a kind supplies
+    @abstractmethod
     def has_data(self) -> bool:
-        raise NotImplementedError
+        """Whether pi~ can be made (the twin has data, or the last step exists)."""
 
+    @abstractmethod
     def lookahead_round(
         self, start: Mapping[str, Agent], order: Sequence[str] | None, clock: Clock, proposal: Proposal
     ) -> tuple[dict[str, Agent], UpdateStats | None]:
-        """pi~ from ``start`` (copies; ``start`` is not changed), its logs and times added to ``proposal``."""
-        raise NotImplementedError
+        """pi~ from ``start`` (copies; ``start`` is not changed) and its psi stats (None: no psi pass); its
+        logs and times go into ``proposal``."""
 
+    @abstractmethod
     def take_in(self, batch: RolloutBatch, pi_k1: Mapping[str, Agent]) -> Logs:
-        raise NotImplementedError
+        """Learn from the real batch / remember pi^{k+1}; returns ``lookahead/`` values."""
 
     def prepare(self, clock: Clock, proposal: Proposal) -> None:
-        """Work before the rounds of a lookahead iteration (the learned twin's refit); none by default."""
+        """Work before the rounds of a lookahead iteration (the twin's refit); none by default."""
+        return None
 
     # ------------------------------------------------------------------ the protocol
     def ready(self, num_timesteps: int) -> bool:
@@ -275,18 +281,21 @@ class LookaheadForecast:
         return mu
 
     # ------------------------------------------------------------------ state
+    @abstractmethod
     def memory_state(self) -> dict[str, Any]:
         """The kind's own in-memory state (see :meth:`state_dict`)."""
-        return {}
 
+    @abstractmethod
     def load_memory_state(self, state: dict[str, Any]) -> None:
-        pass
+        """Restore a :meth:`memory_state`."""
 
+    @abstractmethod
     def write_memory(self, folder: Path) -> None:
-        pass
+        """Write the kind's files into a checkpoint folder."""
 
+    @abstractmethod
     def read_memory(self, folder: Path) -> None:
-        pass
+        """Restore :meth:`write_memory`'s files."""
 
     def state_dict(self) -> dict[str, Any]:
         """The scale's EMA and the kind's memory (the twin's model and RNG, or the last step's policies)."""
@@ -308,7 +317,8 @@ class LookaheadForecast:
         self.read_memory(folder)
 
     def close(self) -> None:
-        pass
+        """Release the kind's envs (none by default)."""
+        return None
 
 
 @th.no_grad()

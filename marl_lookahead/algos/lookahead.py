@@ -1,13 +1,14 @@
-"""Teammate lookahead (paper Algorithm 1; Algorithm 2 with HAPPO): its settings and the twin forecasts.
+"""Teammate lookahead (paper Algorithm 1; Algorithm 2 with HAPPO): the twin forecasts.
 
 A lookahead iteration calls the update operator psi twice: ``pi~ = psi(pi^k, pi^k)`` on twin data, on a
 throw-away copy of the actors with the real critic only read (:meth:`TwinForecast.lookahead_round`),
 then ``pi^{k+1} = psi(mu, pi^k)`` on real data sampled by ``mu = pi~`` (``Trainer._iteration``). This
-module holds :class:`LookaheadConfig`, the forecasts that make pi~ on a twin's data
-(:class:`LearnedTwinForecast`, :class:`OracleTwinForecast`) and :func:`make_forecast`, which builds the
-forecast of a config; the twin itself is :mod:`~marl_lookahead.algos.twin`, the twin-free forecasts
-(``"last_step"``, ``"random_direction"``) :mod:`~marl_lookahead.algos.twin_free`, the protocol and mu
-:mod:`~marl_lookahead.algos.forecast`, the ``lookahead/`` measurements :mod:`~marl_lookahead.algos.probes`.
+module holds the forecasts that make pi~ on a twin's data (:class:`LearnedTwinForecast`,
+:class:`OracleTwinForecast`) and :func:`make_forecast`, which builds the forecast of a config (it
+re-exports :class:`LookaheadConfig` of :mod:`~marl_lookahead.algos.lookahead_config`). The twin itself
+is :mod:`~marl_lookahead.algos.twin`, the twin-free forecasts (``"last_step"``, ``"random_direction"``)
+:mod:`~marl_lookahead.algos.twin_free`, the protocol and mu :mod:`~marl_lookahead.algos.forecast`, the
+``lookahead/`` measurements :mod:`~marl_lookahead.algos.probes`.
 """
 
 from __future__ import annotations

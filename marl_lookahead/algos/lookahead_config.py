@@ -420,10 +420,11 @@ def _flatten(data: Mapping[str, Any]) -> dict[str, Any]:
 
 def _merge(base: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
     """The flat keys of ``base`` with ``overrides``' over them; a ``model=`` override (the spelling of
-    before the groups) replaces ``base``'s forecast."""
+    before the groups) replaces ``base``'s forecast, and a ``forecast=`` override ``base``'s model."""
     flat, changes = _flatten(base), _flatten(overrides)
-    if "model" in changes and "forecast" not in changes:
-        flat.pop("forecast", None)
+    for given, replaced in (("model", "forecast"), ("forecast", "model")):
+        if given in changes and replaced not in changes:
+            flat.pop(replaced, None)
     return {**flat, **changes}
 
 
