@@ -83,12 +83,12 @@ def record_iteration(trainer: Trainer, iteration: IterationStats, start_steps: i
             outside = (part.actions < space.low) | (part.actions > space.high)
             log(f"rollout/{agent}/clipped_action_fraction", float(outside.mean()))
     elapsed = max(time.perf_counter() - start_time, 1e-9)
-    if getattr(trainer.vec_env, "backend", None) == "ray":  # env actors restarted so far (lost steps left out)
+    if trainer.vec.backend == "ray":  # env actors restarted so far (lost steps left out)
         log("rollout/worker_restarts", trainer.vec_env.worker_restarts)
     if trainer.normalizer is not None:  # normalized entries at the clip bound (export's fold not exact there)
         for key, value in trainer.normalizer.clip_logs(batch).items():
             log(f"rollout/{key}", value)
-    if trainer.on_non_finite == "reset":  # env copies reset in this rollout for NaN/inf numbers
+    if trainer.vec.on_non_finite == "reset":  # env copies reset in this rollout for NaN/inf numbers
         log("rollout/non_finite_resets", int((~batch.valid).sum()))
     log("time/fps", int((trainer.num_timesteps - start_steps) / elapsed))
     log("time/threads", th.get_num_threads(), exclude="tensorboard")

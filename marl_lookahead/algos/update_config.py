@@ -63,6 +63,10 @@ class UpdateConfig(OffPolicyConfig):
     :param mean_bound_coef: weight c_b >= 0 of the penalty ``c_b * 0.5 mean_n sum_d e_d^2`` added to each
         Box-action agent's loss, e the distance of its Gaussian mean outside the action bounds
         (:mod:`~marl_lookahead.algos.action_bounds`; zero inside the box); 0 (default): no penalty.
+    :param stack_agents: MAPPO trains each group of agents whose Gaussian MLP policies have the same
+        shapes and hyperparameters as one stacked network (one batched matmul per layer,
+        :mod:`~marl_lookahead.algos.stacked_update`; the same update up to float rounding); False: one
+        agent after another. HAPPO and IPPO always train one agent at a time.
     """
 
     algo: str = "mappo"
@@ -70,6 +74,7 @@ class UpdateConfig(OffPolicyConfig):
     gae_lambda: float = 0.95
     fixed_order: bool = False
     mean_bound_coef: float = 0.0
+    stack_agents: bool = True
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -77,6 +82,8 @@ class UpdateConfig(OffPolicyConfig):
             raise ValueError(f"algo={self.algo!r} is not allowed; use one of {ALGOS}")
         check_fraction("gamma", self.gamma)
         check_fraction("gae_lambda", self.gae_lambda)
+        if not isinstance(self.stack_agents, bool):
+            raise ValueError(f"stack_agents={self.stack_agents!r} is not allowed; use True or False")
         coef = self.mean_bound_coef
         if isinstance(coef, bool) or not isinstance(coef, (int, float)) or not (0 <= coef < float("inf")):
             raise ValueError(f"mean_bound_coef={coef!r} is not allowed; use a finite number >= 0 (0: no penalty)")
