@@ -3,6 +3,7 @@ conversion (``LookaheadConfig.from_dict``) that reads flat keys and the trainer.
 the groups existed (``tests/data/trainer_*.json``, saved by that code)."""
 
 import dataclasses
+import importlib
 import json
 import shutil
 from pathlib import Path
@@ -137,8 +138,7 @@ def test_trainer_dependent_settings_are_checked_by_the_config():
 
 
 def test_a_forecast_override_replaces_the_presets_old_model_key_and_a_model_override_its_forecast(monkeypatch):
-    import marl_lookahead.algos.presets as presets_module
-
+    presets_module = importlib.import_module("marl_lookahead.algos.presets")  # the package's presets is a function
     monkeypatch.setattr(presets_module, "lookahead_preset", lambda env_id, regime=None: {"model": "oracle"})
     assert LookaheadConfig.for_env("any/Env-v0").forecast == "oracle"
     assert LookaheadConfig.for_env("any/Env-v0", forecast="last_step").forecast == "last_step"
