@@ -81,9 +81,10 @@ def parts(trainer: Any) -> dict[str, str]:
     }
     if trainer.critic is not None:  # weights and value-norm statistics (module buffers), optimizer
         out["critic"] = digest(trainer.critic.state_dict(), trainer.critic.optimizer.state_dict())
-    twin = None if trainer.lookahead is None else trainer.lookahead.twin
+    look = getattr(trainer, "forecast", None) or getattr(trainer, "lookahead", None)  # from / before issue 25
+    twin = getattr(look, "twin", None)
     learned = hasattr(twin, "model_env")  # a LearnedTwin (issue 15)
-    owner = twin if learned else trainer.lookahead  # before issue 15 the Lookahead held its parts
+    owner = twin if learned else look  # before issue 15 the Lookahead held its parts
     if getattr(owner, "dynamics", None) is not None:
         model_env = owner.model_env if learned else owner.twin
         out["twin"] = digest(owner.dynamics.state_dict(), model_env.generator.get_state())
@@ -114,7 +115,9 @@ def run(case: str) -> dict[str, str]:
         if "critic_kwargs" in cfg["trainer"]:
             cfg["trainer"]["critic_kwargs"].update(n_epochs=2, batch_size=200)
         settings = LOOKAHEAD["learned" if case == "resume" else case] if case in (*LOOKAHEAD, "resume") else None
-        lookahead = LookaheadConfig(**settings) if settings else False
+        # flat settings: from_dict from issue 25 on (nested config groups), the constructor before
+        build = getattr(LookaheadConfig, "from_dict", None) or (lambda flat: LookaheadConfig(**flat))
+        lookahead = build(settings) if settings else False
         trainer = Trainer(
             ENV, agent_models(ENV, seed=3, **cfg["ppo"]), seed=3, verbose=0, lookahead=lookahead, **cfg["trainer"]
         )

@@ -84,13 +84,13 @@ if __name__ == "__main__":
         learning_rate=1e-3,
         policy_kwargs=dict(net_arch=[32, 32], log_std_init=-0.5),
     )
-    lookahead = ml.LookaheadConfig(
-        warmup_steps=400,
+    twin = ml.TwinConfig(
         model_rollouts=64,
         model_horizon=10,
         first_fit_epochs=20,
         model_kwargs=dict(members=3, elites=2, hidden=(64, 64)),
     )
+    lookahead = ml.LookaheadConfig(warmup_steps=400, twin=twin)
     trainer = ml.Trainer(
         "examples/Rendezvous-v0", models, algo="happo", n_envs=2, seed=0, verbose=0, lookahead=lookahead
     )
@@ -98,6 +98,6 @@ if __name__ == "__main__":
     trainer.learn(args.steps, progress_bar=True)
     after = trainer.evaluate(n_episodes=5)["mean_return"]
     print(f"mean return before {before:.2f}, after {after:.2f} ({args.steps} real steps, lookahead-HAPPO)")
-    learned = trainer.lookahead.twin.dynamics.projection is not None
+    learned = trainer.forecast.twin.dynamics.projection is not None
     print(f"the twin's observations come from a learned projection net: {learned}")
     trainer.close()

@@ -67,18 +67,19 @@ def test_lookahead_target_kl_stops_the_lookahead_epochs_early_and_leaves_the_rea
             dict(forecast="random_direction", lookahead_epochs=5),
             "lookahead_epochs=5 is not allowed with forecast='random_direction': it sets pi~'s psi pass",
         ),
-        (dict(forecast="random"), "forecast='random' is not allowed; use one of ('twin', 'last_step', 'random_"),
+        (dict(forecast="random"), "forecast='random' is not allowed; use one of ('learned', 'oracle', 'last_step', 'r"),
     ],
 )
 def test_config_rejects_bad_trust_region_and_random_direction_settings(kwargs, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
-        LookaheadConfig(**kwargs)
+        LookaheadConfig.from_dict(kwargs)
 
 
-def test_paper_config_drops_the_trust_region():
-    assert LookaheadConfig.paper(lookahead_target_kl=None).lookahead_target_kl is None
-    cfg = LookaheadConfig(lookahead_target_kl=0.02)
-    assert cfg.lookahead_target_kl == 0.02 and LookaheadConfig.paper().lookahead_target_kl is None
+def test_the_config_without_levers_drops_the_trust_region():
+    assert LookaheadConfig.without_levers(lookahead_target_kl=None).experimental.lookahead_target_kl is None
+    cfg = LookaheadConfig.from_dict({"lookahead_target_kl": 0.02})
+    assert cfg.experimental.lookahead_target_kl == 0.02
+    assert LookaheadConfig.without_levers().experimental.lookahead_target_kl is None
 
 
 # ------------------------------------------------------------------------------ random direction
@@ -95,7 +96,7 @@ def flat(state, keys):
 def stepped(memory, models, scale):
     """Record ``models`` as pi^{k-1}, move every actor parameter by ``scale`` times a fixed pattern, record
     them as pi^k; returns ``{agent: last step}`` over the actor keys."""
-    memory.add(None, models)
+    memory.observe(None, models)
     steps = {}
     with th.no_grad():
         for i, (agent, model) in enumerate(models.items()):
@@ -103,13 +104,13 @@ def stepped(memory, models, scale):
                 p.add_(scale * (i + 1) * th.linspace(-1, 1, p.numel()).reshape(p.shape))
             keys = actor_keys(model)
             steps[agent] = flat(model.policy.state_dict(), keys) - flat(memory.last[agent], keys)
-    memory.add(None, models)
+    memory.observe(None, models)
     return steps
 
 
 def test_random_direction_has_the_last_steps_norm_per_agent_a_random_direction_and_leaves_the_value_branch():
     models = two_models()
-    memory = RandomDirection(seed=3)
+    memory = RandomDirection(LookaheadConfig(forecast="random_direction"), seed=3)
     last = stepped(memory, models, 0.01)
     ahead = memory.extrapolate(models)
     for agent, model in models.items():
@@ -128,7 +129,7 @@ def test_random_direction_has_the_last_steps_norm_per_agent_a_random_direction_a
 def test_random_direction_is_deterministic_under_a_seed_and_fresh_each_iteration():
     def directions(seed):
         models = two_models()
-        memory = RandomDirection(seed)
+        memory = RandomDirection(LookaheadConfig(forecast="random_direction"), seed)
         stepped(memory, models, 0.01)
         keys = actor_keys(models["a"])
         start = flat(models["a"].policy.state_dict(), keys)
@@ -141,7 +142,7 @@ def test_random_direction_is_deterministic_under_a_seed_and_fresh_each_iteration
 
 def test_random_direction_forecast_trains_builds_no_twin_and_resumes_bit_for_bit(tmp_path):
     with chain_trainer("happo", forecast="random_direction", model="learned") as trainer:
-        assert trainer.lookahead.twin is None
+        assert isinstance(trainer.forecast, RandomDirection) and not hasattr(trainer.forecast, "twin")
         trainer.learn(8 * 3)
         assert trainer.lookahead_logs["active"] == 1.0
         path = trainer.save(tmp_path / "ckpt")

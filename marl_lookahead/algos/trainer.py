@@ -1,42 +1,32 @@
 """The Trainer: SB3 PPO agents trained jointly as IPPO / MAPPO / HAPPO, optionally with the paper's
 teammate lookahead (Algorithm 1; Algorithm 2 with HAPPO).
 
-Each iteration k collects a real rollout with a behaviour policy mu and applies the update operator
-``pi^{k+1} = psi(mu, pi^k)``. Plain: mu = pi^k. Lookahead: mu = pi~ = psi(pi^k, pi^k) computed on
-data of the learned twin, so psi runs twice.
+Each iteration k (:meth:`Trainer._iteration`) asks its forecast (:mod:`~marl_lookahead.algos.forecast`)
+for the behaviour policies mu, collects a real rollout with them and applies the update operator
+``pi^{k+1} = psi(mu, pi^k)``; the forecast then takes in the real batch and the probes
+(:mod:`~marl_lookahead.algos.probes`) measure the step. Plain: mu = pi^k. Lookahead: mu = pi~ =
+psi(pi^k, pi^k) computed on data of the learned twin, so psi runs twice.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import os
-import sys
 import time
-import warnings
 from collections import deque
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, ConvertCallback
-from stable_baselines3.common.logger import HumanOutputFormat, Logger, make_output_format
 
 from marl_lookahead.algos import state
-from marl_lookahead.algos.action_bounds import bound_logs
-from marl_lookahead.algos.critic import CentralCritic
-from marl_lookahead.algos.diagnostics import Diagnostics, floor_logs, step_logs
-from marl_lookahead.algos.lookahead import (
-    Lookahead,
-    LookaheadConfig,
-    action_distributions,
-    kl_gain_logs,
-    shared_distributions,
-    update_logs,
-)
+from marl_lookahead.algos.critic import CentralCritic, critic_defaults_from_agents
+from marl_lookahead.algos.forecast import Clock, Forecast, ForecastSetting, Proposal, PsiContext
+from marl_lookahead.algos.iteration_log import IterationStats, make_logger, mean_return, record_iteration
+from marl_lookahead.algos.lookahead import make_forecast
+from marl_lookahead.algos.lookahead_config import LookaheadConfig, lookahead_of
 from marl_lookahead.algos.normalization import Normalizer, make_normalizer
 from marl_lookahead.algos.policies import (
     Agent,
@@ -45,54 +35,15 @@ from marl_lookahead.algos.policies import (
     check_models,
     shared_hyperparameters,
 )
+from marl_lookahead.algos.probes import Probes
 from marl_lookahead.algos.progress import NO_PROGRESS, TrainingProgress
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, evaluate_policies
-from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, UpdateStats, update_in_place, update_order
+from marl_lookahead.algos.update import ALGOS, NonFiniteError, UpdateConfig, update_in_place, update_order
 from marl_lookahead.algos.utils import check_positive, timed, torch_threads
 from marl_lookahead.envs.contract import VectorEnv
 from marl_lookahead.envs.errors import NonFiniteEnvError
 from marl_lookahead.envs.vec_config import VecConfig, vec_config
 from marl_lookahead.envs.vector import make_vec
-
-LOG_FORMATS = ("stdout", "csv", "tensorboard", "json", "log")
-
-
-@dataclass
-class IterationStats:
-    """What one iteration did: returned by :meth:`Trainer._iteration`, logged by :meth:`Trainer._record`.
-
-    :param batch: the real rollout (sampled by mu) as the update saw it (normalized, the env's own as
-        ``batch.raw``, with ``normalize_observations`` / ``normalize_reward``).
-    :param update: the stats of the real update psi(mu, pi^k).
-    :param lookahead: ``lookahead/`` values of the lookahead (twin fit and rollout, scale, buffer,
-        kl_gain, ...), in the order they were measured.
-    :param diagnostics: ``lookahead/`` values of the step diagnostics and the noise floor.
-    :param actions: ``actions/`` values: how far pi^{k+1}'s Gaussian means (and pi~'s, as
-        ``<agent>/lookahead_mean_...``) lie outside the action box on the real batch
-        (:func:`~marl_lookahead.algos.action_bounds.bound_logs`).
-    :param times: wall time of each phase, in seconds.
-    """
-
-    batch: RolloutBatch | None = None
-    update: UpdateStats | None = None
-    lookahead: dict[str, float] = field(default_factory=dict)
-    diagnostics: dict[str, float] = field(default_factory=dict)
-    actions: dict[str, float] = field(default_factory=dict)
-    times: dict[str, float] = field(default_factory=dict)
-
-    @property
-    def lookahead_logs(self) -> dict[str, float]:
-        """``lookahead`` and ``diagnostics`` together (what is logged under ``lookahead/``)."""
-        return {**self.lookahead, **self.diagnostics}
-
-
-class LookaheadStep(NamedTuple):
-    """What the lookahead phase hands the real phase: mu, pi~ (before scaling) and pi~'s update stats
-    (None with a twin-free forecast: no psi pass)."""
-
-    behaviour: dict[str, Agent]
-    policies: dict[str, Agent]
-    update: UpdateStats | None
 
 
 class Trainer:
@@ -212,7 +163,7 @@ class Trainer:
         if threads is not None:
             check_positive("threads", threads, integer=True)
         self.threads = threads
-        self.lookahead_config = _lookahead_config(lookahead, env)
+        self.lookahead_config = lookahead_of(lookahead, env)
         self.env_id, self.algo, self.n_envs, self.seed = env, algo, int(n_envs), seed
         self.env_kwargs = dict(env_kwargs or {})
         self.fixed_order = bool(fixed_order)
@@ -243,25 +194,25 @@ class Trainer:
                 clip_observations=clip_observations, clip_reward=clip_reward,
             )  # fmt: skip
             self.log_dir, self.log_formats, self.verbose = log_dir, tuple(log_formats), verbose
-            self.logger = self._make_logger()
+            self.logger = make_logger(log_dir, self.log_formats, verbose)
             self.batched_actors = bool(batched_actors)
             self.clip_observations, self.clip_reward = clip_observations, clip_reward
             self.collector = RolloutCollector(
                 self.vec_env, seed=seed, batched_actors=self.batched_actors, normalizer=self.normalizer
             )
-            self.lookahead: Lookahead | None = None
-            self.diagnostics: Diagnostics | None = None  # step diagnostics and the noise floor
-            if self.lookahead_config is not None:
-                self._check_lookahead_algo()
-                if self.lookahead_config.lookahead_steps > 0:
-                    self.lookahead = Lookahead(
-                        self.lookahead_config, env, self.env_kwargs, seed, self.n_envs * self.n_steps,
-                        real=self.collector, normalizer=self.normalizer,
-                    )  # fmt: skip
-                    # psi(mu, pi^k) with mu = pi~: the real update of a lookahead iteration
-                    self.off_policy_config = self.lookahead_config.off_policy_config(self.on_policy_config)
-                if self.lookahead is not None or self.lookahead_config.diagnostic_every > 0:
-                    self.diagnostics = Diagnostics(self.lookahead_config.diagnostic_every, seed)
+            look = self.lookahead_config
+            if look is not None:
+                look.check_trainer(algo, self.n_envs)
+            # where mu comes from (NoForecast: mu = pi^k) and the measurements beside the step
+            self.forecast: Forecast = make_forecast(look, ForecastSetting(
+                env, self.env_kwargs, seed, self.n_envs * self.n_steps, self.collector, self.normalizer,
+                PsiContext(self.critic, self.rng, self.on_policy_config),
+            ))  # fmt: skip
+            self.probes = Probes(0 if look is None else look.probes.diagnostic_every, seed, self.critic)
+            # psi(mu, pi^k) with mu != pi^k: the real update of a lookahead iteration
+            self.off_policy_config = (
+                self.on_policy_config if look is None else look.off_policy_config(self.on_policy_config)
+            )
         except Exception:
             self.vec_env.close()
             raise
@@ -272,46 +223,12 @@ class Trainer:
         self.successes: deque[float] = deque(maxlen=stats_window_size)  # of episodes that report one
         self.nan_checkpoint = nan_checkpoint
 
-    def _check_lookahead_algo(self) -> None:
-        """The lookahead's HAPPO-order options need HAPPO; its critic copy needs a centralized critic."""
-        cfg = self.lookahead_config
-        for name, plain in (("shared_order", False), ("first_agent", "lookahead")):
-            if self.algo != "happo" and getattr(cfg, name) != plain:
-                raise ValueError(
-                    f"lookahead {name}={getattr(cfg, name)!r} is not allowed with algo={self.algo!r}: only "
-                    f"HAPPO updates agents in an order; use {name}={plain!r}"
-                )
-        if cfg.diagnostic_every > 0 and self.n_envs < 2:
-            raise ValueError(
-                f"lookahead diagnostic_every={cfg.diagnostic_every} is not allowed with n_envs={self.n_envs}: "
-                "the noise floor splits the real batch by env copy; use n_envs >= 2 or diagnostic_every=0"
-            )
-        if self.algo == "ippo" and cfg.lookahead_critic == "copy":
-            raise ValueError(
-                "lookahead_critic='copy' is not allowed with algo='ippo': it copies the centralized critic, "
-                "which IPPO does not have; use lookahead_critic='real'"
-            )
-
     def _build_critic(self, critic_kwargs: dict[str, Any], device: str) -> CentralCritic:
         shape = self.vec_env.state_space.shape
         if len(shape) != 1:
             raise ValueError(f"the env's state_space must be flat (S,) for the critic, got shape {shape}")
         self.critic_from_agents = critic_defaults_from_agents(self.models, critic_kwargs)
         return CentralCritic(shape[0], device=device, **{**critic_kwargs, **self.critic_from_agents})
-
-    def _make_logger(self) -> Logger:
-        formats = [f for f in self.log_formats if f != "stdout" or self.verbose > 0]
-        unknown = [f for f in formats if f not in LOG_FORMATS]
-        if unknown:
-            raise ValueError(f"log_formats has unknown entries {unknown}; allowed: {LOG_FORMATS}")
-        if self.log_dir is None and any(f != "stdout" for f in formats):
-            raise ValueError(f"log_formats={list(self.log_formats)} write files; pass log_dir= as well")
-        if "tensorboard" in formats and importlib.util.find_spec("tensorboard") is None:
-            raise ImportError("log_formats 'tensorboard' needs the tensorboard package: pip install tensorboard")
-        writers = [
-            HumanOutputFormat(sys.stdout) if f == "stdout" else make_output_format(f, self.log_dir) for f in formats
-        ]
-        return Logger(self.log_dir, writers)
 
     # ------------------------------------------------------------------ training
     def learn(
@@ -350,10 +267,12 @@ class Trainer:
                 except (NonFiniteError, NonFiniteEnvError) as error:
                     state.stop_on_non_finite(self, error, last_good)
                 self.last_iteration = stats
-                self._record(stats, start_steps, start_time)
+                record_iteration(self, stats, start_steps, start_time)
                 if self.iteration % log_interval == 0:
                     self.logger.dump(step=self.num_timesteps)
-                bar.end_iteration(self.num_timesteps - start_steps, self._ep_rew_mean() if self.episodes else None)
+                bar.end_iteration(
+                    self.num_timesteps - start_steps, mean_return(self.episodes) if self.episodes else None
+                )
                 callback.update_locals(locals())
                 if not callback.on_step():
                     break
@@ -366,83 +285,66 @@ class Trainer:
         return self
 
     def _iteration(self, callback: BaseCallback) -> IterationStats:
-        """Iteration k of the paper's Algorithm 1 (Algorithm 2 with HAPPO): the lookahead phase makes the
-        behaviour policy mu, the real phase collects with mu and updates pi^{k+1} = psi(mu, pi^k).
-
-        Plain (also during warm-up): mu = pi^k. Lookahead: mu = pi~ = psi(pi^k, pi^k) on twin data.
-        """
-        stats = IterationStats()
-        active = self.lookahead is not None and self.lookahead.ready(self.num_timesteps)
-        if self.lookahead is not None:
-            stats.lookahead["active"] = float(active)
-        order = None  # HAPPO's order, drawn here when the lookahead and the real pass share it
-        if active and self.lookahead_config.shared_order:
-            order = update_order(list(self.models), self.on_policy_config, self.rng)
-        lookahead = self._lookahead_phase(order, stats) if active else None
-        self._real_phase(lookahead, order, callback, stats)
+        """Iteration k of the paper's Algorithm 1 (Algorithm 2 with HAPPO). Plain training and warm-up
+        have mu = pi^k; a lookahead iteration has mu = pi^k + alpha (pi~ - pi^k), pi~ from the forecast
+        (the twin's psi(pi^k, pi^k), or a twin-free control)."""
+        stats, pi_k = IterationStats(), self.models
+        order = self._shared_order()  # HAPPO: one agent order for both psi passes (Algorithm 2), or None
+        mu = self.forecast.propose(pi_k, order, self._clock())  # lines 4-5: refit the twin, pi~, mu
+        batch = self._collect(mu, callback, stats)  # line 6: roll out mu in the real env
+        self.probes.before_update(pi_k, batch, mu, order, self._update_config(mu), self.iteration, stats.times)
+        pi_k1 = self._psi(mu, pi_k, batch, order, stats)  # line 6: pi^{k+1} = psi(mu, pi^k)
+        stats.lookahead.update(self.forecast.observe(batch, pi_k1))  # line 7: the twin takes in the real data
+        self.probes.after_update(pi_k1, batch, mu, stats.update, stats)
         self.iteration += 1
         return stats
 
-    def _lookahead_phase(self, order: Sequence[str] | None, stats: IterationStats) -> LookaheadStep:
-        """Lines 4-5: fit the twin on the buffer, then pi~ = psi(pi^k, pi^k) on its data (L rounds, each
-        from the newest pi~; paper C.2) and mu from pi~. The levers of :class:`LookaheadConfig` change
-        only how pi~ is made (K members, their data and hyperparameters, a critic copy) and mu
-        (pi^k + alpha (pi~ - pi^k), the shared order's first agent at pi^k)."""
-        look = self.lookahead
-        with self._progress.phase("model fit"), timed(stats.times, "model_fit"):
-            stats.lookahead.update(look.fit_twin(self.iteration))
-        policies = self.models
-        with self._progress.phase("lookahead"):
-            for _ in range(self.lookahead_config.lookahead_steps):
-                policies, update_stats, logs = look.lookahead_policies(
-                    policies, self.critic, self.rng, self.on_policy_config, order, stats.times
-                )
-                stats.lookahead.update(logs)
-        behaviour, logs = look.behaviour(self.models, policies, order)
-        stats.lookahead.update(logs)
-        return LookaheadStep(behaviour, policies, update_stats)
+    def _clock(self) -> Clock:
+        return Clock(self.num_timesteps, self.iteration, self._progress.phase)
 
-    def _real_phase(
-        self, lookahead: LookaheadStep | None, order: Sequence[str] | None, callback: BaseCallback,
-        stats: IterationStats,
-    ) -> None:  # fmt: skip
-        """Lines 6-7: collect with mu (pi^k without a lookahead step), pi^{k+1} = psi(mu, pi^k), add the
-        real data to the twin; then the lookahead's measurements (on copies, with their own RNG)."""
-        behaviour = self.models if lookahead is None else lookahead.behaviour
-        config = self.on_policy_config if lookahead is None else self.off_policy_config
+    def _update_config(self, mu: Proposal) -> UpdateConfig:
+        """psi's settings for data of ``mu``: on-policy when mu = pi^k, else the lookahead's V-trace and
+        trust-region settings."""
+        return self.on_policy_config if mu.lookahead is None else self.off_policy_config
+
+    def _shared_order(self) -> list[str] | None:
+        """HAPPO's agent order drawn before the lookahead, when the forecast shares one between the two
+        psi passes this iteration (the paper's Algorithm 2); else None (each pass draws its own)."""
+        if not self.forecast.shares_order(self.num_timesteps):
+            return None
+        return update_order(list(self.models), self.on_policy_config, self.rng)
+
+    def _collect(self, mu: Proposal, callback: BaseCallback, stats: IterationStats) -> RolloutBatch:
+        """The real rollout of ``n_steps`` per env copy with the behaviour policies mu (counted in
+        ``num_timesteps`` and the episode statistics); ``stats`` records it and the proposal's logs."""
+        stats.lookahead.update(mu.logs)
+        stats.times.update(mu.times)
         callback.on_rollout_start()
         with self._progress.phase("rollout"), timed(stats.times, "real_rollout"):
-            batch, episodes, successes = self.collector.collect(behaviour, self.n_steps, on_step=self._progress.advance)
-        stats.batch = batch
+            batch, episodes, successes = self.collector.collect(
+                mu.behaviour, self.n_steps, on_step=self._progress.advance
+            )
         self.num_timesteps += batch.size
         self.episodes.extend(episodes)
         self.successes.extend(successes)
         callback.update_locals(locals())
         callback.on_rollout_end()
-        diagnostics = self.diagnostics
-        floor = diagnostics is not None and diagnostics.due(self.iteration)
-        start = action_distributions(self.models, batch) if lookahead is not None or floor else None
-        if floor:
-            with timed(stats.times, "diagnostics"):  # throw-away updates on the two halves, own RNG
-                halves = diagnostics.floor_policies(self.models, self.critic, batch, config, order)
-        with self._progress.phase("update"), timed(stats.times, "real_update"):  # pi^{k+1} = psi(mu, pi^k)
-            self.models, stats.update = update_in_place(self.models, self.critic, batch, config, self.rng, order=order)
-        stats.actions.update(bound_logs(self.models, batch))
-        if self.lookahead is not None:
-            stats.lookahead.update(self.lookahead.add(batch.env_batch, self.models))
-        if self.normalizer is not None:  # the next iteration's statistics
+        stats.batch = batch
+        return batch
+
+    def _psi(
+        self, mu: Proposal, pi_k: dict[str, Agent], batch: RolloutBatch, order: Sequence[str] | None,
+        stats: IterationStats,
+    ) -> dict[str, Agent]:  # fmt: skip
+        """pi^{k+1} = psi(mu, pi^k) on the real batch (``pi_k`` updated in place, the critic fitted), then
+        the normalization statistics of the next iteration."""
+        with self._progress.phase("update"), timed(stats.times, "real_update"):
+            self.models, stats.update = update_in_place(
+                pi_k, self.critic, batch, self._update_config(mu), self.rng, order=order
+            )
+        if self.normalizer is not None:
             self.normalizer.update(batch.env_batch)
-        if lookahead is not None:
-            stats.lookahead.update(update_logs(lookahead.update, stats.update))
-            stats.actions.update(bound_logs(lookahead.policies, batch, name="lookahead_mean"))  # pi~'s
-            # one forward pass per distinct model: mu is pi~ itself for every agent at alpha = 1
-            after, predicted, ahead = shared_distributions(batch, self.models, behaviour, lookahead.policies)
-            stats.lookahead.update(kl_gain_logs(start, after, predicted))
-            stats.diagnostics.update(step_logs(start, after, ahead))
-            self.lookahead.observe_scale(stats.diagnostics["scale_star"])  # lookahead_scale="auto"
-        if floor:
-            with timed(stats.times, "diagnostics"):
-                stats.diagnostics.update(floor_logs(start, halves, batch))
+        return self.models
 
     @property
     def lookahead_logs(self) -> dict[str, float]:
@@ -474,50 +376,6 @@ class Trainer:
     def get_env(self) -> VectorEnv:
         """The training envs (what SB3 callbacks see as ``training_env``)."""
         return self.vec_env
-
-    def _ep_rew_mean(self) -> float:
-        return float(np.mean([r for r, _ in self.episodes]))
-
-    def _record(self, iteration: IterationStats, start_steps: int, start_time: float) -> None:
-        batch, stats, log = iteration.batch, iteration.update, self.logger.record
-        if self.episodes:
-            log("rollout/ep_rew_mean", self._ep_rew_mean())
-            log("rollout/ep_len_mean", float(np.mean([n for _, n in self.episodes])))
-        if self.successes:
-            log("rollout/success_rate", float(np.mean(self.successes)))
-        for agent, part in batch.agents.items():  # the env receives Box actions clipped to the bounds
-            space = self.models[agent].action_space
-            if isinstance(space, spaces.Box):
-                outside = (part.actions < space.low) | (part.actions > space.high)
-                log(f"rollout/{agent}/clipped_action_fraction", float(outside.mean()))
-        elapsed = max(time.perf_counter() - start_time, 1e-9)
-        if self.vec.backend == "ray":  # env actors restarted so far (lost steps left out)
-            log("rollout/worker_restarts", self.vec_env.worker_restarts)
-        if self.normalizer is not None:  # normalized entries at the clip bound (export's fold not exact there)
-            for key, value in self.normalizer.clip_logs(batch).items():
-                log(f"rollout/{key}", value)
-        if self.vec.on_non_finite == "reset":  # env copies reset in this rollout for NaN/inf numbers
-            log("rollout/non_finite_resets", int((~batch.valid).sum()))
-        log("time/fps", int((self.num_timesteps - start_steps) / elapsed))
-        log("time/threads", th.get_num_threads(), exclude="tensorboard")
-        log("time/iterations", self.iteration, exclude="tensorboard")
-        log("time/time_elapsed", int(elapsed), exclude="tensorboard")
-        log("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
-        for agent, values in stats.agents.items():
-            for key, value in values.items():
-                log(f"train/{agent}/{key}", value)
-        if stats.critic:
-            log("train/critic_loss", stats.critic["loss"])
-            log("train/explained_variance", stats.critic["explained_variance"])
-        if self.algo == "happo":
-            log("train/order", " ".join(stats.order), exclude=("tensorboard", "csv"))
-        for key, value in iteration.lookahead_logs.items():
-            log(f"lookahead/{key}", value)
-        for key, value in iteration.actions.items():
-            log(f"actions/{key}", value)
-        if self.lookahead is not None or self.diagnostics is not None:
-            for phase, seconds in iteration.times.items():
-                log(f"lookahead/time_{phase}", seconds)
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, n_episodes: int = 10, deterministic: bool = True, seed: int | None = None) -> dict[str, Any]:
@@ -614,45 +472,10 @@ class Trainer:
     def close(self) -> None:
         """Close the envs (the oracle's copies too)."""
         self.vec_env.close()
-        if self.lookahead is not None:
-            self.lookahead.close()
+        self.forecast.close()
 
     def __enter__(self) -> Trainer:
         return self
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
-
-
-CRITIC_FOLLOWS_AGENTS = ("n_epochs", "batch_size")  # CentralCritic fields defaulted to the agents'
-
-
-def critic_defaults_from_agents(models: Mapping[str, Agent], critic_kwargs: Mapping[str, Any]) -> dict[str, int]:
-    """The :class:`CentralCritic` ``n_epochs`` / ``batch_size`` that ``critic_kwargs`` leaves out, taken
-    from the agents (their common value; when they differ, the first agent's, with a warning)."""
-    chosen = {}
-    for name in CRITIC_FOLLOWS_AGENTS:
-        if name in critic_kwargs:
-            continue
-        values = {agent: int(getattr(model, name)) for agent, model in models.items()}
-        first, value = next(iter(values.items()))
-        if len(set(values.values())) > 1:
-            warnings.warn(
-                f"the agents' {name} differ ({values}); the centralized critic uses {first}'s {name}={value} "
-                f"(pass critic_kwargs={{{name!r}: ...}} to choose)",
-                stacklevel=4,
-            )
-        chosen[name] = value
-    return chosen
-
-
-def _lookahead_config(lookahead: bool | LookaheadConfig | Mapping[str, Any], env: str) -> LookaheadConfig | None:
-    if isinstance(lookahead, LookaheadConfig):
-        return lookahead
-    if isinstance(lookahead, bool):
-        return LookaheadConfig.for_env(env) if lookahead else None
-    if isinstance(lookahead, Mapping):
-        return LookaheadConfig.for_env(env, **lookahead)
-    raise TypeError(
-        f"lookahead={lookahead!r} is not allowed; use True, False, a LookaheadConfig or a dict of its fields"
-    )
