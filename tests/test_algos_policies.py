@@ -202,7 +202,7 @@ def test_presets_cover_the_paper_tasks():
     assert cheetah["trainer"]["algo"] == "happo"
     default = presets("mamujoco/HalfCheetah-2x3-v0", algo="happo")  # its default regime, grl2
     assert default["ppo"]["clip_range"] == 0.2 and default["ppo"]["n_epochs"] == 5
-    ant = presets("mamujoco/Ant-2x4-v0", algo="mappo")
+    ant = presets("mamujoco/Ant-2x4-v0", algo="mappo", regime="harl")
     assert ant["ppo"]["clip_range"] == 0.2 and ant["ppo"]["learning_rate"] == 5e-4
     assert ant["ppo"]["policy_kwargs"]["net_arch"] == [128, 128, 128]
     assert ant["ppo"]["policy_kwargs"]["activation_fn"] is nn.ReLU
@@ -210,8 +210,50 @@ def test_presets_cover_the_paper_tasks():
     assert ant["ppo"]["batch_size"] == ant["trainer"]["n_envs"] * ant["ppo"]["n_steps"]  # one minibatch
     assert (ant["ppo"]["ent_coef"], ant["ppo"]["max_grad_norm"], ant["ppo"]["gamma"]) == (0.01, 10.0, 0.99)
     assert presets("mamujoco/Ant-2x4-v0")["ppo"]["clip_range"] == 0.2  # returned copies are independent
-    assert ant == presets("mamujoco/Ant-2x4-v0", algo="mappo", regime="harl")  # the other tasks: harl by default
+    assert presets("mamujoco/HalfCheetah-6x1-v0") == presets("mamujoco/HalfCheetah-6x1-v0", regime="harl")  # unscreened
     with pytest.raises(ValueError, match="no preset for env 'toy/Nope-v0'"):
         presets("toy/Nope-v0")
     with pytest.raises(ValueError, match="algo='dqn' is not allowed"):
         presets("toy/TwoVariable-v0", algo="dqn")
+
+
+SCREENED = {  # the HAPPO screen's choice per suite task: (default regime, normalization on)
+    "HalfCheetah-2x3": ("grl2", True), "HalfCheetah-3x2": ("grl2", True), "Ant-2x4": ("grl2", True),
+    "Ant-4x2": ("grl2", True), "Walker2d-2x3": ("grl2", False), "Hopper-3x1": ("grl2", True),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("task", sorted(SCREENED))
+def test_screened_tasks_default_to_the_measured_regime_and_normalization(task):
+    from marl_lookahead.algos.presets import default_regime
+
+    env = f"mamujoco/{task}-v0"
+    regime, normalized = SCREENED[task]
+    assert default_regime(env) == regime
+    trainer = presets(env)["trainer"]
+    assert trainer.get("normalize_observations", False) is normalized
+    assert trainer.get("normalize_reward", False) is normalized
+    harl = presets(env, regime="harl")["trainer"]  # a task's own regime overrides never reach harl
+    assert "normalize_observations" not in harl and "normalize_reward" not in harl
+
+
+def test_a_task_naming_an_unknown_regime_is_refused(tmp_path, monkeypatch):
+    import importlib
+
+    presets_module = importlib.import_module("marl_lookahead.algos.presets")  # the package's `presets` is the function
+    (tmp_path / "configs").mkdir()
+    (tmp_path / "configs" / "mamujoco.yaml").write_text(
+        "defaults: {ppo: {}, trainer: {}, lookahead: {}}\n"
+        "tasks:\n  mamujoco/Ant-2x4-v0: {regimes: {fast: {ppo: {n_epochs: 1}}}}\n"
+        "regimes: {harl: {}, grl2: {}}\n"
+    )
+    monkeypatch.setattr(presets_module, "CONFIG_FILES", ("mamujoco.yaml",))
+    monkeypatch.setattr(presets_module.resources, "files", lambda package: tmp_path)
+    presets_module._tasks.cache_clear()
+    try:
+        with pytest.raises(
+            ValueError, match=r"mamujoco/Ant-2x4-v0 names regime 'fast'; its regimes: \['grl2', 'harl'\]"
+        ):
+            presets_module._tasks()
+    finally:
+        presets_module._tasks.cache_clear()

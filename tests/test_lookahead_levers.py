@@ -571,7 +571,7 @@ def test_grl2_regime_applies_to_plain_and_lookahead_presets():
         LookaheadConfig.from_dict(cfg["lookahead"])
         ant = presets("mamujoco/Ant-4x2-v0", algo, regime="grl2")  # on any MA-MuJoCo task, over its values
         assert (ant["ppo"]["batch_size"], ant["ppo"]["clip_range"], ant["ppo"]["ent_coef"]) == (100, 0.2, 0.0)
-    message = "regime='fast' is not allowed for 'mamujoco/Ant-4x2-v0'; use None (its default, 'harl') or one of"
+    message = "regime='fast' is not allowed for 'mamujoco/Ant-4x2-v0'; use None (its default, 'grl2') or one of"
     with pytest.raises(ValueError, match=re.escape(f"{message} ['grl2', 'harl']")):
         presets("mamujoco/Ant-4x2-v0", regime="fast")
     with pytest.raises(ValueError, match="regime='grl2' is not allowed for 'toy/TwoVariable-v0'; it has no regimes"):
@@ -584,6 +584,8 @@ def test_halfcheetah_2x3_defaults_to_grl2_and_keeps_harl_one_argument_away(algo)
     assert default_regime(env) == "grl2" and preset_regimes(env) == ["grl2", "harl"]
     default, harl = presets(env, algo), presets(env, algo, regime="harl")
     assert default == presets(env, algo, regime="grl2")
+    assert default["trainer"]["normalize_observations"] and default["trainer"]["normalize_reward"]
+    assert "normalize_observations" not in harl["trainer"]  # harl stays HARL's values
     assert (default["ppo"]["n_epochs"], default["ppo"]["batch_size"], default["ppo"]["clip_range"]) == (5, 100, 0.2)
     critic = default["trainer"]["critic_kwargs"]
     assert (critic["n_epochs"], critic["batch_size"], critic["clip_range_vf"]) == (5, 100, 0.2)
@@ -605,7 +607,8 @@ def test_lookahead_true_takes_the_default_regimes_lookahead_part():
     # a whole group replaces the preset's entries of it; a flat key beside it wins within one mapping
     assert LookaheadConfig.for_env(env, twin=TwinConfig()).twin == TwinConfig()
     assert LookaheadConfig.for_env(env, twin={"model_horizon": 4}, model_horizon=6).twin.model_horizon == 6
-    assert LookaheadConfig.for_env("mamujoco/Ant-2x4-v0") == LookaheadConfig()  # harl by default
+    assert LookaheadConfig.for_env("mamujoco/Ant-2x4-v0") == grl2  # every screened task defaults to grl2
+    assert LookaheadConfig.for_env("mamujoco/HalfCheetah-6x1-v0") == LookaheadConfig()  # unscreened: harl
     assert LookaheadConfig.for_env("mamujoco/Swimmer-2x1-v0") == LookaheadConfig()  # no preset
     with pytest.raises(ValueError, match="regime='fast' is not allowed"):
         LookaheadConfig.for_env(env, regime="fast")

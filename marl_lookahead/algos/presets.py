@@ -90,18 +90,21 @@ def _task(env_id: str) -> dict[str, Any]:
 @cache
 def _tasks() -> dict[str, dict[str, Any]]:
     """``{env_id: {"preset": the file's defaults with the task's entry applied, "regimes": the file's
-    regimes, "regime": the task's default regime}}``; ``regime:`` in the file's defaults or the task's
-    entry names the default (none: None)."""
+    regimes with the task's own ``regimes:`` overrides applied, "regime": the task's default regime}}``;
+    ``regime:`` in the file's defaults or the task's entry names the default (none: None)."""
     tasks = {}
     for name in CONFIG_FILES:
         data = yaml.safe_load((resources.files("marl_lookahead") / "configs" / name).read_text())
         regimes = data.get("regimes") or {}
         for env_id, overrides in data["tasks"].items():
             preset = _merge(data["defaults"], overrides or {})
-            default = preset.pop("regime", None)
-            if default is not None and default not in regimes:
-                raise ValueError(f"configs/{name}: {env_id} names regime {default!r}; its regimes: {sorted(regimes)}")
-            tasks[env_id] = {"preset": preset, "regimes": regimes, "regime": default}
+            default, own = preset.pop("regime", None), preset.pop("regimes", {})
+            for regime in ([default] if default is not None else []) + list(own):
+                if regime not in regimes:
+                    known = sorted(regimes)
+                    raise ValueError(f"configs/{name}: {env_id} names regime {regime!r}; its regimes: {known}")
+            task_regimes = {regime: _merge(values, own.get(regime, {})) for regime, values in regimes.items()}
+            tasks[env_id] = {"preset": preset, "regimes": task_regimes, "regime": default}
     return tasks
 
 

@@ -5,7 +5,7 @@
 # HARL's actors also use LayerNorm and a sigmoid-parametrised std, which stock SB3 MlpPolicy lacks:
 # log_std_init -1.0 gives their initial std of about 0.37.
 defaults:
-  regime: harl  # a task's default regime (presets(env) with regime=None); HalfCheetah 2x3 names its own
+  regime: harl  # a task's default regime (presets(env) with regime=None); the screened tasks name their own
   ppo:
     learning_rate: 5.0e-4
     n_steps: 200
@@ -38,23 +38,38 @@ defaults:
   lookahead: {}
 
 tasks:
-  # Default grl2: HAPPO with it beats HAPPO with the HARL values below by far at 300k and 1M steps
-  # (benchmarks/RESULTS.md, "Lookahead study"); presets(..., regime="harl") / `--preset harl` give those.
+  # The six suite tasks' defaults come from a HAPPO screen (benchmarks/screen.py; benchmarks/results/screen/,
+  # RESULTS.md "Preset screen"): 300k steps, seed 0 of harl and grl2, each without and with normalization
+  # (running observation/state normalization plus return-based reward scaling, clip 10), seed 1 for each
+  # task's two best; the numbers below are final deterministic returns (mean +- SE over seeds where 2).
+  # A task's `regimes: {grl2: ...}` applies on top of the file's grl2 for that task only; `harl` stays
+  # HARL's values (no normalization), for comparison with HARL.
   mamujoco/HalfCheetah-2x3-v0:
-    regime: grl2
+    regime: grl2  # grl2 + norm 3913 +- 171, grl2 2534 +- 59, harl + norm 2013, harl 1147
+    regimes: {grl2: {trainer: &normalized {normalize_observations: true, normalize_reward: true}}}
     ppo: {clip_range: 0.05, n_epochs: 15}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, n_epochs: 15}}
-  mamujoco/HalfCheetah-6x1-v0: {}
-  # HalfCheetah 3x2 (a task of the suite, benchmarks/suite.py): the file's defaults, not tuned for it
-  mamujoco/HalfCheetah-3x2-v0: {}
-  mamujoco/Ant-2x4-v0: {}
+  mamujoco/HalfCheetah-6x1-v0: {}  # not screened: HARL's values
+  mamujoco/HalfCheetah-3x2-v0:
+    regime: grl2  # grl2 + norm 4487 +- 461, grl2 2438 +- 107, harl + norm 1059, harl 559 (HARL's defaults)
+    regimes: {grl2: {trainer: *normalized}}
+  mamujoco/Ant-2x4-v0:
+    regime: grl2  # grl2 + norm 1437 +- 121, grl2 1322 +- 5, harl + norm 1246, harl 976
+    regimes: {grl2: {trainer: *normalized}}
   mamujoco/Ant-4x2-v0:
+    regime: grl2  # grl2 + norm 1423, grl2 1207, harl 1012, harl + norm 895
+    regimes: {grl2: {trainer: *normalized}}
     ppo: {clip_range: 0.1, ent_coef: 0.0}
     trainer: {critic_kwargs: {clip_range_vf: 0.1}}
   mamujoco/Walker2d-2x3-v0:
+    # grl2 with HARL's learning rate 1e-3 1402, grl2 with 5e-4 888, grl2 + norm 789, 5e-4 + norm 785,
+    # harl + norm 363, harl 275: normalization measured worse here under grl2, so it stays off
+    regime: grl2
     ppo: {clip_range: 0.05, learning_rate: 1.0e-3, batch_size: 2000, ent_coef: 0.0}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, learning_rate: 1.0e-3, batch_size: 2000}}
   mamujoco/Hopper-3x1-v0:
+    regime: grl2  # grl2 + norm 1223, grl2 624, harl 448, harl + norm 395
+    regimes: {grl2: {trainer: *normalized}}
     ppo: {clip_range: 0.05, n_epochs: 10}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, n_epochs: 10}}
 
