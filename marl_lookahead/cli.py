@@ -298,8 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--n-envs", type=int, dest="n_envs")
     train.add_argument(
         "--preset",
-        help="'paper': the task's reference hyperparameters (its default regime: grl2 on HalfCheetah 2x3, harl on "
-        "the other MA-MuJoCo tasks), or a regime of the task ('harl', 'grl2'); with --lookahead its lookahead "
+        help="'paper': the task's reference hyperparameters (its default regime: grl2 on the six suite tasks, "
+        "harl on the other MA-MuJoCo tasks), or a regime of the task ('harl', 'grl2'); with --lookahead its lookahead "
         "settings too",
     )
     train.add_argument(
