@@ -235,6 +235,11 @@ def test_screened_tasks_default_to_the_measured_regime_and_normalization(task):
     assert trainer.get("normalize_reward", False) is normalized
     harl = presets(env, regime="harl")["trainer"]  # a task's own regime overrides never reach harl
     assert "normalize_observations" not in harl and "normalize_reward" not in harl
+    walker = "mamujoco/Walker2d-2x3-v0"  # grl2 there takes HARL's default learning rate; harl keeps the task's
+    assert (
+        presets(walker)["ppo"]["learning_rate"] == presets(walker)["trainer"]["critic_kwargs"]["learning_rate"] == 5e-4
+    )
+    assert presets(walker, regime="harl")["ppo"]["learning_rate"] == 1e-3
 
 
 def test_a_task_naming_an_unknown_regime_is_refused(tmp_path, monkeypatch):

@@ -25,7 +25,8 @@ def presets(env_id: str, algo: str = "happo", regime: str | None = None) -> dict
         epochs x 40 minibatches, clip 0.2, 5 lookahead epochs; 400 x 10 model rollouts where they have
         800 x 10, to stay within 2x a plain iteration). None: the task's default regime
         (:func:`default_regime`): ``"grl2"`` on the six suite tasks (HalfCheetah 2x3/3x2, Ant 2x4/4x2,
-        Walker2d 2x3, Hopper 3x1), with observation normalization and reward scaling on all but Walker2d,
+        Walker2d 2x3 with learning rate 5e-4, Hopper 3x1), with observation normalization and reward
+        scaling on all but Walker2d,
         as a HAPPO screen measured best (benchmarks/RESULTS.md, "Preset screen"); ``"harl"`` on the other
         MA-MuJoCo tasks; the toy and discrete tasks have no regimes. A task may refine a regime for itself
         (its ``regimes:`` entry in the file); ``"harl"`` is never refined.

@@ -54,17 +54,20 @@ tasks:
     regime: grl2  # grl2 + norm 4487 +- 461, grl2 2438 +- 107, harl + norm 1059, harl 559 (HARL's defaults)
     regimes: {grl2: {trainer: *normalized}}
   mamujoco/Ant-2x4-v0:
-    regime: grl2  # grl2 + norm 1437 +- 121, grl2 1322 +- 5, harl + norm 1246, harl 976
+    regime: grl2  # grl2 + norm 1437 +- 121, grl2 1322 +- 5 (AUC 1268 +- 2 vs 1144 +- 92), harl + norm 1246, harl 976
     regimes: {grl2: {trainer: *normalized}}
   mamujoco/Ant-4x2-v0:
-    regime: grl2  # grl2 + norm 1423, grl2 1207, harl 1012, harl + norm 895
+    regime: grl2  # grl2 + norm 1436 +- 13, grl2 1477 +- 271 (a tie; AUC 1244 +- 14 vs 1201 +- 99), harl 1012, harl + norm 895
     regimes: {grl2: {trainer: *normalized}}
     ppo: {clip_range: 0.1, ent_coef: 0.0}
     trainer: {critic_kwargs: {clip_range_vf: 0.1}}
   mamujoco/Walker2d-2x3-v0:
-    # grl2 with HARL's learning rate 1e-3 1402, grl2 with 5e-4 888, grl2 + norm 789, 5e-4 + norm 785,
-    # harl + norm 363, harl 275: normalization measured worse here under grl2, so it stays off
+    # grl2 with HARL's default learning rate 5e-4: 1658 +- 771 (888, 2429), AUC 659 +- 219; grl2 with this
+    # task's HARL rate 1e-3: 1200 +- 202 (1402, 998), AUC 652 +- 197 (a tie within noise: 5e-4 is taken as
+    # the smaller step for 40 minibatches per epoch); seed 0 only: grl2 + norm 789, 5e-4 + norm 785,
+    # harl + norm 363, harl 275. Normalization measured worse here, so it stays off.
     regime: grl2
+    regimes: {grl2: {ppo: {learning_rate: 5.0e-4}, trainer: {critic_kwargs: {learning_rate: 5.0e-4}}}}
     ppo: {clip_range: 0.05, learning_rate: 1.0e-3, batch_size: 2000, ent_coef: 0.0}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, learning_rate: 1.0e-3, batch_size: 2000}}
   mamujoco/Hopper-3x1-v0:
