@@ -71,7 +71,7 @@ tasks:
     ppo: {clip_range: 0.05, learning_rate: 1.0e-3, batch_size: 2000, ent_coef: 0.0}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, learning_rate: 1.0e-3, batch_size: 2000}}
   mamujoco/Hopper-3x1-v0:
-    regime: grl2  # grl2 + norm 1223, grl2 624, harl 448, harl + norm 395
+    regime: grl2  # grl2 + norm 1146 +- 77, grl2 662 +- 38, harl 448, harl + norm 395
     regimes: {grl2: {trainer: *normalized}}
     ppo: {clip_range: 0.05, n_epochs: 10}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, n_epochs: 10}}
