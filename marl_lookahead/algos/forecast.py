@@ -34,6 +34,7 @@ from marl_lookahead.algos.normalization import Normalizer
 from marl_lookahead.algos.policies import Agent, clone_models
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector
 from marl_lookahead.algos.update import UpdateConfig, UpdateStats
+from marl_lookahead.algos.utils import CheckpointedPart
 
 Logs = dict[str, float]
 SCALE_FILE = "lookahead_scale.json"
@@ -115,7 +116,7 @@ class Proposal:
 
 
 @runtime_checkable
-class Forecast(Protocol):
+class Forecast(CheckpointedPart, Protocol):
     """Proposes the behaviour policies of each real rollout and learns from the real data."""
 
     def shares_order(self, num_timesteps: int) -> bool:
@@ -129,21 +130,6 @@ class Forecast(Protocol):
     def observe(self, batch: RolloutBatch, pi_k1: Mapping[str, Agent]) -> Logs:
         """Take in the real batch (as collected by the last proposal's mu) and pi^{k+1}, the policies
         after the real update; returns ``lookahead/`` values."""
-
-    def state_dict(self) -> dict[str, Any]:
-        """In-memory copy of what an iteration changes before its real update."""
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a :meth:`state_dict`."""
-
-    def write(self, folder: Path) -> None:
-        """Write its files into a checkpoint folder."""
-
-    def read(self, folder: Path) -> None:
-        """Restore :meth:`write`'s files into this freshly built forecast."""
-
-    def close(self) -> None:
-        """Release its envs."""
 
 
 class NoForecast:

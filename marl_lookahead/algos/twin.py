@@ -25,6 +25,7 @@ import torch as th
 from marl_lookahead.algos.normalization import Normalizer
 from marl_lookahead.algos.policies import Agent, env_has_action_masks
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, env_actions, flatten
+from marl_lookahead.algos.utils import CheckpointedPart
 from marl_lookahead.envs.vector import make_vec
 from marl_lookahead.model import BatchedModelEnv, DynamicsEnsemble, FitReport, ReplayBuffer
 from marl_lookahead.model.masks import MaskClassifier
@@ -38,7 +39,7 @@ Logs = dict[str, float]
 
 
 @runtime_checkable
-class Twin(Protocol):
+class Twin(CheckpointedPart, Protocol):
     """A stand-in for the real env that pi^k is rolled out in to compute pi~."""
 
     def has_data(self) -> bool:
@@ -56,21 +57,6 @@ class Twin(Protocol):
 
     def add(self, batch: RolloutBatch, models: Mapping[str, Agent]) -> Logs:
         """Take in a real batch (Algorithm 1, line 7)."""
-
-    def state_dict(self) -> dict[str, Any]:
-        """In-memory copy of what an iteration changes before its real update."""
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore a :meth:`state_dict`."""
-
-    def write(self, folder: Path) -> None:
-        """Write its files into a checkpoint folder."""
-
-    def read(self, folder: Path) -> None:
-        """Restore :meth:`write`'s files into this freshly built twin."""
-
-    def close(self) -> None:
-        """Release its envs."""
 
 
 class LearnedTwin:

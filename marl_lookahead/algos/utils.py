@@ -6,7 +6,8 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any
+from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 import torch as th
@@ -128,3 +129,22 @@ def from_json(value: Any) -> Any:
     if "__tuple__" in value:
         return tuple(from_json(item) for item in value["__tuple__"])
     return {key: from_json(item) for key, item in value.items()}
+
+
+class CheckpointedPart(Protocol):
+    """A part of the trainer that goes into its checkpoints and owns resources (a twin, a forecast)."""
+
+    def state_dict(self) -> dict[str, Any]:
+        """In-memory copy of what an iteration changes before its real update."""
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a :meth:`state_dict`."""
+
+    def write(self, folder: Path) -> None:
+        """Write its files into a checkpoint folder."""
+
+    def read(self, folder: Path) -> None:
+        """Restore :meth:`write`'s files into this freshly built object."""
+
+    def close(self) -> None:
+        """Release its envs."""
