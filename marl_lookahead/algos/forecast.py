@@ -34,7 +34,7 @@ from marl_lookahead.algos.normalization import Normalizer
 from marl_lookahead.algos.policies import Agent, clone_models
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector
 from marl_lookahead.algos.update import UpdateConfig, UpdateStats
-from marl_lookahead.algos.utils import CheckpointedPart
+from marl_lookahead.algos.utils import CheckpointedPart, NothingToSave
 
 Logs = dict[str, float]
 SCALE_FILE = "lookahead_scale.json"
@@ -132,7 +132,7 @@ class Forecast(CheckpointedPart, Protocol):
         after the real update; returns ``lookahead/`` values."""
 
 
-class NoForecast:
+class NoForecast(NothingToSave):
     """Plain IPPO / MAPPO / HAPPO: mu = pi^k in every iteration; nothing to learn or save."""
 
     def shares_order(self, num_timesteps: int) -> bool:
@@ -143,18 +143,6 @@ class NoForecast:
 
     def observe(self, batch: RolloutBatch, pi_k1: Mapping[str, Agent]) -> Logs:
         return {}
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        pass
-
-    def write(self, folder: Path) -> None:
-        pass
-
-    def read(self, folder: Path) -> None:
-        pass
 
     def close(self) -> None:
         """Release the kind's envs (none by default)."""

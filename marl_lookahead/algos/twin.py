@@ -25,7 +25,7 @@ import torch as th
 from marl_lookahead.algos.normalization import Normalizer
 from marl_lookahead.algos.policies import Agent, env_has_action_masks
 from marl_lookahead.algos.rollout import RolloutBatch, RolloutCollector, env_actions, flatten
-from marl_lookahead.algos.utils import CheckpointedPart
+from marl_lookahead.algos.utils import CheckpointedPart, NothingToSave
 from marl_lookahead.envs.vector import make_vec
 from marl_lookahead.model import BatchedModelEnv, DynamicsEnsemble, FitReport, ReplayBuffer
 from marl_lookahead.model.masks import MaskClassifier
@@ -210,7 +210,7 @@ class LearnedTwin:
         pass
 
 
-class OracleTwin:
+class OracleTwin(NothingToSave):
     """Copies of the real env, put in the real envs' current states before each rollout.
 
     :param env_id: the real env.
@@ -270,18 +270,6 @@ class OracleTwin:
 
     def add(self, batch: RolloutBatch, models: Mapping[str, Agent]) -> Logs:
         return {}
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        pass
-
-    def write(self, folder: Path) -> None:
-        pass
-
-    def read(self, folder: Path) -> None:
-        pass
 
     def close(self) -> None:
         self.collector.vec_env.close()

@@ -148,3 +148,19 @@ class CheckpointedPart(Protocol):
 
     def close(self) -> None:
         """Release its envs."""
+
+
+class NothingToSave:
+    """The checkpoint hooks of a :class:`CheckpointedPart` that keeps no state: nothing to copy or write."""
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+    def write(self, folder: Path) -> None:
+        pass
+
+    def read(self, folder: Path) -> None:
+        pass
