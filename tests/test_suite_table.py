@@ -149,3 +149,28 @@ def test_screen_top_keeps_the_best_seed_0_candidates_and_refuses_before_seed_0_i
     ]
     with pytest.raises(SystemExit, match="happo-grl2-norm seed 0 is not finished"):
         screen.best_candidates(tmp_path, WALKER, 1000, ["happo", "happo-grl2-norm"], 1)
+
+
+def test_readme_suite_table_is_generated_from_the_committed_csv():
+    """The README's suite block is exactly what ``suite.py`` writes from ``benchmarks/results/suite.csv``: a
+    hand edit of the table, or a CSV committed without rerunning ``suite.py --summarize-only``, fails here."""
+    root = Path(__file__).resolve().parents[1]
+    rows = suite.read_rows(root / "benchmarks" / "results" / "suite.csv")
+    readme = (root / "README.md").read_text()
+    assert suite.readme_block(rows) in readme
+
+
+def test_update_readme_replaces_only_the_block(tmp_path):
+    rows = suite.suite_rows(suite.seed_rows([{**r, "budget": 200} for r in RUNS]), suite.ARMS)
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{suite.README_BEGIN}\nold table\n{suite.README_END}\noutro\n")
+    suite.update_readme(readme, rows)
+    text = readme.read_text()
+    assert text.startswith("intro\n") and text.endswith("\noutro\n") and "old table" not in text
+    assert suite.readme_block(rows) in text
+    assert "| lookahead | **600 (100)** | 300 (n/a) |" in text  # Walker2d lookahead final 300, one seed
+    suite.update_readme(readme, rows)
+    assert readme.read_text() == text  # idempotent
+    readme.write_text("no block here\n")
+    with pytest.raises(ValueError, match="no suite block"):
+        suite.update_readme(readme, rows)
