@@ -83,6 +83,8 @@ PPO_SETTINGS = (  # the preset's agent settings the reference row takes (its val
     "gae_lambda", "policy_kwargs",
 )  # fmt: skip
 TABLE_METRICS = {"final": "final return", "auc": "AUC (mean over evaluations)"}
+ZOO_PPO = {"HalfCheetah": 5819.0, "Hopper": 2410.0, "Walker2d": 3479.0}  # rl-baselines3-zoo PPO at 1M (v3 robots)
+COST_TARGETS = {"lookahead": 2.0, "previous": 1.1}  # most wall time per real step, as a multiple of HAPPO's
 
 
 def reference_arm(arm: dict) -> str:
@@ -269,14 +271,66 @@ def table(rows: list[dict], metric: str = "final", arms_order: dict[str, dict] =
     return "\n".join(lines)
 
 
+def targets(rows: list[dict]) -> str:
+    """The issue's targets on ``rows`` (``SUITE_COLUMNS``, one budget), a line per task and a summary:
+    HAPPO against the SB3 reference row and the zoo's PPO (``ZOO_PPO``, within 15%); the default lookahead's
+    final return minus HAPPO's in combined SEs ``sqrt(se_l^2 + se_h^2)`` (n/a with one seed: then only the
+    sign counts); the lookahead arms' wall time per step against ``COST_TARGETS``."""
+    cell = {(r["env"], r["arm"]): r for r in rows}
+    header = (
+        "| task | HAPPO / SB3 reference | HAPPO / zoo PPO | lookahead - HAPPO (combined SEs) | cost: twin, twin-free |"
+    )
+    lines = [header, "|---|---|---|---|---|"]
+    above = not_below = compared = 0
+    for name, (env, _) in TASKS.items():
+        happo = cell.get((env, "happo"))
+        if happo is None:
+            continue
+        reference, lookahead = cell.get((env, "sb3-ppo")), cell.get((env, "lookahead"))
+        zoo = ZOO_PPO.get(name.split("-")[0])
+        versus_reference = "-"
+        if reference is not None:
+            ratio = happo["final_mean"] / reference["final_mean"]
+            versus_reference = f"{ratio:.2f}" + (" (met)" if ratio >= 1 else "")
+        versus_zoo = (
+            f"{happo['final_mean'] / zoo:.2f}" + (" (met)" if happo["final_mean"] >= 0.85 * zoo else "") if zoo else "-"
+        )
+        gap = "-"
+        if lookahead is not None:
+            difference = lookahead["final_mean"] - happo["final_mean"]
+            se = math.hypot(lookahead["final_se"], happo["final_se"])
+            one_seed = min(lookahead["seeds"], happo["seeds"]) < 2 or math.isnan(se) or se == 0
+            in_se = difference / se if not one_seed else math.copysign(math.inf, difference)
+            compared += 1
+            above += in_se >= 1
+            not_below += in_se >= -1
+            gap = f"{difference:+.0f} ({'n/a' if one_seed else f'{in_se:+.1f}'})"
+        costs = []
+        for arm, most in COST_TARGETS.items():
+            ratio = cell.get((env, arm), {}).get("time_per_step_ratio", math.nan)
+            costs.append("-" if math.isnan(ratio) else f"{ratio:.2f}x" + (" (met)" if ratio <= most else ""))
+        lines.append(f"| {name} | {versus_reference} | {versus_zoo} | {gap} | {', '.join(costs)} |")
+    lines.append(
+        f"\nThe default lookahead is at least HAPPO - 1 combined SE on {not_below} of {compared} tasks (target: all "
+        f"six) and at least HAPPO + 1 SE on {above} (target: four or more); with one seed a cell counts by its "
+        f"sign. Cost targets: twin <= {COST_TARGETS['lookahead']}x, twin-free <= {COST_TARGETS['previous']}x HAPPO."
+    )
+    return "\n".join(lines)
+
+
 def name_of(env: str) -> str:
     return next((name for name, (ma_env, _) in TASKS.items() if ma_env == env), env)
 
 
 def table_file(
-    rows: list[dict], arms: dict[str, dict] = ARMS, title: str = "MA-MuJoCo suite", prefix: str = "suite"
+    rows: list[dict],
+    arms: dict[str, dict] = ARMS,
+    title: str = "MA-MuJoCo suite",
+    prefix: str = "suite",
+    with_targets: bool = False,
 ) -> str:
-    """``<prefix>_table.md``: per budget, the final-return and the AUC table, with how many seeds each cell has."""
+    """``<prefix>_table.md``: per budget, the final-return and the AUC table, with how many seeds each cell has
+    (and, ``with_targets``, the :func:`targets` section)."""
     parts = []
     for steps in sorted({r["steps"] for r in rows}):
         budget = [r for r in rows if r["steps"] == steps]
@@ -287,11 +341,18 @@ def table_file(
         )
         for metric, name in TABLE_METRICS.items():
             parts += [f"\n{name}:\n", table(budget, metric, arms)]
+        if with_targets:
+            parts += ["\ntargets:\n", targets(budget)]
     return "\n".join(parts) + "\n"
 
 
 def write_outputs(
-    out: Path, results: Path, prefix: str = "suite", arms: dict[str, dict] = ARMS, title: str = "MA-MuJoCo suite"
+    out: Path,
+    results: Path,
+    prefix: str = "suite",
+    arms: dict[str, dict] = ARMS,
+    title: str = "MA-MuJoCo suite",
+    with_targets: bool = False,
 ) -> list[dict]:
     """Rewrite ``<prefix>.csv``, ``<prefix>-seeds.csv``, ``<prefix>-curves.csv``, ``<prefix>.png`` and
     ``<prefix>_table.md`` under ``results`` from every finished run under ``out`` (keeping other runs' rows
@@ -318,7 +379,7 @@ def write_outputs(
     study.plot(
         curves, results / f"{prefix}.png", columns=3, plain=lambda arm: not arms.get(arm, {}).get("lookahead", True)
     )
-    (results / f"{prefix}_table.md").write_text(table_file(rows, arms, title, prefix))
+    (results / f"{prefix}_table.md").write_text(table_file(rows, arms, title, prefix, with_targets))
     return rows
 
 
@@ -351,7 +412,7 @@ def update_readme(readme: Path, rows: list[dict]) -> None:
 def summarize(out: Path, results: Path, readme: Path | None) -> None:
     """``write_outputs`` for the suite, then the README's table from the rewritten ``suite.csv`` (unless
     ``readme`` is None)."""
-    write_outputs(out, results)
+    write_outputs(out, results, with_targets=True)
     if readme is not None and (results / "suite.csv").is_file():
         update_readme(readme, read_rows(results / "suite.csv"))
 
