@@ -8,10 +8,11 @@
    (``marl-lookahead eval`` / ``plot`` work on them), evaluated every few thousand steps (deterministic
    policies, fresh episodes). The lookahead is the cheap twin-free one that measured best on this task at
    1M steps (:data:`LOOKAHEAD`: the behaviour is the previous policy pi^{k-1}, about HAPPO's cost).
-3. The HAPPO policy this project trained for 1M steps with HARL's values (``--preset harl``; shipped in
-   the package, see :mod:`marl_lookahead.pretrained`), evaluated here, and a GIF of it running beside the
-   fresh short run's policy (needs headless GL; without it one line says how to get it and the rest
-   still runs).
+3. The HAPPO policy this project trained for 1M steps on the task's default preset (``--preset paper``:
+   grl2 with observation normalization and reward scaling, the normalization folded into the zips' first
+   layers; shipped in the package, see :mod:`marl_lookahead.pretrained`), evaluated here, and a GIF of it
+   running beside the fresh short run's policy (needs headless GL; without it one line says how to get it
+   and the rest still runs).
 Writes ``halfcheetah.png`` (the evaluation points of both runs and of the shipped run's training),
 ``halfcheetah.gif`` and ``summary.csv``, and prints the summary table. See :data:`MINUTES` for how long
 it takes.

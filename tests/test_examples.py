@@ -42,7 +42,7 @@ def test_demo_quick(tmp_path):
     assert (tmp_path / "runs/demo/figure3/toy_lookahead.png").stat().st_size > 10_000
     assert (tmp_path / "runs/demo/halfcheetah.png").stat().st_size > 10_000
     rows = {row["part"]: row for row in csv.DictReader((tmp_path / "runs/demo/summary.csv").open())}
-    assert float(rows["shipped HAPPO (1M steps)"]["mean_return"]) > 2500  # the shipped policy runs
+    assert float(rows["shipped HAPPO (1M steps)"]["mean_return"]) > 6000  # the shipped policy runs
     assert {"hc-happo (8k steps)", "hc-lookahead-happo (8k steps)"} <= set(rows)
     evaluations = list(csv.DictReader((tmp_path / "runs/demo/hc-happo/seed-0/evaluations.csv").open()))
     assert [int(r["steps"]) for r in evaluations] == [4000, 8000]  # the plot's evaluation points

@@ -36,7 +36,7 @@ def test_shipped_halfcheetah_policy_is_package_data_and_small():
 def test_shipped_policy_walks_and_loads_with_sb3_alone():
     models, info = pretrained.load("halfcheetah-2x3-happo")
     result = evaluate_policies(models, info["env"], n_episodes=1, deterministic=True, seed=0)
-    assert result["mean_return"] > 2500 and result["lengths"] == [1000]
+    assert result["mean_return"] > 6000 and result["lengths"] == [1000]
     plain = PPO.load(ROOT / "halfcheetah-2x3-happo" / "agent_0.zip", device="cpu")
     obs = np.zeros(ml.make(info["env"]).observation_space("agent_0").shape)
     np.testing.assert_array_equal(
