@@ -271,23 +271,36 @@ def table(rows: list[dict], metric: str = "final", arms_order: dict[str, dict] =
     return "\n".join(lines)
 
 
+def gap_in_se(arm: dict, base: dict) -> tuple[float, float]:
+    """``(difference, in_se)``: ``arm``'s final mean minus ``base``'s and that difference in combined SEs
+    ``sqrt(se_a^2 + se_b^2)``; with a one-seed cell (no SE) ``in_se`` is +-inf, the difference's sign."""
+    difference = arm["final_mean"] - base["final_mean"]
+    se = math.hypot(arm["final_se"], base["final_se"])
+    one_seed = min(arm["seeds"], base["seeds"]) < 2 or math.isnan(se) or se == 0
+    return difference, math.copysign(math.inf, difference) if one_seed else difference / se
+
+
+def gap_text(difference: float, in_se: float) -> str:
+    return f"{difference:+.0f} ({'n/a' if math.isinf(in_se) else f'{in_se:+.1f}'})"
+
+
 def targets(rows: list[dict]) -> str:
     """The issue's targets on ``rows`` (``SUITE_COLUMNS``, one budget), a line per task and a summary:
     HAPPO against the SB3 reference row and the zoo's PPO (``ZOO_PPO``, within 15%); the default lookahead's
-    final return minus HAPPO's in combined SEs ``sqrt(se_l^2 + se_h^2)`` (n/a with one seed: then only the
-    sign counts); the lookahead arms' wall time per step against ``COST_TARGETS``."""
+    and the twin-free control's final return minus HAPPO's (:func:`gap_in_se`), the better of the two (the
+    task's candidate for ``lookahead=True``); the lookahead arms' wall time per step against ``COST_TARGETS``."""
     cell = {(r["env"], r["arm"]): r for r in rows}
-    header = (
-        "| task | HAPPO / SB3 reference | HAPPO / zoo PPO | lookahead - HAPPO (combined SEs) | cost: twin, twin-free |"
-    )
-    lines = [header, "|---|---|---|---|---|"]
+    lines = [
+        "| task | HAPPO / SB3 reference | HAPPO / zoo PPO | twin - HAPPO (SEs) | twin-free - HAPPO (SEs) | better "
+        "variant | cost: twin, twin-free |",
+        "|---|---|---|---|---|---|---|",
+    ]
     above = not_below = compared = 0
     for name, (env, _) in TASKS.items():
         happo = cell.get((env, "happo"))
         if happo is None:
             continue
-        reference, lookahead = cell.get((env, "sb3-ppo")), cell.get((env, "lookahead"))
-        zoo = ZOO_PPO.get(name.split("-")[0])
+        reference, zoo = cell.get((env, "sb3-ppo")), ZOO_PPO.get(name.split("-")[0])
         versus_reference = "-"
         if reference is not None:
             ratio = happo["final_mean"] / reference["final_mean"]
@@ -295,21 +308,26 @@ def targets(rows: list[dict]) -> str:
         versus_zoo = (
             f"{happo['final_mean'] / zoo:.2f}" + (" (met)" if happo["final_mean"] >= 0.85 * zoo else "") if zoo else "-"
         )
-        gap = "-"
-        if lookahead is not None:
-            difference = lookahead["final_mean"] - happo["final_mean"]
-            se = math.hypot(lookahead["final_se"], happo["final_se"])
-            one_seed = min(lookahead["seeds"], happo["seeds"]) < 2 or math.isnan(se) or se == 0
-            in_se = difference / se if not one_seed else math.copysign(math.inf, difference)
+        gaps = {}
+        for arm in ("lookahead", "previous"):
+            if (env, arm) in cell:
+                gaps[arm] = gap_in_se(cell[(env, arm)], happo)
+        if "lookahead" in gaps:
             compared += 1
-            above += in_se >= 1
-            not_below += in_se >= -1
-            gap = f"{difference:+.0f} ({'n/a' if one_seed else f'{in_se:+.1f}'})"
+            above += gaps["lookahead"][1] >= 1
+            not_below += gaps["lookahead"][1] >= -1
+        shown = [gap_text(*gaps[arm]) if arm in gaps else "-" for arm in ("lookahead", "previous")]
+        better = max(gaps, key=lambda arm: gaps[arm][0]) if gaps else None
+        variant = "-" if better is None else {"lookahead": "twin", "previous": "twin-free"}[better]
+        if better is not None and gaps[better][1] < 1:
+            variant += " (not above HAPPO)" if gaps[better][0] <= 0 else " (above, within 1 SE)"
         costs = []
         for arm, most in COST_TARGETS.items():
             ratio = cell.get((env, arm), {}).get("time_per_step_ratio", math.nan)
             costs.append("-" if math.isnan(ratio) else f"{ratio:.2f}x" + (" (met)" if ratio <= most else ""))
-        lines.append(f"| {name} | {versus_reference} | {versus_zoo} | {gap} | {', '.join(costs)} |")
+        lines.append(
+            f"| {name} | {versus_reference} | {versus_zoo} | {' | '.join(shown)} | {variant} | {', '.join(costs)} |"
+        )
     lines.append(
         f"\nThe default lookahead is at least HAPPO - 1 combined SE on {not_below} of {compared} tasks (target: all "
         f"six) and at least HAPPO + 1 SE on {above} (target: four or more); with one seed a cell counts by its "
