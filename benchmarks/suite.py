@@ -59,10 +59,13 @@ TASKS = {  # suite name: (multi-agent env, the full single-agent robot of the re
     "Hopper-3x1": ("mamujoco/Hopper-3x1-v0", "Hopper-v5"),
 }
 TWIN_FREE = {"lookahead_epochs": None}  # the task's regime may set the twin pass's epochs; these run none
+# the twin arm whatever a task's ``lookahead=True`` default is (some tasks default to the twin-free variant):
+# grl2's twin pass, 5 lookahead epochs, scale 1, as the suite measured it on every task
+TWIN = {"forecast": "learned", "lookahead_scale": 1.0, "lookahead_epochs": 5}
 ARMS: dict[str, dict] = {
     "happo": {"lookahead": False, "regime": "default", "config": {}},
     "mappo": {"lookahead": False, "regime": "default", "config": {}, "algo": "mappo"},
-    "lookahead": {"lookahead": True, "regime": "default", "config": {}},
+    "lookahead": {"lookahead": True, "regime": "default", "config": TWIN},
     "previous": {"lookahead": True, "regime": "default", "config": {
         "forecast": "last_step", "lookahead_scale": -1.0, **TWIN_FREE,
     }},

@@ -112,9 +112,14 @@ def test_every_arm_has_a_valid_config_on_every_task(task):
 
     env = suite.TASKS[task][0]
     for name, arm in suite.ARMS.items():
+        if not arm["lookahead"]:
+            continue
         cfg = presets(env, arm.get("algo", "happo"))
         config = LookaheadConfig.from_dict({**cfg["lookahead"], **arm["config"]})
-        assert config.forecast == arm["config"].get("forecast", "learned"), name
+        assert config.forecast == arm["config"]["forecast"], name
+        if name == "lookahead":  # the twin arm stays the twin where a task's lookahead=True is twin-free
+            assert (config.lookahead_scale, config.experimental.lookahead_epochs) == (1.0, 5)
+            assert (config.twin.model_rollouts, config.twin.model_horizon) == (400, 10)
 
 
 def test_screen_candidates_set_what_they_name_and_the_learning_rate_ones_run_on_walker2d_only():
