@@ -607,7 +607,11 @@ def test_lookahead_true_takes_the_default_regimes_lookahead_part():
     # a whole group replaces the preset's entries of it; a flat key beside it wins within one mapping
     assert LookaheadConfig.for_env(env, twin=TwinConfig()).twin == TwinConfig()
     assert LookaheadConfig.for_env(env, twin={"model_horizon": 4}, model_horizon=6).twin.model_horizon == 6
-    assert LookaheadConfig.for_env("mamujoco/Ant-2x4-v0") == grl2  # every screened task defaults to grl2
+    assert LookaheadConfig.for_env("mamujoco/Ant-4x2-v0") == grl2  # the screened tasks default to grl2's twin
+    # ... except where the suite measured the twin-free variant best: collect with pi^{k-1}, no twin pass
+    ant = LookaheadConfig.for_env("mamujoco/Ant-2x4-v0")
+    assert ant == LookaheadConfig.for_env(env, forecast="last_step", lookahead_scale=-1.0, lookahead_epochs=None)
+    assert LookaheadConfig.for_env("mamujoco/Ant-2x4-v0", regime="harl") == LookaheadConfig()
     assert LookaheadConfig.for_env("mamujoco/HalfCheetah-6x1-v0") == LookaheadConfig()  # unscreened: harl
     assert LookaheadConfig.for_env("mamujoco/Swimmer-2x1-v0") == LookaheadConfig()  # no preset
     with pytest.raises(ValueError, match="regime='fast' is not allowed"):

@@ -44,20 +44,32 @@ tasks:
   # task's two best; the numbers below are final deterministic returns (mean +- SE over seeds where 2).
   # A task's `regimes: {grl2: ...}` applies on top of the file's grl2 for that task only; `harl` stays
   # HARL's values (no normalization), for comparison with HARL.
+  # `lookahead=True` on each task is the variant the suite measured best there (benchmarks/suite.py, 1M steps,
+  # seed 0 so far: final return, AUC in brackets): the twin (grl2's learned twin) unless the entry sets the
+  # twin-free one (`*twin_free`: collect with the previous policy pi^{k-1}, no twin, about HAPPO's cost).
   mamujoco/HalfCheetah-2x3-v0:
     regime: grl2  # grl2 + norm 3913 +- 171, grl2 2534 +- 59, harl + norm 2013, harl 1147
+    # suite: HAPPO 7423 (4553), twin 5811 (4062), twin-free -282 (4345; it fell from 5951 in its last 50k
+    # steps): no lookahead variant beats HAPPO here; lookahead=True stays the twin
     regimes: {grl2: {trainer: &normalized {normalize_observations: true, normalize_reward: true}}}
     ppo: {clip_range: 0.05, n_epochs: 15}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, n_epochs: 15}}
   mamujoco/HalfCheetah-6x1-v0: {}  # not screened: HARL's values
   mamujoco/HalfCheetah-3x2-v0:
     regime: grl2  # grl2 + norm 4487 +- 461, grl2 2438 +- 107, harl + norm 1059, harl 559 (HARL's defaults)
+    # suite: HAPPO 5330 (4157), twin 6491 (4716), twin-free 5404 (4256): the twin is best
     regimes: {grl2: {trainer: *normalized}}
   mamujoco/Ant-2x4-v0:
     regime: grl2  # grl2 + norm 1437 +- 121, grl2 1322 +- 5 (AUC 1268 +- 2 vs 1144 +- 92), harl + norm 1246, harl 976
-    regimes: {grl2: {trainer: *normalized}}
+    # suite: HAPPO 2037 (1838), twin 2155 (1841), twin-free 5054 (2829): the twin-free variant is best
+    regimes:
+      grl2:
+        trainer: *normalized
+        lookahead: &twin_free {forecast: last_step, lookahead_scale: -1.0, lookahead_epochs: null}
   mamujoco/Ant-4x2-v0:
     regime: grl2  # grl2 + norm 1436 +- 13, grl2 1477 +- 271 (a tie; AUC 1244 +- 14 vs 1201 +- 99), harl 1012, harl + norm 895
+    # suite: HAPPO 1565 (1284), twin 1153 (1503), twin-free 1158 (1225): no lookahead variant beats HAPPO's
+    # final return here; lookahead=True stays the twin (ahead on AUC)
     regimes: {grl2: {trainer: *normalized}}
     ppo: {clip_range: 0.1, ent_coef: 0.0}
     trainer: {critic_kwargs: {clip_range_vf: 0.1}}
