@@ -6,8 +6,9 @@
    one torch thread each (the paper preset, which is the task's default regime grl2, with 2000-step
    iterations cut into the preset's number of minibatches), as ordinary run directories
    (``marl-lookahead eval`` / ``plot`` work on them), evaluated every few thousand steps (deterministic
-   policies, fresh episodes). The lookahead is the cheap twin-free one that measured best on this task at
-   1M steps (:data:`LOOKAHEAD`: the behaviour is the previous policy pi^{k-1}, about HAPPO's cost).
+   policies, fresh episodes). The lookahead is the cheap twin-free one (:data:`LOOKAHEAD`: the behaviour is
+   the previous policy pi^{k-1}, about HAPPO's cost), which measured best on this task at 1M steps under
+   grl2 without normalization; on the normalized preset the suite's seed 0 has it below HAPPO at 1M.
 3. The HAPPO policy this project trained for 1M steps on the task's default preset (``--preset paper``:
    grl2 with observation normalization and reward scaling, the normalization folded into the zips' first
    layers; shipped in the package, see :mod:`marl_lookahead.pretrained`), evaluated here, and a GIF of it
@@ -31,7 +32,8 @@ SHIPPED = "halfcheetah-2x3-happo"
 FRAME = {"width": 320, "height": 240, "camera_name": "track"}  # each GIF panel: pixels, the following camera
 FRAME_EVERY = 2  # a GIF frame every 2 env steps: 10 fps is real time for HalfCheetah (dt 0.05 s)
 # forecast="last_step" with scale -1: collect with pi^{k-1} and update pi^k from it through the corrected
-# update (benchmarks/RESULTS.md, lookahead study: 5193 +- 178 vs HAPPO 4065 +- 240 at 1M steps x 4 seeds)
+# update (benchmarks/RESULTS.md, lookahead study: 5193 +- 178 vs HAPPO 4065 +- 240 at 1M steps x 4 seeds,
+# grl2 without normalization; the suite on the normalized preset, seed 0: -282 vs HAPPO 7423, see RESULTS.md)
 LOOKAHEAD = {"forecast": "last_step", "lookahead_epochs": None, "lookahead_scale": -1.0, "warmup_steps": 4_000}
 # wall minutes on an idle 2-core machine (measured: benchmarks/RESULTS.md, "First hour"): full, quick
 MINUTES = {"full": 3, "quick": 1}

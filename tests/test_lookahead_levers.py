@@ -611,6 +611,7 @@ def test_lookahead_true_takes_the_default_regimes_lookahead_part():
     # ... except where the suite measured the twin-free variant best: collect with pi^{k-1}, no twin pass
     ant = LookaheadConfig.for_env("mamujoco/Ant-2x4-v0")
     assert ant == LookaheadConfig.for_env(env, forecast="last_step", lookahead_scale=-1.0, lookahead_epochs=None)
+    assert LookaheadConfig.for_env("mamujoco/Walker2d-2x3-v0") == ant  # the better of two below HAPPO there
     assert LookaheadConfig.for_env("mamujoco/Ant-2x4-v0", regime="harl") == LookaheadConfig()
     assert LookaheadConfig.for_env("mamujoco/HalfCheetah-6x1-v0") == LookaheadConfig()  # unscreened: harl
     assert LookaheadConfig.for_env("mamujoco/Swimmer-2x1-v0") == LookaheadConfig()  # no preset

@@ -79,7 +79,14 @@ tasks:
     # the smaller step for 40 minibatches per epoch); seed 0 only: grl2 + norm 789, 5e-4 + norm 785,
     # harl + norm 363, harl 275. Normalization measured worse here, so it stays off.
     regime: grl2
-    regimes: {grl2: {ppo: {learning_rate: 5.0e-4}, trainer: {critic_kwargs: {learning_rate: 5.0e-4}}}}
+    # suite: HAPPO 2830 (1158), twin 483 (529), twin-free 1592 (1022): no lookahead variant reaches HAPPO here
+    # and the twin breaks the task (stuck at 500-700 from 200k steps, means up to 2.3 outside the box);
+    # lookahead=True is the twin-free variant, the better of the two
+    regimes:
+      grl2:
+        ppo: {learning_rate: 5.0e-4}
+        trainer: {critic_kwargs: {learning_rate: 5.0e-4}}
+        lookahead: *twin_free
     ppo: {clip_range: 0.05, learning_rate: 1.0e-3, batch_size: 2000, ent_coef: 0.0}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, learning_rate: 1.0e-3, batch_size: 2000}}
   mamujoco/Hopper-3x1-v0:
