@@ -294,8 +294,8 @@ def targets(rows: list[dict]) -> str:
     task's candidate for ``lookahead=True``); the lookahead arms' wall time per step against ``COST_TARGETS``."""
     cell = {(r["env"], r["arm"]): r for r in rows}
     lines = [
-        "| task | HAPPO / SB3 reference | HAPPO / zoo PPO | twin - HAPPO (SEs) | twin-free - HAPPO (SEs) | better "
-        "variant | cost: twin, twin-free |",
+        "| task | HAPPO / SB3 reference (final; AUC) | HAPPO / zoo PPO | twin - HAPPO (SEs) | twin-free - HAPPO "
+        "(SEs) | better variant | cost: twin, twin-free |",
         "|---|---|---|---|---|---|---|",
     ]
     above = not_below = compared = 0
@@ -307,7 +307,8 @@ def targets(rows: list[dict]) -> str:
         versus_reference = "-"
         if reference is not None:
             ratio = happo["final_mean"] / reference["final_mean"]
-            versus_reference = f"{ratio:.2f}" + (" (met)" if ratio >= 1 else "")
+            auc = happo["auc_mean"] / reference["auc_mean"]
+            versus_reference = f"{ratio:.2f}" + (" (met)" if ratio >= 1 else "") + f"; AUC {auc:.2f}"
         versus_zoo = (
             f"{happo['final_mean'] / zoo:.2f}" + (" (met)" if happo["final_mean"] >= 0.85 * zoo else "") if zoo else "-"
         )

@@ -184,8 +184,8 @@ def test_update_readme_replaces_only_the_block(tmp_path):
 def test_targets_compare_happo_with_the_references_and_the_lookahead_with_happo_in_combined_ses():
     rows = suite.suite_rows(suite.seed_rows([{**r, "budget": 200} for r in RUNS]), suite.ARMS)
     text = suite.targets(rows)
-    # HalfCheetah: HAPPO 300 (SE 100) vs SB3 200; lookahead 600 (SE 100): +300 = +2.1 combined SEs; twin 2x HAPPO
-    assert "| HalfCheetah-2x3 | 1.50 (met) | 0.05 | +300 (+2.1) | - | twin | 2.00x (met), - |" in text
+    # HalfCheetah: HAPPO 300 (SE 100; AUC 133) vs SB3 200 (AUC 100); lookahead 600 (SE 100): +2.1 combined SEs
+    assert "| HalfCheetah-2x3 | 1.50 (met); AUC 1.33 | 0.05 | +300 (+2.1) | - | twin | 2.00x (met), - |" in text
     # Walker2d: one seed each, the lookahead below HAPPO; no reference row; 3x HAPPO's cost misses the target
     assert "| Walker2d-2x3 | - | 0.26 | -600 (n/a) | - | twin (not above HAPPO) | 3.00x, - |" in text
     assert "at least HAPPO - 1 combined SE on 1 of 2 tasks" in text and "HAPPO + 1 SE on 1 (target" in text

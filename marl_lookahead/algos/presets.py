@@ -29,7 +29,10 @@ def presets(env_id: str, algo: str = "happo", regime: str | None = None) -> dict
         scaling on all but Walker2d,
         as a HAPPO screen measured best (benchmarks/RESULTS.md, "Preset screen"); ``"harl"`` on the other
         MA-MuJoCo tasks; the toy and discrete tasks have no regimes. A task may refine a regime for itself
-        (its ``regimes:`` entry in the file); ``"harl"`` is never refined.
+        (its ``regimes:`` entry in the file); ``"harl"`` is never refined. The lookahead part is grl2's
+        twin on the suite tasks except Ant 2x4 and Walker2d 2x3, whose grl2 takes the twin-free variant
+        (``forecast="last_step"``, ``lookahead_scale=-1``: collect with pi^{k-1}), which the suite
+        (benchmarks/RESULTS.md) measured better there.
 
     >>> cfg = presets("mamujoco/HalfCheetah-2x3-v0", algo="happo")  # grl2; regime="harl" for HARL's
     >>> models = agent_models("mamujoco/HalfCheetah-2x3-v0", **cfg["ppo"])
