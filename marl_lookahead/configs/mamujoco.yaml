@@ -91,6 +91,8 @@ tasks:
     trainer: {critic_kwargs: {clip_range_vf: 0.05, learning_rate: 1.0e-3, batch_size: 2000}}
   mamujoco/Hopper-3x1-v0:
     regime: grl2  # grl2 + norm 1146 +- 77, grl2 662 +- 38, harl 448, harl + norm 395
+    # suite: HAPPO 2086 (1691), twin 1085 (1971), twin-free 1390 (1225): no lookahead variant beats HAPPO's
+    # final return here; lookahead=True stays the twin (ahead on AUC)
     regimes: {grl2: {trainer: *normalized}}
     ppo: {clip_range: 0.05, n_epochs: 10}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, n_epochs: 10}}
