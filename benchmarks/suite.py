@@ -312,10 +312,7 @@ def targets(rows: list[dict]) -> str:
         versus_zoo = (
             f"{happo['final_mean'] / zoo:.2f}" + (" (met)" if happo["final_mean"] >= 0.85 * zoo else "") if zoo else "-"
         )
-        gaps = {}
-        for arm in ("lookahead", "previous"):
-            if (env, arm) in cell:
-                gaps[arm] = gap_in_se(cell[(env, arm)], happo)
+        gaps = {arm: gap_in_se(cell[(env, arm)], happo) for arm in ("lookahead", "previous") if (env, arm) in cell}
         if "lookahead" in gaps:
             compared += 1
             above += gaps["lookahead"][1] >= 1
