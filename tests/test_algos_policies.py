@@ -8,6 +8,7 @@ from stable_baselines3 import A2C, PPO
 from torch import nn
 
 from marl_lookahead.algos import CentralCritic, ValueNorm, agent_models, check_models, clone_models, presets
+from marl_lookahead.algos.mlp_grad import Mlp
 from marl_lookahead.algos.policies import shared_hyperparameters
 from marl_lookahead.algos.presets import preset_envs
 from stubs import Spaces
@@ -144,7 +145,7 @@ def test_critic_fits_a_value_function(options):
 
 
 @pytest.mark.parametrize("options", [{}, {"clip_range_vf": 0.2}, {"value_norm": False}])
-def test_critic_fit_with_given_values_equals_its_own_forward(options):
+def test_critic_fit_with_given_values_equals_its_own_forward(options, monkeypatch):
     """fit(values=predict(states)) skips one forward pass and changes nothing, bit for bit."""
     rng = np.random.default_rng(0)
     states, targets = rng.normal(size=(64, 3)), rng.normal(size=64)
@@ -160,10 +161,13 @@ def test_critic_fit_with_given_values_equals_its_own_forward(options):
     assert reused_stats == plain_stats
     for key, tensor in plain.state_dict().items():
         assert th.equal(tensor, reused.state_dict()[key]), key
-    calls = []
+    calls, minibatch_passes = [], []
     reused.register_forward_hook(lambda *_: calls.append(1))
+    forward = Mlp.forward
+    monkeypatch.setattr(Mlp, "forward", lambda self, x: minibatch_passes.append(1) or forward(self, x))
     reused.fit(states, targets, rng, values=reused.predict(states))
-    assert len(calls) == 1 + reused.config["n_epochs"] * 4  # predict, then one per minibatch: no extra pass
+    assert len(calls) == 1  # predict; fit adds no pass of its own over the batch
+    assert len(minibatch_passes) == reused.config["n_epochs"] * 4  # one per minibatch (by hand, mlp_grad.py)
 
 
 def test_critic_checkpoint_restores_exactly():

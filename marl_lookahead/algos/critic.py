@@ -12,6 +12,7 @@ import torch as th
 from stable_baselines3.common.utils import explained_variance
 from torch import nn
 
+from marl_lookahead.algos.mlp_grad import Mlp
 from marl_lookahead.algos.policies import Agent
 from marl_lookahead.algos.utils import EpochShuffles, check_positive
 
@@ -54,7 +55,8 @@ class ValueNorm(nn.Module):
 
 
 class CentralCritic(nn.Module):
-    """V(s) on the global state, trained on value targets by minibatch Adam.
+    """V(s) on the global state, trained on value targets by minibatch Adam (its gradients written by
+    hand, :mod:`~marl_lookahead.algos.mlp_grad`).
 
     :param state_dim: size of the flat global state.
     :param net_arch: hidden layer sizes.
@@ -173,33 +175,54 @@ class CentralCritic(nn.Module):
                 y = self.value_norm.normalize(y)
         shuffles = rng if isinstance(rng, EpochShuffles) else EpochShuffles(rng)
         parameters, batch_size = list(self.net.parameters()), cfg["batch_size"]
+        mlp = Mlp.of(list(self.net))  # the net's backward by hand (mlp_grad.py)
         total, steps = th.zeros((), device=self.device), 0  # the loss summed over minibatches, on the device
         for epoch in range(cfg["n_epochs"]):
             order = shuffles.order(len(y), epoch, self.device)
             xs, ys, olds = x[order], y[order], old[order]  # one gather per epoch; minibatches are views
             for start in range(0, len(y), batch_size):
                 rows = slice(start, start + batch_size)
-                pred = self(xs[rows])
-                loss = self._loss(pred - ys[rows])
-                if cfg["clip_range_vf"] is not None:
-                    eps = cfg["clip_range_vf"]
-                    clipped = olds[rows] + (pred - olds[rows]).clamp(-eps, eps)
-                    loss = th.maximum(loss, self._loss(clipped - ys[rows]))
-                loss = loss.mean()
-                self.optimizer.zero_grad()
-                loss.backward()
+                loss = self._loss_and_grads(mlp, xs[rows], ys[rows], olds[rows])
                 nn.utils.clip_grad_norm_(parameters, cfg["max_grad_norm"])
                 self.optimizer.step()
-                total += loss.detach()
+                total += loss
                 steps += 1
         ev = explained_variance(old_values.cpu().numpy(), np.asarray(targets, dtype=np.float32))
         return {"loss": float(total / steps), "explained_variance": float(ev)}
+
+    @th.no_grad()
+    def _loss_and_grads(self, mlp: Mlp, x: th.Tensor, y: th.Tensor, old: th.Tensor) -> th.Tensor:
+        """The minibatch loss ``mean_n l_n`` (a scalar) of normalized predictions on ``x`` ``(N, S)``
+        against ``y`` ``(N,)``, with its gradient written into the net's ``.grad``. Per row, with e the
+        error: l = e^2 / 2 (dl/de = e) or Huber (dl/de = clip(e, -delta, delta)); with ``clip_range_vf``,
+        l = max(l(pred), l(clipped)) where clipped = old + clip(pred - old, -eps, eps), whose gradient
+        is the larger term's (the clipped one's is 0 outside the range)."""
+        cfg = self.config
+        pred, inputs = mlp.forward(x)
+        pred = pred.squeeze(-1)
+        error = pred - y
+        loss, grad = self._loss(error), self._loss_grad(error)
+        if cfg["clip_range_vf"] is not None:
+            eps = cfg["clip_range_vf"]
+            clipped = old + (pred - old).clamp(-eps, eps)
+            loss_clipped = self._loss(clipped - y)
+            inside = (pred - old).abs() <= eps
+            larger = loss_clipped > loss
+            grad = th.where(larger, self._loss_grad(clipped - y) * inside, grad)
+            loss = th.maximum(loss, loss_clipped)
+        mlp.backward(inputs, (grad / len(y))[:, None])
+        return loss.mean()
 
     def _loss(self, error: th.Tensor) -> th.Tensor:
         delta = self.config["huber_delta"]
         if delta is None:
             return 0.5 * error**2
         return nn.functional.huber_loss(error, th.zeros_like(error), reduction="none", delta=delta)
+
+    def _loss_grad(self, error: th.Tensor) -> th.Tensor:
+        """d loss / d error of :meth:`_loss`."""
+        delta = self.config["huber_delta"]
+        return error if delta is None else error.clamp(-delta, delta)
 
     def checkpoint(self) -> dict[str, Any]:
         """A copy of all that restores this critic exactly: config, weights, value norm, optimizer."""

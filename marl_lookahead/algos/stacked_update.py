@@ -29,8 +29,15 @@ from stable_baselines3.common.distributions import DiagGaussianDistribution
 from stable_baselines3.common.utils import update_learning_rate
 
 from marl_lookahead.algos.action_bounds import bound_penalty
-from marl_lookahead.algos.actor_loss import ACTOR_STATS, AgentSamples, clipped_surrogate, normalized_advantages
+from marl_lookahead.algos.actor_loss import (
+    ACTOR_STATS,
+    AgentSamples,
+    clipped_surrogate,
+    gaussian_surrogate_grads,
+    normalized_advantages,
+)
 from marl_lookahead.algos.batched import actor_layers, layer_signature, stack_layers, stacked_forward
+from marl_lookahead.algos.mlp_grad import Mlp
 from marl_lookahead.algos.policies import Agent, gaussian_log_prob_and_entropy
 from marl_lookahead.algos.utils import EpochShuffles, NonFiniteError, check_finite
 
@@ -75,6 +82,7 @@ def train_stacked_actors(
     layers = stack_layers([actor_layers(models[agent].policy) for agent in agents])
     log_std = th.stack([models[agent].policy.log_std.detach() for agent in agents])  # (A, D)
     stacked = [p for layer in layers if isinstance(layer, tuple) for p in layer] + [log_std]
+    by_hand = Mlp.of(layers)  # ReLU / Tanh: the gradients by hand (actor_loss.py), else autograd
     for p in stacked:
         p.requires_grad_(True)
     optimizer = _stacked_adam([models[agent].policy.optimizer for agent in agents], own, stacked, learning_rate)
@@ -90,19 +98,29 @@ def train_stacked_actors(
     steps = 0
     for epoch in range(first.n_epochs):
         for minibatch in rows.minibatches(first.batch_size, shuffles.order(len(rows), epoch, device)):
-            mean = stacked_forward(layers, minibatch.obs)  # (A, n, D)
-            logp, entropy = gaussian_log_prob_and_entropy(mean, log_std[:, None, :], minibatch.actions)
-            entropy = entropy[:, 0]
-            policy_loss, ratio, _ = clipped_surrogate(logp, minibatch, eps)
-            loss = policy_loss - first.ent_coef * entropy  # (A,)
-            if mean_bound_coef > 0:
-                loss = loss + mean_bound_coef * bound_penalty(mean, low, high)
+            if by_hand is not None:
+                mean, inputs = by_hand.forward(minibatch.obs)  # (A, n, D)
+                terms, (d_mean, d_log_std) = gaussian_surrogate_grads(
+                    mean, log_std[:, None, :], minibatch, eps, first.ent_coef, mean_bound_coef, low, high
+                )
+                by_hand.backward(inputs, d_mean)
+                log_std.grad = d_log_std.reshape(log_std.shape)
+                loss, policy_loss, entropy, ratio, _ = terms
+            else:
+                mean = stacked_forward(layers, minibatch.obs)  # (A, n, D)
+                logp, entropy = gaussian_log_prob_and_entropy(mean, log_std[:, None, :], minibatch.actions)
+                entropy = entropy[:, 0]
+                policy_loss, ratio, _ = clipped_surrogate(logp, minibatch, eps)
+                loss = policy_loss - first.ent_coef * entropy  # (A,)
+                if mean_bound_coef > 0:
+                    loss = loss + mean_bound_coef * bound_penalty(mean, low, high)
             with th.no_grad():
                 clip_fraction = ((ratio - 1).abs() > eps).float().mean(-1)
                 totals += th.stack((loss, policy_loss, entropy, clip_fraction, no_value_loss), dim=1)
             steps += 1
-            optimizer.zero_grad()
-            loss.sum().backward()  # no shared parameters: agent i's slice gets grad L_i
+            if by_hand is None:
+                optimizer.zero_grad()
+                loss.sum().backward()  # no shared parameters: agent i's slice gets grad L_i
             _clip_grad_norms(stacked, first.max_grad_norm)
             optimizer.step()
         finite = th.isfinite(totals[:, 0])

@@ -42,7 +42,14 @@ from sb3_contrib import MaskablePPO
 from stable_baselines3.common.utils import explained_variance, update_learning_rate
 
 from marl_lookahead.algos.action_bounds import mean_bound_penalty
-from marl_lookahead.algos.actor_loss import ACTOR_STATS, AgentSamples, clipped_surrogate, normalized_advantages
+from marl_lookahead.algos.actor_loss import (
+    ACTOR_STATS,
+    AgentSamples,
+    clipped_surrogate,
+    gaussian_actor_mlp,
+    gaussian_loss_and_grads,
+    normalized_advantages,
+)
 from marl_lookahead.algos.critic import CentralCritic
 from marl_lookahead.algos.policies import Agent, evaluate_actions, log_prob_and_entropy
 from marl_lookahead.algos.returns import vtrace
@@ -317,25 +324,20 @@ def _train_actor(
     parameters = list(policy.parameters())
     totals = th.zeros(len(ACTOR_STATS), device=advantages.device)  # ACTOR_STATS summed over minibatches
     value_loss = th.zeros((), device=advantages.device)
+    # SB3's stock Gaussian actor: the loss's gradient by hand (actor_loss.py), else autograd
+    by_hand = gaussian_actor_mlp(model) if samples.value_targets is None and samples.mask is None else None
+    policy.optimizer.zero_grad()
     steps, stop = 0, False
     for epoch in range(model.n_epochs):
         for rows in samples.minibatches(model.batch_size, shuffles.order(len(samples), epoch, advantages.device)):
-            if rows.value_targets is None:
-                logp, entropy = log_prob_and_entropy(model, rows.obs, rows.actions, rows.mask)
+            if by_hand is not None:
+                loss, policy_loss, entropy, ratio, log_ratio = gaussian_loss_and_grads(
+                    by_hand, model, rows, eps, mean_bound_coef
+                )
             else:
-                values, logp, entropy = evaluate_actions(model, rows.obs, rows.actions, rows.mask)
-                entropy = entropy.mean() if entropy is not None else -logp.mean()
-            policy_loss, ratio, log_ratio = clipped_surrogate(logp, rows, eps)
-            loss = policy_loss - model.ent_coef * entropy
-            if mean_bound_coef > 0:
-                loss = loss + mean_bound_coef * mean_bound_penalty(model, rows.obs)
-            if rows.value_targets is not None:
-                target, old = rows.value_targets, rows.old_values
-                values = values.flatten()
-                if eps_vf is not None:
-                    values = old + th.clamp(values - old, -eps_vf, eps_vf)
-                value_loss = th.nn.functional.mse_loss(target, values)
-                loss = loss + model.vf_coef * value_loss
+                loss, policy_loss, entropy, ratio, log_ratio, value_loss = _actor_loss(
+                    model, rows, eps, eps_vf, mean_bound_coef
+                )
             with th.no_grad():
                 clip_fraction = ((ratio - 1).abs() > eps).float().mean()
                 totals += th.stack((loss, policy_loss, entropy, clip_fraction, value_loss))
@@ -345,8 +347,9 @@ def _train_actor(
                     stop = ((ratio - 1) - log_ratio).mean().item() > 1.5 * model.target_kl
                 if stop:
                     break
-            policy.optimizer.zero_grad()
-            loss.backward()
+            if by_hand is None:
+                policy.optimizer.zero_grad()
+                loss.backward()
             th.nn.utils.clip_grad_norm_(parameters, model.max_grad_norm)
             policy.optimizer.step()
         if not th.isfinite(totals[0]):
@@ -361,6 +364,31 @@ def _train_actor(
     if samples.value_targets is not None:
         stats["value_loss"] = means["value_loss"]
     return stats
+
+
+def _actor_loss(
+    model: Agent, rows: AgentSamples, eps: float, eps_vf: float | None, mean_bound_coef: float
+) -> tuple[th.Tensor, ...]:
+    """``(loss, policy_loss, entropy, ratio, log_ratio, value_loss)`` of one minibatch on autograd's
+    graph: any SB3 policy, masked distributions, IPPO's value head (``value_loss`` 0 without it)."""
+    value_loss = th.zeros((), device=rows.advantages.device)
+    if rows.value_targets is None:
+        logp, entropy = log_prob_and_entropy(model, rows.obs, rows.actions, rows.mask)
+    else:
+        values, logp, entropy = evaluate_actions(model, rows.obs, rows.actions, rows.mask)
+        entropy = entropy.mean() if entropy is not None else -logp.mean()
+    policy_loss, ratio, log_ratio = clipped_surrogate(logp, rows, eps)
+    loss = policy_loss - model.ent_coef * entropy
+    if mean_bound_coef > 0:
+        loss = loss + mean_bound_coef * mean_bound_penalty(model, rows.obs)
+    if rows.value_targets is not None:
+        target, old = rows.value_targets, rows.old_values
+        values = values.flatten()
+        if eps_vf is not None:
+            values = old + th.clamp(values - old, -eps_vf, eps_vf)
+        value_loss = th.nn.functional.mse_loss(target, values)
+        loss = loss + model.vf_coef * value_loss
+    return loss, policy_loss, entropy, ratio, log_ratio, value_loss
 
 
 def _agent_tensors(
