@@ -66,7 +66,7 @@ class Mlp:
         activate = th.relu if self.activation is nn.ReLU else th.tanh
         for position, (weight, bias) in enumerate(self.layers):
             inputs.append(x)
-            x = th.addmm(bias, x, weight.t()) if x.dim() == 2 else th.baddbmm(bias, x, weight.transpose(1, 2))
+            x = th.nn.functional.linear(x, weight, bias) if x.dim() == 2 else th.baddbmm(bias, x, weight.mT)
             if position < len(self.layers) - 1:
                 x = activate(x)
         return x, inputs
@@ -77,7 +77,7 @@ class Mlp:
         from :meth:`forward` and ``grad`` = dL/d(output), shaped like the output."""
         for position in range(len(self.layers) - 1, -1, -1):
             (weight, bias), h = self.layers[position], inputs[position]
-            weight.grad = grad.transpose(-1, -2) @ h
+            weight.grad = grad.mT @ h
             bias.grad = grad.sum(-2).reshape(bias.shape)
             if position > 0:
                 grad = grad @ weight
