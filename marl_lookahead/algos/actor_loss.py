@@ -93,11 +93,17 @@ def normalized_advantages(samples: AgentSamples) -> AgentSamples:
 def clipped_surrogate(logp: th.Tensor, rows: AgentSamples, eps: float) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
     """``(policy_loss, ratio, log_ratio)`` of the module docstring for log-probs ``logp`` (``(N,)`` or
     ``(A, N)``) of ``rows``' actions; ``policy_loss`` is averaged over the rows (a scalar, or ``(A,)``)."""
+    return _surrogate_terms(logp, rows, eps)[:3]
+
+
+def _surrogate_terms(logp: th.Tensor, rows: AgentSamples, eps: float) -> tuple[th.Tensor, ...]:
+    """:func:`clipped_surrogate`'s three values, then the row terms ``r A``, ``clip(r) A`` and ``M w``."""
     log_ratio = logp - rows.ref_logp
     ratio = th.exp(log_ratio.clamp(max=MAX_LOG_RATIO))
     adv = rows.advantages
-    surrogate = th.min(ratio * adv, th.clamp(ratio, 1 - eps, 1 + eps) * adv)
-    return -(rows.factor * rows.weight * surrogate).mean(-1), ratio, log_ratio
+    unclipped, clipped = ratio * adv, th.clamp(ratio, 1 - eps, 1 + eps) * adv
+    weight = rows.factor * rows.weight
+    return -(weight * th.min(unclipped, clipped)).mean(-1), ratio, log_ratio, unclipped, clipped, weight
 
 
 def gaussian_actor_mlp(model: Agent) -> Mlp | None:
@@ -146,11 +152,11 @@ def gaussian_surrogate_grads(
     """
     logp, entropy = gaussian_log_prob_and_entropy(mean, log_std, rows.actions)
     entropy = entropy.reshape(logp.shape[:-1])
-    policy_loss, ratio, log_ratio = clipped_surrogate(logp, rows, eps)
+    policy_loss, ratio, log_ratio, unclipped, clipped, weight = _surrogate_terms(logp, rows, eps)
     loss = policy_loss - ent_coef * entropy
-    adv, n = rows.advantages, logp.shape[-1]
-    unclipped = (ratio * adv <= th.clamp(ratio, 1 - eps, 1 + eps) * adv) & (log_ratio < MAX_LOG_RATIO)
-    d_logp = th.where(unclipped, -(rows.factor * rows.weight) * ratio * adv / n, 0.0)[..., None]
+    n = logp.shape[-1]
+    takes_unclipped = (unclipped <= clipped) & (log_ratio < MAX_LOG_RATIO)  # d(r A)/dlog pi = r A
+    d_logp = (th.where(takes_unclipped, weight * unclipped, 0.0) * (-1 / n))[..., None]
     inv_var = th.exp(-2 * log_std)
     diff = rows.actions - mean
     d_mean = d_logp * diff * inv_var

@@ -24,6 +24,10 @@ import torch as th
 from torch import nn
 
 ACTIVATIONS = (nn.ReLU, nn.Tanh)  # the activations with a hand-written derivative
+_activation_backward = {  # (dL/dh, h) -> dL/dz for h = f(z): grad [h > 0], grad (1 - h^2); one op each
+    nn.ReLU: lambda grad, h: th.ops.aten.threshold_backward(grad, h, 0),
+    nn.Tanh: th.ops.aten.tanh_backward,
+}
 
 
 Layer = nn.Linear | tuple[th.Tensor, th.Tensor]  # a module, or stacked (weights (A, out, in), biases (A, 1, out))
@@ -81,4 +85,4 @@ class Mlp:
             bias.grad = grad.sum(-2).reshape(bias.shape)
             if position > 0:
                 grad = grad @ weight
-                grad = grad * (h > 0) if self.activation is nn.ReLU else grad * (1 - h * h)
+                grad = _activation_backward[self.activation](grad, h)
