@@ -307,7 +307,9 @@ def _train_actor(
 ) -> dict[str, float]:
     """Minibatch epochs of one agent's clipped surrogate (plus its value head when ``samples`` has
     value targets, IPPO; plus ``mean_bound_coef`` times the out-of-bounds mean penalty when positive);
-    with masks, the distributions are masked by each step's stored action mask.
+    with masks, the distributions are masked by each step's stored action mask. SB3's stock Gaussian
+    MLP actor (no masks, no value head in the loss) gets its gradient by hand
+    (:func:`~marl_lookahead.algos.actor_loss.gaussian_loss_and_grads`), every other policy through autograd.
 
     The minibatch statistics are summed on the device and read once, after the last epoch; a non-finite
     loss stops the update at the end of its epoch. Only ``target_kl`` reads a number per minibatch (SB3's
