@@ -12,8 +12,8 @@ Given g = dL/d(output) ``(N, out)``, the backward pass is, from the last layer d
 with f' read off the saved outputs: ``[h > 0]`` for ReLU, ``1 - h^2`` for Tanh. At the minibatch sizes
 of PPO on MuJoCo (~100 rows, 128-unit layers) a step is dominated by per-op overhead rather than FLOPs,
 and this pass dispatches about half the ops of autograd's (no graph to build or walk). The forward is
-the modules' own arithmetic (``addmm``, as ``nn.Linear`` does), so outputs are bit for bit the modules';
-gradients equal autograd's up to float rounding.
+the modules' own call (``F.linear``, as ``nn.Linear`` does; ``baddbmm`` when stacked), so outputs are bit
+for bit the modules'; gradients equal autograd's up to float rounding.
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ class Mlp:
         if len(kinds) > 1 or not kinds <= set(ACTIVATIONS):
             return None
         pairs = [(layer.weight, layer.bias) if isinstance(layer, nn.Linear) else layer for layer in linears]
-        return cls(pairs, kinds.pop() if kinds else nn.ReLU)
+        return cls(pairs, kinds.pop() if kinds else nn.ReLU)  # one linear layer: no activation is used
 
     @th.no_grad()
     def forward(self, x: th.Tensor) -> tuple[th.Tensor, list[th.Tensor]]:
