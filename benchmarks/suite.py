@@ -287,16 +287,26 @@ def gap_text(difference: float, in_se: float) -> str:
     return f"{difference:+.0f} ({'n/a' if math.isinf(in_se) else f'{in_se:+.1f}'})"
 
 
+def default_variant(env: str) -> str:
+    """The suite arm that ``lookahead=True`` means on ``env`` in this checkout's presets: ``"previous"`` where
+    the task's preset sets the twin-free variant (``forecast="last_step"``), else ``"lookahead"`` (the twin)."""
+    from marl_lookahead.algos import presets
+
+    return "previous" if presets(env, "happo")["lookahead"].get("forecast") == "last_step" else "lookahead"
+
+
 def targets(rows: list[dict]) -> str:
     """The issue's targets on ``rows`` (``SUITE_COLUMNS``, one budget), a line per task and a summary:
-    HAPPO against the SB3 reference row and the zoo's PPO (``ZOO_PPO``, within 15%); the default lookahead's
-    and the twin-free control's final return minus HAPPO's (:func:`gap_in_se`), the better of the two (the
-    task's candidate for ``lookahead=True``); the lookahead arms' wall time per step against ``COST_TARGETS``."""
+    HAPPO against the SB3 reference row and the zoo's PPO (``ZOO_PPO``, within 15%); the twin's and the
+    twin-free control's final return minus HAPPO's (:func:`gap_in_se`), the better of the two, and the task's
+    default (:func:`default_variant`), on which the lookahead targets are counted; the lookahead arms' wall
+    time per step against ``COST_TARGETS``."""
     cell = {(r["env"], r["arm"]): r for r in rows}
+    variants = {"lookahead": "twin", "previous": "twin-free"}
     lines = [
         "| task | HAPPO / SB3 reference (final; AUC) | HAPPO / zoo PPO | twin - HAPPO (SEs) | twin-free - HAPPO "
-        "(SEs) | better variant | cost: twin, twin-free |",
-        "|---|---|---|---|---|---|---|",
+        "(SEs) | better variant | default | cost: twin, twin-free |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     above = not_below = compared = 0
     for name, (env, _) in TASKS.items():
@@ -312,14 +322,15 @@ def targets(rows: list[dict]) -> str:
         versus_zoo = (
             f"{happo['final_mean'] / zoo:.2f}" + (" (met)" if happo["final_mean"] >= 0.85 * zoo else "") if zoo else "-"
         )
-        gaps = {arm: gap_in_se(cell[(env, arm)], happo) for arm in ("lookahead", "previous") if (env, arm) in cell}
-        if "lookahead" in gaps:
+        gaps = {arm: gap_in_se(cell[(env, arm)], happo) for arm in variants if (env, arm) in cell}
+        default = default_variant(env)
+        if default in gaps:
             compared += 1
-            above += gaps["lookahead"][1] >= 1
-            not_below += gaps["lookahead"][1] >= -1
-        shown = [gap_text(*gaps[arm]) if arm in gaps else "-" for arm in ("lookahead", "previous")]
+            above += gaps[default][1] >= 1
+            not_below += gaps[default][1] >= -1
+        shown = [gap_text(*gaps[arm]) if arm in gaps else "-" for arm in variants]
         better = max(gaps, key=lambda arm: gaps[arm][0]) if gaps else None
-        variant = "-" if better is None else {"lookahead": "twin", "previous": "twin-free"}[better]
+        variant = "-" if better is None else variants[better]
         if better is not None and gaps[better][1] < 1:
             variant += " (not above HAPPO)" if gaps[better][0] <= 0 else " (above, within 1 SE)"
         costs = []
@@ -327,12 +338,14 @@ def targets(rows: list[dict]) -> str:
             ratio = cell.get((env, arm), {}).get("time_per_step_ratio", math.nan)
             costs.append("-" if math.isnan(ratio) else f"{ratio:.2f}x" + (" (met)" if ratio <= most else ""))
         lines.append(
-            f"| {name} | {versus_reference} | {versus_zoo} | {' | '.join(shown)} | {variant} | {', '.join(costs)} |"
+            f"| {name} | {versus_reference} | {versus_zoo} | {' | '.join(shown)} | {variant} | {variants[default]} "
+            f"| {', '.join(costs)} |"
         )
     lines.append(
-        f"\nThe default lookahead is at least HAPPO - 1 combined SE on {not_below} of {compared} tasks (target: all "
-        f"six) and at least HAPPO + 1 SE on {above} (target: four or more); with one seed a cell counts by its "
-        f"sign. Cost targets: twin <= {COST_TARGETS['lookahead']}x, twin-free <= {COST_TARGETS['previous']}x HAPPO."
+        f"\nThe default lookahead (each task's `lookahead=True`, the column `default`) is at least HAPPO - 1 "
+        f"combined SE on {not_below} of {compared} tasks (target: all six) and at least HAPPO + 1 SE on {above} "
+        f"(target: four or more); with one seed a cell counts by its sign. Cost targets: twin <= "
+        f"{COST_TARGETS['lookahead']}x, twin-free <= {COST_TARGETS['previous']}x HAPPO."
     )
     return "\n".join(lines)
 

@@ -185,10 +185,23 @@ def test_targets_compare_happo_with_the_references_and_the_lookahead_with_happo_
     rows = suite.suite_rows(suite.seed_rows([{**r, "budget": 200} for r in RUNS]), suite.ARMS)
     text = suite.targets(rows)
     # HalfCheetah: HAPPO 300 (SE 100; AUC 133) vs SB3 200 (AUC 100); lookahead 600 (SE 100): +2.1 combined SEs
-    assert "| HalfCheetah-2x3 | 1.50 (met); AUC 1.33 | 0.05 | +300 (+2.1) | - | twin | 2.00x (met), - |" in text
-    # Walker2d: one seed each, the lookahead below HAPPO; no reference row; 3x HAPPO's cost misses the target
-    assert "| Walker2d-2x3 | - | 0.26 | -600 (n/a) | - | twin (not above HAPPO) | 3.00x, - |" in text
-    assert "at least HAPPO - 1 combined SE on 1 of 2 tasks" in text and "HAPPO + 1 SE on 1 (target" in text
+    assert "| HalfCheetah-2x3 | 1.50 (met); AUC 1.33 | 0.05 | +300 (+2.1) | - | twin | twin | 2.00x (met), - |" in text
+    # Walker2d: one seed each, the twin below HAPPO; no reference row; 3x HAPPO's cost misses the target. The
+    # task's default is the twin-free variant, which has no row here, so Walker2d is not counted
+    assert "| Walker2d-2x3 | - | 0.26 | -600 (n/a) | - | twin (not above HAPPO) | twin-free | 3.00x, - |" in text
+    assert "at least HAPPO - 1 combined SE on 1 of 1 tasks" in text and "HAPPO + 1 SE on 1 (target" in text
+
+
+def test_the_lookahead_targets_count_each_tasks_default_variant():
+    """Walker2d 2x3's `lookahead=True` is the twin-free variant: its row counts there, the twin's does not."""
+    assert (suite.default_variant(WALKER), suite.default_variant(CHEETAH)) == ("previous", "lookahead")
+    happo = dict(env=WALKER, arm="happo", seeds=2, final_mean=1000.0, final_se=50.0, time_per_step_ratio=1.0)
+    twin = dict(happo, arm="lookahead", final_mean=200.0)  # -11 SE
+    free = dict(happo, arm="previous", final_mean=1100.0)  # +1.4 SE
+    summary = "on {} of 1 tasks (target: all six) and at least HAPPO + 1 SE on {} (target"
+    assert summary.format(1, 1) in suite.targets([happo, twin, free])
+    free["final_mean"] = 900.0  # -1.4 SE
+    assert summary.format(0, 0) in suite.targets([happo, twin, free])
 
 
 def test_the_better_lookahead_variant_is_named_with_how_far_it_is_above_happo():
@@ -197,6 +210,6 @@ def test_the_better_lookahead_variant_is_named_with_how_far_it_is_above_happo():
     free = dict(happo, arm="previous", final_mean=1060.0, time_per_step_ratio=0.9)
     assert suite.gap_in_se(free, happo) == pytest.approx((60.0, 60.0 / math.hypot(50.0, 50.0)))
     text = suite.targets([happo, twin, free])
-    assert "| +40 (+0.6) | +60 (+0.8) | twin-free (above, within 1 SE) | 1.80x (met), 0.90x (met) |" in text
+    assert "| +40 (+0.6) | +60 (+0.8) | twin-free (above, within 1 SE) | twin | 1.80x (met), 0.90x (met) |" in text
     free["final_mean"] = 1200.0
-    assert "| twin-free | 1.80x" in suite.targets([happo, twin, free])
+    assert "| twin-free | twin | 1.80x" in suite.targets([happo, twin, free])
