@@ -4,6 +4,8 @@ budget.
 
     python benchmarks/equivalence.py OLD_OUT NEW_OUT --arm happo-grl2 --budget 128000
     python benchmarks/equivalence.py OLD_OUT NEW_OUT --budget 304000   # the study's last evaluation of 300k
+    python benchmarks/equivalence.py OLD_OUT NEW_OUT --arm lookahead-grl2-400 --new-arm lookahead-grl2-400-raw \
+        --budget 304000   # the new side under another arm name (the same settings spelled for the newer code)
 
 Per seed, the curve (``progress.json`` or ``result.json`` of the study, so unfinished runs count up to
 their last saved evaluation) is cut at ``--budget`` steps: "final" is the evaluation at the budget, "AUC"
@@ -41,6 +43,7 @@ def main() -> None:
     parser.add_argument("old", type=Path)
     parser.add_argument("new", type=Path)
     parser.add_argument("--arm", default="happo-grl2")
+    parser.add_argument("--new-arm", help="the new side's arm, when its name differs (default: --arm)")
     parser.add_argument("--env", default="mamujoco/HalfCheetah-2x3-v0")
     parser.add_argument("--steps", type=int, default=300_000, help="the study's --steps (its folder name)")
     parser.add_argument(
@@ -48,14 +51,14 @@ def main() -> None:
     )
     args = parser.parse_args()
     sides = {}
-    for name, out in (("old", args.old), ("new", args.new)):
+    for name, out, arm in (("old", args.old, args.arm), ("new", args.new, args.new_arm or args.arm)):
         rows = {}
-        for seed, curve in curves(out, args.env, args.steps, args.arm).items():
+        for seed, curve in curves(out, args.env, args.steps, arm).items():
             points = [p for p in curve if p["steps"] <= args.budget]
             if points and points[-1]["steps"] == args.budget:
                 rows[seed] = (points[-1]["eval_return"], float(np.mean([p["eval_return"] for p in points])))
         if not rows:
-            raise SystemExit(f"{out}: no run of {args.arm} has an evaluation at --budget {args.budget} steps")
+            raise SystemExit(f"{out}: no run of {arm} has an evaluation at --budget {args.budget} steps")
         sides[name] = rows
         print(
             f"{name}: seeds {sorted(rows)}; "

@@ -92,6 +92,12 @@ ARMS: dict[str, dict] = {
     # grl2 within the 2x cost bound: 400 x 10 twin steps (as many rows as the real batch) instead of 800 x 10,
     # so the lookahead psi pass costs what the real one does (lookahead-grl2 ran at 2.5x in-run)
     "lookahead-grl2-400": {"lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400}},
+    # the same without the observation normalization and reward scaling that HalfCheetah 2x3's grl2 preset
+    # gained later: a code with normalization, run against a code from before it, with the same settings
+    "lookahead-grl2-400-raw": {
+        "lookahead": True, "regime": "grl2", "config": {"model_rollouts": 400},
+        "trainer": {"normalize_observations": False, "normalize_reward": False},
+    },
     # grl2-authors within the 2x bound: the critic copy fine-tunes for one epoch instead of the critic's 5
     "grl2-authors-critic-1": {"lookahead": True, "regime": "grl2", "config": {
         "shared_order": True, "first_agent": "start", "lookahead_critic": "copy", "lookahead_critic_epochs": 1,
