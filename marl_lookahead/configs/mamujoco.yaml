@@ -45,33 +45,35 @@ tasks:
   # A task's `regimes: {grl2: ...}` applies on top of the file's grl2 for that task only; `harl` stays
   # HARL's values (no normalization), for comparison with HARL.
   # `lookahead=True` on each task is the variant the suite measured best there (benchmarks/suite.py, 1M steps,
-  # seeds 0-1: final return mean +- SE, AUC in brackets, and the difference to HAPPO in combined SEs): the
+  # 2-3 seeds: final return mean +- SE, AUC in brackets, and the difference to HAPPO in combined SEs): the
   # twin (grl2's learned twin) unless the entry sets the twin-free one (`*twin_free`: collect with the
-  # previous policy pi^{k-1}, no twin, about HAPPO's cost; seed 0 only where one number is given).
+  # previous policy pi^{k-1}, no twin, about HAPPO's cost; one seed where one number is given).
   mamujoco/HalfCheetah-2x3-v0:
     regime: grl2  # grl2 + norm 3913 +- 171, grl2 2534 +- 59, harl + norm 2013, harl 1147
-    # suite: HAPPO 6403 +- 1020 (4256), twin 5702 +- 109 (4507; -0.7 SE), twin-free -282 (4345; it fell
-    # from 5951 in its last 50k steps): no lookahead variant beats HAPPO by one SE; lookahead=True stays the twin
+    # suite (3 seeds): HAPPO 6273 +- 603 (4345), twin 5502 +- 210 (4463; -1.2 SE), twin-free -282 (4345, one
+    # seed; it fell from 5951 in its last 50k steps): no lookahead variant reaches HAPPO's final return here;
+    # lookahead=True stays the twin
     regimes: {grl2: {trainer: &normalized {normalize_observations: true, normalize_reward: true}}}
     ppo: {clip_range: 0.05, n_epochs: 15}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, n_epochs: 15}}
   mamujoco/HalfCheetah-6x1-v0: {}  # not screened: HARL's values
   mamujoco/HalfCheetah-3x2-v0:
     regime: grl2  # grl2 + norm 4487 +- 461, grl2 2438 +- 107, harl + norm 1059, harl 559 (HARL's defaults)
-    # suite: HAPPO 5988 +- 658 (4478), twin 6408 +- 83 (4738; +0.6 SE), twin-free 5404 (4256): the twin is
-    # best, but not by one combined SE
+    # suite (3 seeds): HAPPO 5816 +- 417 (4407), twin 4164 +- 2245 (4532; -0.7 SE: 6491, 6325 and -324, a
+    # collapse in its last 50k steps), twin-free 5404 (4256, one seed): no lookahead variant beats HAPPO here;
+    # lookahead=True stays the twin (ahead on AUC)
     regimes: {grl2: {trainer: *normalized}}
   mamujoco/Ant-2x4-v0:
     regime: grl2  # grl2 + norm 1437 +- 121, grl2 1322 +- 5 (AUC 1268 +- 2 vs 1144 +- 92), harl + norm 1246, harl 976
-    # suite: HAPPO 2006 +- 31 (1741), twin 3041 +- 887 (2141; +1.2 SE), twin-free 4936 +- 118 (2599;
-    # +24 SE): the twin-free variant is best
+    # suite: HAPPO 1924 +- 84 (1738, 3 seeds), twin 2944 +- 521 (2070, 3 seeds; +1.9 SE), twin-free
+    # 4936 +- 118 (2599, 2 seeds; +21 SE): the twin-free variant is best
     regimes:
       grl2:
         trainer: *normalized
         lookahead: &twin_free {forecast: last_step, lookahead_scale: -1.0, lookahead_epochs: null}
   mamujoco/Ant-4x2-v0:
     regime: grl2  # grl2 + norm 1436 +- 13, grl2 1477 +- 271 (a tie; AUC 1244 +- 14 vs 1201 +- 99), harl 1012, harl + norm 895
-    # suite: HAPPO 1510 +- 55 (1290), twin 1318 +- 165 (1457; -1.1 SE, AUC +3.7 SE), twin-free 1158 (1225):
+    # suite: HAPPO 1510 +- 32 (1346, 3 seeds), twin 1318 +- 165 (1457; -1.1 SE), twin-free 1158 (1225):
     # no lookahead variant beats HAPPO's final return here; lookahead=True stays the twin (ahead on AUC)
     regimes: {grl2: {trainer: *normalized}}
     ppo: {clip_range: 0.1, ent_coef: 0.0}
@@ -82,9 +84,10 @@ tasks:
     # the smaller step for 40 minibatches per epoch); seed 0 only: grl2 + norm 789, 5e-4 + norm 785,
     # harl + norm 363, harl 275. Normalization measured worse here, so it stays off.
     regime: grl2
-    # suite: HAPPO 2376 +- 453 (1443), twin 881 +- 398 (781; -2.5 SE), twin-free 1247 +- 345 (937; -2.0 SE):
-    # no lookahead variant reaches HAPPO here and the twin breaks the task (seed 0 stuck at 500-700 from
-    # 200k steps, means up to 2.3 outside the box); lookahead=True is the twin-free variant, the better of the two
+    # suite: HAPPO 1852 +- 586 (1440, 3 seeds), twin 881 +- 398 (781; -1.4 SE), twin-free 1247 +- 345 (937;
+    # -0.9 SE): no lookahead variant reaches HAPPO here and the twin breaks the task (seed 0 stuck at 500-700
+    # from 200k steps, means up to 2.3 outside the box); lookahead=True is the twin-free variant, the better
+    # of the two
     regimes:
       grl2:
         ppo: {learning_rate: 5.0e-4}
@@ -94,7 +97,7 @@ tasks:
     trainer: {critic_kwargs: {clip_range_vf: 0.05, learning_rate: 1.0e-3, batch_size: 2000}}
   mamujoco/Hopper-3x1-v0:
     regime: grl2  # grl2 + norm 1146 +- 77, grl2 662 +- 38, harl 448, harl + norm 395
-    # suite: HAPPO 1644 +- 442 (1378), twin 1302 +- 217 (1767; -0.7 SE, AUC +1.0 SE), twin-free 1390 (1225):
+    # suite: HAPPO 2097 +- 520 (1730, 3 seeds), twin 1302 +- 217 (1767; -1.3 SE), twin-free 1390 (1225):
     # no lookahead variant beats HAPPO's final return here; lookahead=True stays the twin (ahead on AUC)
     regimes: {grl2: {trainer: *normalized}}
     ppo: {clip_range: 0.05, n_epochs: 10}
