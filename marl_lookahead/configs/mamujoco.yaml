@@ -73,7 +73,7 @@ tasks:
         lookahead: &twin_free {forecast: last_step, lookahead_scale: -1.0, lookahead_epochs: null}
   mamujoco/Ant-4x2-v0:
     regime: grl2  # grl2 + norm 1436 +- 13, grl2 1477 +- 271 (a tie; AUC 1244 +- 14 vs 1201 +- 99), harl 1012, harl + norm 895
-    # suite: HAPPO 1510 +- 32 (1346, 3 seeds), twin 1318 +- 165 (1457; -1.1 SE), twin-free 1158 (1225):
+    # suite (3 seeds): HAPPO 1510 +- 32 (1346), twin 1363 +- 105 (1443; -1.3 SE), twin-free 1158 (1225):
     # no lookahead variant beats HAPPO's final return here; lookahead=True stays the twin (ahead on AUC)
     regimes: {grl2: {trainer: *normalized}}
     ppo: {clip_range: 0.1, ent_coef: 0.0}
