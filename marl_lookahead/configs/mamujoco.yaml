@@ -65,8 +65,8 @@ tasks:
     regimes: {grl2: {trainer: *normalized}}
   mamujoco/Ant-2x4-v0:
     regime: grl2  # grl2 + norm 1437 +- 121, grl2 1322 +- 5 (AUC 1268 +- 2 vs 1144 +- 92), harl + norm 1246, harl 976
-    # suite: HAPPO 1924 +- 84 (1738, 3 seeds), twin 2944 +- 521 (2070, 3 seeds; +1.9 SE), twin-free
-    # 4936 +- 118 (2599, 2 seeds; +21 SE): the twin-free variant is best
+    # suite (3 seeds): HAPPO 1924 +- 84 (1738), twin 2944 +- 521 (2070; +1.9 SE), twin-free 3751 +- 1187
+    # (2179; +1.5 SE: 5054, 4818, 1381): both beat HAPPO; the twin-free variant is best on mean and AUC
     regimes:
       grl2:
         trainer: *normalized
