@@ -84,7 +84,7 @@ tasks:
     # the smaller step for 40 minibatches per epoch); seed 0 only: grl2 + norm 789, 5e-4 + norm 785,
     # harl + norm 363, harl 275. Normalization measured worse here, so it stays off.
     regime: grl2
-    # suite: HAPPO 1852 +- 586 (1440, 3 seeds), twin 881 +- 398 (781, 2 seeds; -1.4 SE), twin-free 985 +- 329
+    # suite: HAPPO 1852 +- 586 (1440, 3 seeds), twin 967 +- 245 (815, 3 seeds; -1.4 SE), twin-free 985 +- 329
     # (709, 3 seeds; -1.3 SE): no lookahead variant reaches HAPPO here and the twin breaks the task (seed 0 stuck at 500-700
     # from 200k steps, means up to 2.3 outside the box); lookahead=True is the twin-free variant, the better
     # of the two
