@@ -142,3 +142,22 @@ def test_actions_metrics_are_logged_for_the_real_policies_and_pi_tilde(tmp_path)
 def test_update_config_rejects_bad_coefficients(coef):
     with pytest.raises(ValueError, match=f"mean_bound_coef={coef!r} is not allowed; use a finite number >= 0"):
         UpdateConfig(mean_bound_coef=coef)
+
+
+def test_a_lookahead_iteration_logs_the_bounds_from_the_distributions_it_already_computed(monkeypatch):
+    """The probes take pi^{k+1}'s and pi~'s means from the forward passes of the step measurements, so
+    the bound metric costs no forward pass of its own in a lookahead iteration."""
+    bounds_module = importlib.import_module("marl_lookahead.algos.action_bounds")
+    calls = []
+    counted = bounds_module.action_distribution
+    monkeypatch.setattr(bounds_module, "action_distribution", lambda *a, **k: calls.append(1) or counted(*a, **k))
+    with biased_trainer(0.0, lookahead=dict(forecast="last_step", warmup_steps=0)) as trainer:
+        trainer.learn(16 * 3)
+        calls.clear()
+        trainer.learn(16)
+        assert trainer.lookahead_logs["active"] == 1.0
+        assert "agent_0/lookahead_mean_out_of_bounds" in trainer.last_iteration.actions
+    assert calls == []
+    with biased_trainer(0.0) as trainer:  # plain iterations compute them here
+        trainer.learn(16)
+    assert calls

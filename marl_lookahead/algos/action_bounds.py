@@ -50,17 +50,26 @@ def bound_penalty(mean: th.Tensor, low: np.ndarray, high: np.ndarray) -> th.Tens
 
 
 @th.no_grad()
-def bound_logs(models: Mapping[str, Agent], batch: RolloutBatch, name: str = "mean") -> dict[str, float]:
+def bound_logs(
+    models: Mapping[str, Agent], batch: RolloutBatch, name: str = "mean",
+    distributions: Mapping[str, th.distributions.Distribution] | None = None,
+) -> dict[str, float]:  # fmt: skip
     """Per Box-action agent, on the batch's observations: ``<agent>/<name>_out_of_bounds`` (mean over
     states of ``||e||_2``, action units) and ``<agent>/<name>_out_of_bounds_fraction`` (states with any
-    component outside the box). Agents with other action spaces are left out."""
+    component outside the box). Agents with other action spaces are left out. ``distributions``: the
+    agents' torch action distributions on the batch's flattened observations, where already computed
+    (:func:`~marl_lookahead.algos.diagnostics.action_distributions`), which saves the forward passes."""
     logs = {}
     for agent, model in models.items():
         space = model.action_space
         if not isinstance(space, spaces.Box):
             continue
-        obs = th.as_tensor(flatten(batch.agents[agent].obs), device=model.policy.device)
-        mean = action_distribution(model, obs).distribution.loc.reshape(len(obs), -1)
+        if distributions is None:
+            obs = th.as_tensor(flatten(batch.agents[agent].obs), device=model.policy.device)
+            loc = action_distribution(model, obs).distribution.loc
+        else:
+            loc = distributions[agent].loc
+        mean = loc.reshape(len(loc), -1)
         excess = mean_excess(mean, space.low.reshape(-1), space.high.reshape(-1))
         logs[f"{agent}/{name}_out_of_bounds"] = float(excess.norm(dim=-1).mean())
         logs[f"{agent}/{name}_out_of_bounds_fraction"] = float((excess > 0).any(-1).float().mean())

@@ -78,12 +78,14 @@ class Probes:
         stats: IterationStats,
     ) -> None:  # fmt: skip
         """Log the iteration's measurements into ``stats`` (``actions``, ``lookahead``, ``diagnostics``)."""
-        stats.actions.update(bound_logs(pi_k1, batch))
-        if mu.lookahead is not None:
-            stats.lookahead.update(update_logs(mu.update, update))
-            stats.actions.update(bound_logs(mu.lookahead, batch, name="lookahead_mean"))  # pi~'s
+        if mu.lookahead is None:
+            stats.actions.update(bound_logs(pi_k1, batch))
+        else:
             # one forward pass per distinct model: mu is pi~ itself for every agent at alpha = 1
             after, behaviour, ahead = shared_distributions(batch, pi_k1, mu.behaviour, mu.lookahead)
+            stats.actions.update(bound_logs(pi_k1, batch, distributions=after))
+            stats.actions.update(bound_logs(mu.lookahead, batch, name="lookahead_mean", distributions=ahead))  # pi~'s
+            stats.lookahead.update(update_logs(mu.update, update))
             stats.lookahead.update(kl_gain_logs(self._start, after, behaviour))
             stats.diagnostics.update(step_logs(self._start, after, ahead))
         if self._halves is not None:
