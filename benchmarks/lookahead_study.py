@@ -15,7 +15,8 @@ Every run uses the code of one git commit (``--commit``, default HEAD), exported
 into ``<out>/code/<commit>/`` and put first on the worker's ``sys.path``: uncommitted edits in the
 working tree never leak into a run, and each run records its commit(s).
 
-An arm is ``{"lookahead": bool, "regime": preset regime ("harl", "grl2"), "config": LookaheadConfig overrides}``,
+An arm is ``{"lookahead": bool, "regime": preset regime ("default": the task's own, "harl", "grl2"), "config":
+LookaheadConfig overrides}``,
 optionally with ``"algo"`` (default ``"happo"``), ``"ppo"`` (agent_models overrides) and ``"trainer"`` (Trainer
 overrides, e.g. ``mean_bound_coef``);
 ``--extra-arms`` JSON adds arms (e.g. the best combination). Every run, plain HAPPO included, runs the
@@ -53,6 +54,7 @@ from learning import mean_and_stderr, write_csv  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PLAIN = {"lookahead_steps": 0}
+REGIMES = ("default", "grl2", "harl")  # an arm's "regime": the task's own preset regime, or a named one
 NORM_OBS = {"normalize_observations": True}
 NORM_BOTH = {"normalize_observations": True, "normalize_reward": True}
 ARMS: dict[str, dict] = {
@@ -585,7 +587,8 @@ def main() -> None:
     parser.add_argument("--arms", default=None, help=f"comma-separated (default: all), from {list(ARMS)}")
     parser.add_argument(
         "--extra-arms", type=json.loads, default={},
-        help='JSON {"name": {"lookahead": true, "regime": null, "config": {...}, "ppo": {...}}}, added to the arms',
+        help='JSON {"name": {"lookahead": true, "regime": "default", "config": {...}, "ppo": {...}}}, added to the '
+        'arms; "regime" is "default" (the task\'s own preset regime), "grl2" or "harl"',
     )  # fmt: skip
     parser.add_argument("--steps", type=int, default=300_000)
     parser.add_argument("--seeds", type=int, default=3, help="seeds first-seed .. N-1")
@@ -602,6 +605,10 @@ def main() -> None:
     parser.add_argument("--results", default="benchmarks/results")
     parser.add_argument("--summarize-only", action="store_true", help="rewrite the tables, print markdown")
     args = parser.parse_args()
+    for name, arm in args.extra_arms.items():
+        if not isinstance(arm, dict) or arm.get("regime") not in REGIMES:
+            regime = arm.get("regime") if isinstance(arm, dict) else arm
+            parser.error(f"--extra-arms {name!r}: regime={regime!r} is not allowed; use one of {list(REGIMES)}")
     ARMS.update(args.extra_arms)
     names = args.arms.split(",") if args.arms else list(ARMS)
     unknown = [n for n in names if n not in ARMS]

@@ -213,3 +213,17 @@ def test_the_better_lookahead_variant_is_named_with_how_far_it_is_above_happo():
     assert "| +40 (+0.6) | +60 (+0.8) | twin-free (above, within 1 SE) | twin | 1.80x (met), 0.90x (met) |" in text
     free["final_mean"] = 1200.0
     assert "| twin-free | twin | 1.80x" in suite.targets([happo, twin, free])
+
+
+@pytest.mark.parametrize("regime", [None, "paper", 3])
+def test_the_studys_extra_arms_name_their_regime(regime, monkeypatch, capsys):
+    """An extra arm's regime must be one of ``study.REGIMES`` ("default": the task's own preset); a null
+    regime would silently train HARL's values, the legacy meaning of None in recorded runs."""
+    import lookahead_study as study
+
+    arms = json.dumps({"probe": {"lookahead": True, "regime": regime, "config": {}}})
+    monkeypatch.setattr(sys, "argv", ["lookahead_study.py", "--extra-arms", arms, "--arms", "probe"])
+    with pytest.raises(SystemExit) as stop:
+        study.main()
+    assert stop.value.code == 2
+    assert f"regime={regime!r} is not allowed" in capsys.readouterr().err
