@@ -97,8 +97,8 @@ tasks:
     trainer: {critic_kwargs: {clip_range_vf: 0.05, learning_rate: 1.0e-3, batch_size: 2000}}
   mamujoco/Hopper-3x1-v0:
     regime: grl2  # grl2 + norm 1146 +- 77, grl2 662 +- 38, harl 448, harl + norm 395
-    # suite: HAPPO 2097 +- 520 (1730, 3 seeds), twin 1302 +- 217 (1767; -1.3 SE), twin-free 1390 (1225):
-    # no lookahead variant beats HAPPO's final return here; lookahead=True stays the twin (ahead on AUC)
+    # suite: HAPPO 2097 +- 520 (1730, 3 seeds), twin 1544 +- 273 (1909, 3 seeds; -0.9 SE), twin-free 1390
+    # (1225): no lookahead variant beats HAPPO's final return here; lookahead=True stays the twin (ahead on AUC)
     regimes: {grl2: {trainer: *normalized}}
     ppo: {clip_range: 0.05, n_epochs: 10}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, n_epochs: 10}}
