@@ -60,8 +60,9 @@ TASKS = {  # suite name: (multi-agent env, the full single-agent robot of the re
 }
 TWIN_FREE = {"lookahead_epochs": None}  # the task's regime may set the twin pass's epochs; these run none
 # the twin arm whatever a task's ``lookahead=True`` default is (some tasks default to the twin-free variant):
-# grl2's twin pass, 5 lookahead epochs, scale 1, as the suite measured it on every task
-TWIN = {"forecast": "learned", "lookahead_scale": 1.0, "lookahead_epochs": 5}
+# grl2's twin pass (400 x 10 model rollouts, 5 lookahead epochs, 40 fit steps per refit), scale 1, as the suite
+# measured it on every task (HalfCheetah 2x3's lookahead=True has a cheaper pass since)
+TWIN = {"forecast": "learned", "lookahead_scale": 1.0, "lookahead_epochs": 5, "model_rollouts": 400, "fit_steps": 40}
 ARMS: dict[str, dict] = {
     "happo": {"lookahead": False, "regime": "default", "config": {}},
     "mappo": {"lookahead": False, "regime": "default", "config": {}, "algo": "mappo"},

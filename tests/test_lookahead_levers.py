@@ -550,7 +550,7 @@ def test_the_config_without_levers_is_the_papers_setting_whatever_the_defaults()
     paper = LookaheadConfig.without_levers(env)
     # the twin sizes of the default regime (grl2), its lookahead epochs back to the real update's
     assert paper == LookaheadConfig.for_env(env, lookahead_epochs=None)
-    assert (paper.twin.model_rollouts, paper.twin.model_horizon) == (400, 10)
+    assert (paper.twin.model_rollouts, paper.twin.model_horizon, paper.twin.fit_steps) == (100, 10, 20)  # its pass
     assert paper.experimental == ExperimentalLevers() and paper.lookahead_scale == 1.0
     harl = LookaheadConfig.without_levers(env, regime="harl")
     assert harl == LookaheadConfig.for_env(env, regime="harl") == LookaheadConfig()
@@ -567,8 +567,11 @@ def test_grl2_regime_applies_to_plain_and_lookahead_presets():
         assert iteration // cfg["ppo"]["batch_size"] == 40
         critic = cfg["trainer"]["critic_kwargs"]
         assert (critic["n_epochs"], critic["batch_size"], critic["clip_range_vf"]) == (5, 100, 0.2)
-        assert cfg["lookahead"] == {"model_rollouts": 400, "model_horizon": 10, "lookahead_epochs": 5}
+        # HalfCheetah 2x3 refines grl2's twin pass (400 x 10 rollouts, 5 epochs) to a cheaper one
+        assert cfg["lookahead"] == {"model_rollouts": 100, "model_horizon": 10, "lookahead_epochs": 1, "fit_steps": 20}
         LookaheadConfig.from_dict(cfg["lookahead"])
+        grl2 = {"model_rollouts": 400, "model_horizon": 10, "lookahead_epochs": 5}
+        assert presets("mamujoco/HalfCheetah-3x2-v0", algo, regime="grl2")["lookahead"] == grl2
         ant = presets("mamujoco/Ant-4x2-v0", algo, regime="grl2")  # on any MA-MuJoCo task, over its values
         assert (ant["ppo"]["batch_size"], ant["ppo"]["clip_range"], ant["ppo"]["ent_coef"]) == (100, 0.2, 0.0)
     message = "regime='fast' is not allowed for 'mamujoco/Ant-4x2-v0'; use None (its default, 'grl2') or one of"
@@ -599,18 +602,23 @@ def test_halfcheetah_2x3_defaults_to_grl2_and_keeps_harl_one_argument_away(algo)
 
 def test_lookahead_true_takes_the_default_regimes_lookahead_part():
     env = "mamujoco/HalfCheetah-2x3-v0"
-    grl2 = LookaheadConfig.for_env(env)
-    assert (grl2.twin.model_rollouts, grl2.twin.model_horizon, grl2.experimental.lookahead_epochs) == (400, 10, 5)
-    assert grl2 == LookaheadConfig.for_env(env, regime="grl2") == LookaheadConfig.from_dict(presets(env)["lookahead"])
+    cheetah = LookaheadConfig.for_env(env)  # HalfCheetah 2x3: grl2's twin with a cheaper pass
+    twin, epochs = cheetah.twin, cheetah.experimental.lookahead_epochs
+    assert (twin.model_rollouts, twin.model_horizon, twin.fit_steps, epochs) == (100, 10, 20, 1)
+    assert cheetah == LookaheadConfig.for_env(env, regime="grl2")
+    assert cheetah == LookaheadConfig.from_dict(presets(env)["lookahead"])
+    grl2 = LookaheadConfig.for_env(env, model_rollouts=400, lookahead_epochs=5, fit_steps=40)  # grl2's own pass
     assert LookaheadConfig.for_env(env, regime="harl") == LookaheadConfig()
     assert LookaheadConfig.for_env(env, regime="harl", model_horizon=5).twin.model_horizon == 5
     # a whole group replaces the preset's entries of it; a flat key beside it wins within one mapping
     assert LookaheadConfig.for_env(env, twin=TwinConfig()).twin == TwinConfig()
     assert LookaheadConfig.for_env(env, twin={"model_horizon": 4}, model_horizon=6).twin.model_horizon == 6
-    assert LookaheadConfig.for_env("mamujoco/Ant-4x2-v0") == grl2  # the screened tasks default to grl2's twin
+    assert LookaheadConfig.for_env("mamujoco/Ant-4x2-v0") == grl2  # the other screened tasks: grl2's twin
     # ... except where the suite measured the twin-free variant best: collect with pi^{k-1}, no twin pass
     ant = LookaheadConfig.for_env("mamujoco/Ant-2x4-v0")
-    assert ant == LookaheadConfig.for_env(env, forecast="last_step", lookahead_scale=-1.0, lookahead_epochs=None)
+    assert ant == LookaheadConfig.for_env(
+        env, forecast="last_step", lookahead_scale=-1.0, lookahead_epochs=None, model_rollouts=400, fit_steps=40
+    )
     assert LookaheadConfig.for_env("mamujoco/Walker2d-2x3-v0") == ant  # the better of two below HAPPO there
     assert LookaheadConfig.for_env("mamujoco/Ant-2x4-v0", regime="harl") == LookaheadConfig()
     assert LookaheadConfig.for_env("mamujoco/HalfCheetah-6x1-v0") == LookaheadConfig()  # unscreened: harl
@@ -620,4 +628,4 @@ def test_lookahead_true_takes_the_default_regimes_lookahead_part():
     models = agent_models(env, seed=0, n_steps=5, batch_size=10, n_epochs=1, policy_kwargs=dict(net_arch=[8]))
     with Trainer(env, models, "happo", n_envs=2, seed=0, verbose=0, lookahead=True,
                  critic_kwargs=dict(net_arch=[8], batch_size=10)) as trainer:  # fmt: skip
-        assert trainer.lookahead_config == grl2
+        assert trainer.lookahead_config == cheetah

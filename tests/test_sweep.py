@@ -151,7 +151,8 @@ def test_preset_names_a_regime_for_every_trial_and_its_lookahead(tmp_path):
     env = "mamujoco/HalfCheetah-2x3-v0"
     spec = {"storage": str(tmp_path), "envs": [env], "algos": ["happo", "lookahead-happo+e3"], "steps": 8}
     spec["variants"] = {"e3": {"lookahead_epochs": 3}}
-    for preset, epochs, rollouts in (("paper", 5, 400), ("harl", 15, 256), ("grl2", 5, 400)):
+    # HalfCheetah 2x3 refines grl2 to 100 x 10 model rollouts
+    for preset, epochs, rollouts in (("paper", 5, 100), ("harl", 15, 256), ("grl2", 5, 100)):
         plain, lookahead = sweep.trials(sweep.check_spec({**spec, "preset": preset}))
         assert plain.config["ppo"]["n_epochs"] == lookahead.config["ppo"]["n_epochs"] == epochs
         assert "lookahead" not in plain.config

@@ -32,7 +32,8 @@ def presets(env_id: str, algo: str = "happo", regime: str | None = None) -> dict
         (its ``regimes:`` entry in the file); ``"harl"`` is never refined. The lookahead part is grl2's
         twin on the suite tasks except Ant 2x4 and Walker2d 2x3, whose grl2 takes the twin-free variant
         (``forecast="last_step"``, ``lookahead_scale=-1``: collect with pi^{k-1}), which the suite
-        (benchmarks/RESULTS.md) measured better there.
+        (benchmarks/RESULTS.md) measured better there; HalfCheetah 2x3's twin pass is a cheaper one (100 x 10
+        model rollouts, 1 lookahead epoch, 20 fit steps per refit), measured as good there at 1M steps.
 
     >>> cfg = presets("mamujoco/HalfCheetah-2x3-v0", algo="happo")  # grl2; regime="harl" for HARL's
     >>> models = agent_models("mamujoco/HalfCheetah-2x3-v0", **cfg["ppo"])

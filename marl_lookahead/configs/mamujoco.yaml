@@ -51,9 +51,14 @@ tasks:
   mamujoco/HalfCheetah-2x3-v0:
     regime: grl2  # grl2 + norm 3913 +- 171, grl2 2534 +- 59, harl + norm 2013, harl 1147
     # suite (3 seeds): HAPPO 6273 +- 603 (4345), twin 5502 +- 210 (4463; -1.2 SE), twin-free -282 (4345, one
-    # seed; it fell from 5951 in its last 50k steps): no lookahead variant reaches HAPPO's final return here;
-    # lookahead=True stays the twin
-    regimes: {grl2: {trainer: &normalized {normalize_observations: true, normalize_reward: true}}}
+    # seed; it fell from 5951 in its last 50k steps): no lookahead variant reaches HAPPO's final return here.
+    # lookahead=True is the twin with a cheaper pass (100 x 10 model rollouts, 1 lookahead epoch, 20 fit steps
+    # per refit): 1M steps x 3 seeds 5599 +- 316 (4364; -1.0 SE against HAPPO), the suite's twin's return (+0.3
+    # SE; AUC -0.3 SE) at 1.2-1.4x HAPPO's CPU time per real step instead of 1.9-2.0x (RESULTS.md "Update speed IV")
+    regimes:
+      grl2:
+        trainer: &normalized {normalize_observations: true, normalize_reward: true}
+        lookahead: {model_rollouts: 100, lookahead_epochs: 1, fit_steps: 20}
     ppo: {clip_range: 0.05, n_epochs: 15}
     trainer: {critic_kwargs: {clip_range_vf: 0.05, n_epochs: 15}}
   mamujoco/HalfCheetah-6x1-v0: {}  # not screened: HARL's values
