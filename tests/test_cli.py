@@ -158,7 +158,7 @@ def test_bad_arguments_exit_with_one_line(tmp_path, args, message):
 
 @pytest.mark.parametrize(
     "preset, epochs, clip, rollouts",
-    [("paper", 5, 0.2, 400), ("grl2", 5, 0.2, 400), ("harl", 15, 0.05, 256)],
+    [("paper", 5, 0.2, 100), ("grl2", 5, 0.2, 100), ("harl", 15, 0.05, 256)],  # HalfCheetah 2x3's grl2: 100 x 10
 )
 def test_preset_names_a_regime_and_lookahead_follows_it(preset, epochs, clip, rollouts):
     from marl_lookahead.algos import LookaheadConfig
